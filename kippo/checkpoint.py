@@ -1,0 +1,187 @@
+"""THE checkpoint format: the contract between the trainer, koopman_tools and viz.
+
+A checkpoint is one trial's state, written with torch.save and read with
+torch.load(weights_only=True): only tensors, numbers, strings, lists and dicts, so loading a
+checkpoint from elsewhere cannot run code. Layout (FORMAT_VERSION = 1):
+
+    format            "kippo-checkpoint"
+    format_version    1
+    created, versions {"kippo", "torch", "numpy", "gymnasium", "mujoco", "python"}
+    config            TrainConfig as a dict (this trial's seed; `seeds` is None)
+    algo              "ppo" | "rpo" | "kippo" | "kirpo"
+    env               {"id", "kwargs", "obs_dim", "act_dim", "action_low", "action_high", "dt"}
+    iteration, global_step
+    obs_norm          {"mean" [d] f64, "var" [d] f64, "count", "epsilon", "clip"}: the policy sees
+                      clip((x - mean) / sqrt(var + epsilon), -clip, clip) as float32
+    reward_norm       {"mean", "var", "count", "discounted_return", "epsilon", "clip", "gamma"}
+    spec              {"policy_input_dim", "latent_dim", "latent_action_dim", "hidden_layers", "hidden_size"}
+    model             {"actor_critic": {name: tensor}, "koopman": {name: tensor} | None}; tensors have
+                      torch.nn shapes (Linear weight [out, in]). Koopman: encoder.layers.i.*,
+                      decoder.layers.i.*, action_encoder.layers.i.* (tanh between layers, last
+                      layer linear), K [latent, latent], B [latent, latent_action];
+                      y' = K y + B phi_u(u), acting on the normalised observation.
+    optim             {"actor_critic": adam, "koopman": adam | None}, adam = {"step", "exp_avg": {name: t},
+                      "exp_avg_sq": {name: t}}
+    rng               {"torch": ByteTensor (sampling generator), "numpy": bit-generator state (shuffles)}
+    env_state         exact simulator snapshot (MuJoCo mj_getState, linear env) or None (Box2D)
+    train_state       {"next_obs" [d] f32, "next_done", "ewma", "episodes", "elapsed_s"}
+
+Files: <run_dir>/checkpoints/latest.pt, written atomically (temp file + rename).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import pickle
+import platform
+import tempfile
+import zipfile
+import numpy as np
+import torch
+
+FORMAT = "kippo-checkpoint"
+FORMAT_VERSION = 1
+CHECKPOINT_NAME = "latest.pt"
+
+
+class CheckpointError(ValueError):
+    """The file is missing, is not a kippo checkpoint, or has another format version."""
+
+
+def versions() -> dict:
+    import gymnasium
+    out = {"torch": torch.__version__, "numpy": np.__version__, "gymnasium": gymnasium.__version__,
+           "python": platform.python_version()}
+    try:
+        import mujoco
+        out["mujoco"] = mujoco.__version__
+    except ImportError:  # pragma: no cover
+        out["mujoco"] = ""
+    try:
+        from importlib.metadata import version
+        out["kippo"] = version("kippo")
+    except Exception:  # pragma: no cover
+        out["kippo"] = ""
+    return out
+
+
+def now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def to_tensor_tree(x):
+    """numpy arrays -> tensors, recursively (weights_only cannot load numpy objects)."""
+    if isinstance(x, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(x).copy())
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, dict):
+        return {k: to_tensor_tree(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [to_tensor_tree(v) for v in x]
+    return x
+
+
+def checkpoint_path(run_dir: str) -> str:
+    return os.path.join(run_dir, "checkpoints", CHECKPOINT_NAME)
+
+
+def save(payload: dict, path: str) -> None:
+    """Atomic write: a crash mid-write leaves the previous checkpoint intact."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=os.path.dirname(os.path.abspath(path)))
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def resolve_path(path: str) -> str:
+    """A checkpoint file, or a run directory (-> its checkpoints/latest.pt)."""
+    if os.path.isdir(path):
+        p = checkpoint_path(path)
+        if not os.path.exists(p):
+            raise CheckpointError(f"{path!r} is a directory without {os.path.join('checkpoints', CHECKPOINT_NAME)}: "
+                                  "pass a kippo run directory (runs/...) or a .pt checkpoint file")
+        return p
+    if not os.path.exists(path):
+        raise CheckpointError(f"no such checkpoint or run directory: {path!r}")
+    return path
+
+
+def load(path: str, map_location: str = "cpu") -> dict:
+    """Load and validate a checkpoint (file or run directory) with weights_only=True."""
+    p = resolve_path(path)
+    try:
+        ckpt = torch.load(p, map_location=map_location, weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as e:
+        raise CheckpointError(f"{p!r} is not a readable kippo checkpoint ({type(e).__name__}: "
+                              f"{str(e).splitlines()[0][:200]}). It may be truncated or not a checkpoint at all; "
+                              "pass the checkpoints/latest.pt of a kippo run.") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise CheckpointError(f"{p!r} is a torch file but not a kippo checkpoint (no format={FORMAT!r} field)")
+    v = ckpt.get("format_version")
+    if v != FORMAT_VERSION:
+        raise CheckpointError(f"{p!r} has checkpoint format version {v}; this kippo reads version "
+                              f"{FORMAT_VERSION}. Use the kippo version that wrote it, or retrain.")
+    return ckpt
+
+
+# ---- optimiser state <-> per-trial slices ---------------------------------------------------
+
+def adam_slice(opt: torch.optim.Optimizer, module: torch.nn.Module, s: int) -> dict:
+    names = {id(p): n for n, p in module.named_parameters()}
+    out = {"step": 0.0, "exp_avg": {}, "exp_avg_sq": {}}
+    for p in module.parameters():
+        st = opt.state.get(p)
+        if not st:
+            continue
+        out["step"] = float(st["step"])
+        out["exp_avg"][names[id(p)]] = st["exp_avg"][s].detach().cpu().clone()
+        out["exp_avg_sq"][names[id(p)]] = st["exp_avg_sq"][s].detach().cpu().clone()
+    return out
+
+
+def adam_load(opt: torch.optim.Optimizer, module: torch.nn.Module, slices: list[dict]) -> None:
+    """Stack per-trial Adam states back into the optimiser of the stacked module."""
+    if not slices[0]["exp_avg"]:
+        return
+    for n, p in module.named_parameters():
+        opt.state[p] = {
+            "step": torch.tensor(float(slices[0]["step"])),
+            "exp_avg": torch.stack([sl["exp_avg"][n] for sl in slices]).to(p.device),
+            "exp_avg_sq": torch.stack([sl["exp_avg_sq"][n] for sl in slices]).to(p.device),
+        }
+
+
+# ---- building networks from a checkpoint (what koopman_tools uses) --------------------------
+
+def build_models(ckpt: dict, device: str = "cpu"):
+    """(ActorCritic, KoopmanModel | None) for one trial (S = 1), weights loaded, in eval mode."""
+    from kippo.networks import ActorCritic, KoopmanModel
+
+    spec, env = ckpt["spec"], ckpt["env"]
+    ac = ActorCritic(1, spec["policy_input_dim"], env["act_dim"])
+    ac.load_state_dict({k: v.unsqueeze(0) for k, v in ckpt["model"]["actor_critic"].items()})
+    km = None
+    if ckpt["model"].get("koopman") is not None:
+        km = KoopmanModel(1, env["obs_dim"], env["act_dim"], spec["latent_dim"], spec["latent_action_dim"],
+                          spec["hidden_layers"], spec["hidden_size"])
+        km.load_state_dict({k: v.unsqueeze(0) for k, v in ckpt["model"]["koopman"].items()})
+        km.to(device).eval()
+    return ac.to(device).eval(), km
+
+
+def normalize_observation(ckpt: dict, raw: np.ndarray) -> np.ndarray:
+    """Apply the checkpoint's frozen observation statistics to raw observations [..., d]."""
+    from kippo.envs import normalize_obs
+    on = ckpt["obs_norm"]
+    return normalize_obs(np.asarray(raw, dtype=np.float64), on["mean"].numpy(), on["var"].numpy())
+

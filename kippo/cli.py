@@ -1,0 +1,100 @@
+"""`kippo` command line: `kippo train`, `kippo eval`, ... Each subcommand parses a dataclass
+config with tyro and calls a function a notebook could call too."""
+
+from __future__ import annotations
+
+import sys
+
+USAGE = """usage: kippo <command> [options]
+
+commands:
+  train     train PPO / RPO / KIPPO (one seed, or several batched with --seeds)
+  eval      evaluate a checkpoint with its frozen observation statistics
+  inspect   audit a checkpoint's latent dynamics (report.html, summary.json)
+  view      watch rollouts and latent dynamics in the browser (viser)
+  bench     measure steps per second (writes docs/benchmarks.md)
+
+`kippo <command> --help` lists a command's options."""
+
+
+def _train(argv: list[str]) -> int:
+    import tyro
+
+    from kippo.config import TrainConfig
+    from kippo.trainer import train
+
+    cfg = tyro.cli(TrainConfig, args=argv, prog="kippo train")
+    results = train(cfg)
+    _print_summary(results)
+    return 130 if any(r.interrupted for r in results) else 0
+
+
+def _print_summary(results) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="kippo train: summary")
+    for col in ("seed", "steps", "episodes", "final EWMA", "CTE", "SPS", "wall s", "checkpoint"):
+        table.add_column(col)
+    for r in results:
+        table.add_row(str(r.seed), str(r.global_step), str(r.episodes),
+                      "-" if r.final_ewma is None else f"{r.final_ewma:.2f}",
+                      "-" if r.cte is None else f"{r.cte:.4f}", f"{r.sps:.0f}", f"{r.wall_s:.0f}", r.checkpoint)
+    console = Console()
+    console.print(table)
+    if any(r.interrupted for r in results):
+        console.print("[yellow]interrupted: checkpoint saved at the last completed iteration; "
+                      f"continue with: kippo train --resume {' '.join(r.run_dir for r in results)}")
+
+
+def _eval(argv: list[str]) -> int:
+    import tyro
+
+    from kippo.evaluate import EvalConfig, evaluate
+
+    cfg = tyro.cli(EvalConfig, args=argv, prog="kippo eval")
+    rets = evaluate(cfg.checkpoint, cfg.episodes, cfg.seed, cfg.stochastic, cfg.device)
+    mode = "stochastic" if cfg.stochastic else "deterministic"
+    print(f"{cfg.checkpoint}: {len(rets)} episodes ({mode}), return mean {rets.mean():.2f} std {rets.std():.2f}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(USAGE)
+        return 0
+    cmd, rest = argv[0], argv[1:]
+    handlers = {"train": _train, "eval": _eval}
+    try:
+        from koopman_tools.cli import COMMANDS as kt_commands  # inspect
+        handlers.update(kt_commands)
+    except ImportError:
+        pass
+    try:
+        from viz.cli import COMMANDS as viz_commands  # view
+        handlers.update(viz_commands)
+    except ImportError:
+        pass
+    try:
+        from kippo.bench import main as bench_main
+        handlers["bench"] = bench_main
+    except ImportError:
+        pass
+    if cmd not in handlers:
+        print(f"kippo: unknown command {cmd!r}\n\n{USAGE}", file=sys.stderr)
+        return 2
+    from kippo.checkpoint import CheckpointError
+    from kippo.config import ConfigError
+    from kippo.envs import EnvError
+    from kippo.trainer import DivergenceError
+
+    try:
+        return handlers[cmd](rest) or 0
+    except (ConfigError, EnvError, CheckpointError, DivergenceError) as e:
+        print(f"kippo {cmd}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

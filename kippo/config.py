@@ -1,0 +1,187 @@
+"""Training configuration: one dataclass that is also the `kippo train` CLI (tyro), and the
+per-environment defaults of the thesis (Tables 4.5/4.6). This module is the one place those
+facts live."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Literal, Optional
+
+# Best latent dimension / horizon per environment (thesis Tables 4.5 and 4.6).
+ENV_DEFAULTS: dict[str, dict[str, int]] = {
+    "InvertedPendulum-v4": {"latent_dim": 32, "horizon": 3},
+    "Hopper-v4": {"latent_dim": 48, "horizon": 3},
+    "Walker2d-v4": {"latent_dim": 48, "horizon": 1},
+    "HalfCheetah-v4": {"latent_dim": 48, "horizon": 10},
+    "LunarLanderContinuous-v3": {"latent_dim": 48, "horizon": 5},
+    "BipedalWalker-v3": {"latent_dim": 48, "horizon": 3},
+}
+GENERIC_DEFAULTS = {"latent_dim": 48, "horizon": 3}
+
+ALGOS = ("ppo", "rpo", "kippo", "kirpo")
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid; the message names the field and the fix."""
+
+
+@dataclass
+class TrainConfig:
+    """Train PPO / RPO or KIPPO (PPO with a Koopman-inspired latent model) on a gymnasium env."""
+
+    env_id: str = "InvertedPendulum-v4"
+    """gymnasium environment id (any id with a Box action space)"""
+    algo: Literal["ppo", "rpo", "kippo", "kirpo"] = "kippo"
+    """ppo / rpo: CleanRL baselines; kippo / kirpo: the same with the Koopman-inspired representation"""
+    seed: int = 1
+    """seed of a single run (ignored when --seeds is given)"""
+    seeds: Optional[list[int]] = None
+    """train several trials (one per seed) in one process, batched; one run directory each"""
+    total_timesteps: Optional[int] = None
+    """environment steps per trial (default 1,000,000; with --resume: the saved run's)"""
+    device: str = "cpu"
+    """torch device: cpu (default) or cuda"""
+    run_dir: Optional[str] = None
+    """run directory (default: runs/<env>__<algo>__s<seed>__<time>)"""
+    runs_root: str = "runs"
+    """parent folder of the default run directories"""
+    resume: Optional[list[str]] = None
+    """continue these run directories from their last checkpoints (one per trial, same config)"""
+    checkpoint_every: int = 25
+    """write a checkpoint every N iterations (and always at the end)"""
+    track_tensorboard: bool = True
+    """write TensorBoard events next to metrics.csv"""
+    progress: bool = True
+    """show a progress bar"""
+    torch_threads: int = 1
+    """intra-op threads for torch (1 measured fastest for these small networks)"""
+
+    # ---- PPO (CleanRL ppo_continuous_action.py defaults; thesis Table 4.2) ----
+    learning_rate: float = 3e-4
+    num_steps: int = 2048
+    """steps per rollout per trial"""
+    anneal_lr: bool = True
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    num_minibatches: int = 32
+    update_epochs: int = 10
+    norm_adv: bool = True
+    clip_coef: float = 0.2
+    clip_vloss: bool = True
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    """gradient-norm clip of the actor-critic (as CleanRL)"""
+    rpo_alpha: float = 0.5
+    """RPO: the action mean is perturbed by U(-alpha, alpha) in the update (rpo / kirpo only)"""
+
+    # ---- KIPPO representation (thesis Ch. 3; Table 4.4) ----
+    latent_dim: Optional[int] = None
+    """latent dimension (default: per-environment, Tables 4.5/4.6; generic 48)"""
+    latent_action_dim: Optional[int] = None
+    """size of phi_u(u) (default: the latent dimension, so B is latent x latent)"""
+    horizon: Optional[int] = None
+    """prediction horizon H (default: per-environment; generic 3)"""
+    hidden_layers: int = 2
+    """layers of the encoder, decoder and action encoder"""
+    hidden_size: int = 128
+    """neurons per layer of the encoder, decoder and action encoder"""
+    w_rec: float = 0.75
+    """w1: weight of the reconstruction loss (0 turns it off)"""
+    w_pred_latent: float = 0.1
+    """w2: weight of the latent-space prediction loss"""
+    w_pred_state: float = 0.5
+    """w3: weight of the state-space prediction loss"""
+    koopman_lr: Optional[float] = None
+    """Adam learning rate of the representation (default: learning_rate, annealed the same way)"""
+    koopman_max_grad_norm: float = 0.5
+    """gradient-norm clip of the representation, separate from the actor-critic's (<=0: off)"""
+
+    # ---- derived (filled by resolve(); shown in config.json) ----
+    batch_size: int = field(default=0, init=True)
+    minibatch_size: int = field(default=0, init=True)
+    num_iterations: int = field(default=0, init=True)
+
+    @property
+    def uses_koopman(self) -> bool:
+        return self.algo in ("kippo", "kirpo")
+
+    @property
+    def uses_rpo(self) -> bool:
+        return self.algo in ("rpo", "kirpo")
+
+    @property
+    def trial_seeds(self) -> list[int]:
+        return list(self.seeds) if self.seeds else [self.seed]
+
+    def resolve(self) -> "TrainConfig":
+        """Fill the per-environment defaults and derived sizes, then validate. Returns self."""
+        d = ENV_DEFAULTS.get(self.env_id, GENERIC_DEFAULTS)
+        if self.latent_dim is None:
+            self.latent_dim = d["latent_dim"]
+        if self.horizon is None:
+            self.horizon = d["horizon"]
+        if self.latent_action_dim is None:
+            self.latent_action_dim = self.latent_dim
+        if self.koopman_lr is None:
+            self.koopman_lr = self.learning_rate
+        if self.total_timesteps is None:
+            self.total_timesteps = 1_000_000
+        validate(self)
+        self.batch_size = self.num_steps
+        self.minibatch_size = self.batch_size // self.num_minibatches
+        self.num_iterations = self.total_timesteps // self.batch_size
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ConfigError(f"unknown config keys {sorted(unknown)}; this kippo knows {sorted(names)}")
+        return cls(**d)
+
+
+def validate(cfg: TrainConfig) -> None:
+    """Reject bad values before any work starts, with a message that names the fix."""
+
+    def bad(name: str, value, why: str):
+        raise ConfigError(f"--{name.replace('_', '-')} {value!r}: {why}")
+
+    if cfg.algo not in ALGOS:
+        bad("algo", cfg.algo, f"choose one of {', '.join(ALGOS)}")
+    if cfg.horizon is not None and cfg.horizon < 1:
+        bad("horizon", cfg.horizon, "the prediction horizon must be >= 1")
+    for name in ("w_rec", "w_pred_latent", "w_pred_state", "ent_coef", "vf_coef", "rpo_alpha"):
+        v = getattr(cfg, name)
+        if v < 0:
+            bad(name, v, "must be >= 0 (0 turns the term off)")
+    for name in ("latent_dim", "latent_action_dim", "hidden_layers", "hidden_size", "num_steps",
+                 "num_minibatches", "update_epochs", "total_timesteps", "checkpoint_every", "torch_threads"):
+        v = getattr(cfg, name)
+        if v is not None and v < 1:
+            bad(name, v, "must be a positive integer")
+    if cfg.learning_rate <= 0:
+        bad("learning_rate", cfg.learning_rate, "must be > 0")
+    if cfg.koopman_lr is not None and cfg.koopman_lr <= 0:
+        bad("koopman_lr", cfg.koopman_lr, "must be > 0")
+    if not 0 <= cfg.gamma <= 1:
+        bad("gamma", cfg.gamma, "must be in [0, 1]")
+    if not 0 <= cfg.gae_lambda <= 1:
+        bad("gae_lambda", cfg.gae_lambda, "must be in [0, 1]")
+    if cfg.num_steps % cfg.num_minibatches:
+        bad("num_minibatches", cfg.num_minibatches,
+            f"must divide --num-steps {cfg.num_steps} (minibatches of equal size)")
+    if cfg.total_timesteps < cfg.num_steps:
+        bad("total_timesteps", cfg.total_timesteps, f"must be at least one rollout (--num-steps {cfg.num_steps})")
+    if cfg.seeds is not None:
+        if len(cfg.seeds) == 0:
+            bad("seeds", cfg.seeds, "give at least one seed")
+        if len(set(cfg.seeds)) != len(cfg.seeds):
+            bad("seeds", cfg.seeds, "seeds must be distinct (each trial gets its own run directory)")
+    if cfg.device not in ("cpu",) and not cfg.device.startswith("cuda"):
+        bad("device", cfg.device, "use cpu or cuda[:N]")

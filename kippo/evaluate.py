@@ -1,0 +1,77 @@
+"""Evaluate a checkpoint with its saved observation statistics frozen (CleanRL's evaluate builds
+fresh statistics, so the policy sees differently scaled inputs and the returns it reports are
+wrong). Deterministic (the mean action) by default."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+
+from kippo import checkpoint as ckpt_mod
+from kippo.envs import make_raw_env
+
+
+@dataclass
+class EvalConfig:
+    """Evaluate a trained checkpoint (file or run directory)."""
+
+    checkpoint: str
+    """checkpoint file or run directory"""
+    episodes: int = 10
+    seed: int = 12345
+    """seed of the first evaluation episode (episode i uses seed + i)"""
+    stochastic: bool = False
+    """sample actions instead of taking the mean"""
+    device: str = "cpu"
+
+
+class Policy:
+    """The saved policy as a callable on raw observations: normalise with the frozen statistics,
+    encode (KIPPO), act."""
+
+    def __init__(self, ckpt: dict, device: str = "cpu", stochastic: bool = False, seed: int = 0):
+        self.ckpt = ckpt
+        self.ac, self.km = ckpt_mod.build_models(ckpt, device)
+        self.device = device
+        self.stochastic = stochastic
+        self.gen = torch.Generator().manual_seed(seed)
+        self.low = np.asarray(ckpt["env"]["action_low"], dtype=np.float32)
+        self.high = np.asarray(ckpt["env"]["action_high"], dtype=np.float32)
+
+    @torch.no_grad()
+    def __call__(self, raw_obs: np.ndarray) -> np.ndarray:
+        """Unclipped action for one raw observation [d] (the env's ClipAction semantics: clip later)."""
+        x = torch.from_numpy(ckpt_mod.normalize_observation(self.ckpt, raw_obs)).to(self.device).view(1, 1, -1)
+        y = self.km.encode(x) if self.km is not None else x
+        mean, logstd = self.ac.dist_params(y)
+        a = mean
+        if self.stochastic:
+            a = mean + logstd.exp() * torch.randn(mean.shape, generator=self.gen).to(self.device)
+        return a.view(-1).cpu().numpy()
+
+    def clip(self, a: np.ndarray) -> np.ndarray:
+        return np.clip(a, self.low, self.high)
+
+
+def evaluate(checkpoint: str, episodes: int = 10, seed: int = 12345, stochastic: bool = False,
+             device: str = "cpu", ckpt: Optional[dict] = None) -> np.ndarray:
+    """Raw episodic returns of `episodes` episodes (episode i reset with seed + i)."""
+    if episodes < 1:
+        raise ValueError(f"--episodes {episodes}: evaluate at least one episode")
+    ckpt = ckpt if ckpt is not None else ckpt_mod.load(checkpoint)
+    policy = Policy(ckpt, device, stochastic, seed)
+    env = make_raw_env(ckpt["env"]["id"], ckpt["env"]["kwargs"])
+    returns = []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        total, done = 0.0, False
+        while not done:
+            obs, r, term, trunc, _ = env.step(policy.clip(policy(obs)))
+            total += float(r)
+            done = term or trunc
+        returns.append(total)
+    env.close()
+    return np.asarray(returns)

@@ -1,0 +1,117 @@
+"""The loss maths, per trial ([S] tensors): CleanRL's PPO/RPO loss and the KIPPO representation
+losses (thesis Eq. 3.3-3.7). Everything is vectorised over trials, batch and horizon."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+
+from kippo.networks import ActorCritic, KoopmanModel
+
+
+@dataclass
+class PPOTerms:
+    pg_loss: torch.Tensor  # [S]
+    v_loss: torch.Tensor
+    entropy: torch.Tensor
+    old_approx_kl: torch.Tensor
+    approx_kl: torch.Tensor
+    clipfrac: torch.Tensor
+
+    def total(self, ent_coef: float, vf_coef: float) -> torch.Tensor:  # [S]
+        return self.pg_loss - ent_coef * self.entropy + vf_coef * self.v_loss
+
+
+def ppo_loss(ac: ActorCritic, x: torch.Tensor, actions: torch.Tensor, old_logprob: torch.Tensor,
+             advantages: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor, *, clip_coef: float,
+             norm_adv: bool = True, clip_vloss: bool = True, rpo_noise: Optional[torch.Tensor] = None) -> PPOTerms:
+    """CleanRL ppo_continuous_action.py's minibatch loss for S trials.
+
+    x [S, M, in]; actions [S, M, A]; old_logprob, advantages, returns, old_values [S, M].
+    rpo_noise [S, M, A] (RPO): U(-alpha, alpha) added to the action mean, in the update only.
+    """
+    mean, logstd = ac.dist_params(x)
+    if rpo_noise is not None:
+        mean = mean + rpo_noise
+    newlogprob = ac.log_prob(actions, mean, logstd)
+    entropy = ac.entropy(logstd)
+    newvalue = ac.get_value(x)
+    logratio = newlogprob - old_logprob
+    ratio = logratio.exp()
+    with torch.no_grad():
+        old_approx_kl = (-logratio).mean(1)
+        approx_kl = ((ratio - 1) - logratio).mean(1)
+        clipfrac = ((ratio - 1.0).abs() > clip_coef).float().mean(1)
+    if norm_adv:  # per trial, per minibatch (unbiased std, as torch.std)
+        advantages = (advantages - advantages.mean(1, keepdim=True)) / (advantages.std(1, keepdim=True) + 1e-8)
+    pg_loss1 = -advantages * ratio
+    pg_loss2 = -advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)
+    pg_loss = torch.max(pg_loss1, pg_loss2).mean(1)
+    if clip_vloss:
+        v_loss_unclipped = (newvalue - returns) ** 2
+        v_clipped = old_values + torch.clamp(newvalue - old_values, -clip_coef, clip_coef)
+        v_loss_clipped = (v_clipped - returns) ** 2
+        v_loss = 0.5 * torch.max(v_loss_unclipped, v_loss_clipped).mean(1)
+    else:
+        v_loss = 0.5 * ((newvalue - returns) ** 2).mean(1)
+    return PPOTerms(pg_loss, v_loss, entropy.mean(1), old_approx_kl, approx_kl, clipfrac)
+
+
+@dataclass
+class KoopmanTerms:
+    rec: torch.Tensor  # [S]
+    pred_latent: torch.Tensor  # [S]
+    pred_state: torch.Tensor  # [S]
+    y0: torch.Tensor  # [S, M, L]: phi_x(x_t) of the window starts (for the policy, detached there)
+
+    def total(self, w_rec: float, w_pred_latent: float, w_pred_state: float) -> torch.Tensor:
+        return w_rec * self.rec + w_pred_latent * self.pred_latent + w_pred_state * self.pred_state
+
+
+def koopman_losses(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor,
+                   need_latent: bool = True, need_state: bool = True) -> KoopmanTerms:
+    """Thesis Eq. 3.3-3.6 for windows states [S, M, H+1, d], acts [S, M, H, A], mask [S, M, H].
+
+    L_rec = mean over batch and features of (phi_x^-1(phi_x(x_t)) - x_t)^2
+    L_pred-ls = mean over batch of (1/H) sum_h m_h * mean_features (y_hat_h - phi_x(x_{t+h}))^2
+    L_pred-ss = mean over batch of (1/H) sum_h m_h * mean_features (phi_x^-1(y_hat_h) - x_{t+h})^2
+    Masked terms count as zero and the batch mean divides by |B| (Algorithm 3, lines 11-16).
+    """
+    S, M, H1, d = states.shape
+    H = H1 - 1
+    zero = states.new_zeros(S)
+    if need_latent:  # the targets phi_x(x_{t+h}) need the encoder on every window state
+        y_all = model.encode(states.reshape(S, M * H1, d)).reshape(S, M, H1, -1)
+        y0 = y_all[:, :, 0]
+    else:
+        y_all = None
+        y0 = model.encode(states[:, :, 0])
+    rec = ((model.decode(y0) - states[:, :, 0]) ** 2).mean((1, 2))
+    if not (need_latent or need_state):
+        return KoopmanTerms(rec, zero, zero, y0)
+    y_hat = model.predict_latent(y0, acts)  # [S, M, H, L]
+    pred_latent = zero
+    if need_latent:
+        err = ((y_hat - y_all[:, :, 1:]) ** 2).mean(-1)  # [S, M, H]
+        pred_latent = (err * mask).sum(-1).div(H).mean(1)
+    pred_state = zero
+    if need_state:
+        x_hat = model.decode(y_hat.reshape(S, M * H, -1)).reshape(S, M, H, d)
+        err = ((x_hat - states[:, :, 1:]) ** 2).mean(-1)
+        pred_state = (err * mask).sum(-1).div(H).mean(1)
+    return KoopmanTerms(rec, pred_latent, pred_state, y0)
+
+
+def clip_grad_norm_per_trial_(params: list[torch.Tensor], max_norm: float) -> torch.Tensor:
+    """torch.nn.utils.clip_grad_norm_ applied to each trial's slice separately.
+    Every param is [S, ...]. Returns the per-trial total norms [S] (before clipping)."""
+    grads = [p.grad for p in params if p.grad is not None]
+    S = grads[0].shape[0]
+    sq = torch.stack([g.reshape(S, -1).pow(2).sum(1) for g in grads]).sum(0)
+    norms = sq.sqrt()
+    coef = torch.clamp(max_norm / (norms + 1e-6), max=1.0)
+    for g in grads:
+        g.mul_(coef.view(S, *([1] * (g.dim() - 1))))
+    return norms
