@@ -84,7 +84,7 @@ class TrainConfig:
     horizon: Optional[int] = None
     """prediction horizon H (default: per-environment; generic 3)"""
     hidden_layers: int = 2
-    """layers of the encoder, decoder and action encoder"""
+    """hidden layers of the encoder, decoder and action encoder (0: linear maps)"""
     hidden_size: int = 128
     """neurons per layer of the encoder, decoder and action encoder"""
     w_rec: float = 0.75
@@ -160,7 +160,9 @@ def validate(cfg: TrainConfig) -> None:
         v = getattr(cfg, name)
         if v < 0:
             bad(name, v, "must be >= 0 (0 turns the term off)")
-    for name in ("latent_dim", "latent_action_dim", "hidden_layers", "hidden_size", "num_steps",
+    if cfg.hidden_layers < 0:
+        bad("hidden_layers", cfg.hidden_layers, "must be >= 0 (0: linear encoders and decoder)")
+    for name in ("latent_dim", "latent_action_dim", "hidden_size", "num_steps",
                  "num_minibatches", "update_epochs", "total_timesteps", "checkpoint_every", "torch_threads"):
         v = getattr(cfg, name)
         if v is not None and v < 1:
