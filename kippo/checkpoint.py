@@ -11,7 +11,7 @@ checkpoint from elsewhere cannot run code. Layout (FORMAT_VERSION = 1):
     algo              "ppo" | "rpo" | "kippo" | "kirpo"
     env               {"id", "kwargs", "obs_dim", "act_dim", "action_low", "action_high", "dt"}
     iteration, global_step
-    obs_norm          {"mean" [d] f64, "var" [d] f64, "count", "epsilon", "clip"}: the policy sees
+    obs_norm          {"mean" [d], "var" [d] (float64 for MuJoCo, float32 for float32 obs), "count", "epsilon", "clip"}: the policy sees
                       clip((x - mean) / sqrt(var + epsilon), -clip, clip) as float32
     reward_norm       {"mean", "var", "count", "discounted_return", "epsilon", "clip", "gamma"}
     spec              {"policy_input_dim", "latent_dim", "latent_action_dim", "hidden_layers", "hidden_size"}
@@ -183,5 +183,6 @@ def normalize_observation(ckpt: dict, raw: np.ndarray) -> np.ndarray:
     """Apply the checkpoint's frozen observation statistics to raw observations [..., d]."""
     from kippo.envs import normalize_obs
     on = ckpt["obs_norm"]
-    return normalize_obs(np.asarray(raw, dtype=np.float64), on["mean"].numpy(), on["var"].numpy())
+    mean, var = on["mean"].numpy(), on["var"].numpy()
+    return normalize_obs(np.asarray(raw, dtype=mean.dtype), mean, var)
 

@@ -69,22 +69,27 @@ def control_dt(env: gym.Env) -> float:
 
 
 class RunningMeanStd:
-    """gymnasium.wrappers.utils.RunningMeanStd for S trials at once (mean/var [S, *shape])."""
+    """gymnasium.wrappers.utils.RunningMeanStd for S trials at once (mean/var [S, *shape]).
 
-    def __init__(self, num: int, shape: tuple = (), epsilon: float = 1e-4):
-        self.mean = np.zeros((num, *shape), dtype=np.float64)
-        self.var = np.ones((num, *shape), dtype=np.float64)
+    dtype follows gymnasium: the wrapper's statistics start as float32 and numpy's promotion keeps
+    them float32 for float32 observations (Box2D) and float64 for float64 ones (MuJoCo); the
+    count is a float64 that enters the arithmetic in the statistics' dtype."""
+
+    def __init__(self, num: int, shape: tuple = (), epsilon: float = 1e-4, dtype=np.float64):
+        self.dtype = np.dtype(dtype)
+        self.mean = np.zeros((num, *shape), dtype=self.dtype)
+        self.var = np.ones((num, *shape), dtype=self.dtype)
         self.count = np.full(num, epsilon, dtype=np.float64)
 
     def update_single(self, x: np.ndarray, rows: Optional[np.ndarray] = None) -> None:
         """Update row s with one sample x[s] (batch of one: batch_var = 0), for the rows given."""
         rows = slice(None) if rows is None else rows
         mean, var, count = self.mean[rows], self.var[rows], self.count[rows]
-        x = np.asarray(x, dtype=np.float64)
+        x = np.asarray(x, dtype=self.dtype)
         delta = x - mean
         tot = count + 1.0
-        c = count.reshape(-1, *([1] * (mean.ndim - 1)))
-        t = tot.reshape(c.shape)
+        c = count.reshape(-1, *([1] * (mean.ndim - 1))).astype(self.dtype)
+        t = tot.reshape(c.shape).astype(self.dtype)
         self.mean[rows] = mean + delta / t
         self.var[rows] = (var * c + np.square(delta) * c / t) / t
         self.count[rows] = tot
@@ -93,8 +98,8 @@ class RunningMeanStd:
         return {"mean": self.mean.copy(), "var": self.var.copy(), "count": self.count.copy()}
 
     def load(self, st: dict) -> None:
-        self.mean[...] = np.asarray(st["mean"], dtype=np.float64)
-        self.var[...] = np.asarray(st["var"], dtype=np.float64)
+        self.mean[...] = np.asarray(st["mean"], dtype=self.dtype)
+        self.var[...] = np.asarray(st["var"], dtype=self.dtype)
         self.count[...] = np.asarray(st["count"], dtype=np.float64)
 
 
@@ -110,7 +115,7 @@ class StepResult:
     terminated: np.ndarray  # [S] bool
     truncated: np.ndarray  # [S] bool
     final_obs: np.ndarray  # [S, obs_dim] float32: the real next obs of this transition (normalised)
-    raw_final_obs: np.ndarray  # [S, obs_dim] float64: the same, raw
+    raw_final_obs: np.ndarray  # [S, obs_dim]: the same, raw (the env's dtype, at least float32)
     episodes: list  # (trial, raw return, length) for each episode that ended this step
 
     @property
@@ -131,16 +136,17 @@ class TrialEnvs:
         self.update_stats = update_stats
         space = self.envs[0].observation_space
         self.obs_dim = int(np.prod(space.shape))
+        self.obs_dtype = np.result_type(space.dtype, np.float32)  # raw observations, their statistics
         aspace = self.envs[0].action_space
         self.act_dim = int(np.prod(aspace.shape))
         self.action_low = np.broadcast_to(aspace.low, (self.act_dim,)).astype(np.float32)
         self.action_high = np.broadcast_to(aspace.high, (self.act_dim,)).astype(np.float32)
-        self.obs_rms = RunningMeanStd(num, (self.obs_dim,))
+        self.obs_rms = RunningMeanStd(num, (self.obs_dim,), dtype=self.obs_dtype)
         self.ret_rms = RunningMeanStd(num, ())
         self.discounted = np.zeros(num, dtype=np.float64)
         self.ep_return = np.zeros(num, dtype=np.float64)
         self.ep_length = np.zeros(num, dtype=np.int64)
-        self.raw_obs = np.zeros((num, self.obs_dim), dtype=np.float64)
+        self.raw_obs = np.zeros((num, self.obs_dim), dtype=self.obs_dtype)
 
     # -- normalisation ---------------------------------------------------------------------
     def _norm(self, raw: np.ndarray, rows: Optional[np.ndarray] = None) -> np.ndarray:
@@ -167,7 +173,7 @@ class TrialEnvs:
         """actions [S, act_dim] (unclipped policy samples; clipped here as ClipAction does)."""
         actions = np.clip(actions, self.action_low, self.action_high)
         S = self.num
-        raw_next = np.empty((S, self.obs_dim), dtype=np.float64)
+        raw_next = np.empty((S, self.obs_dim), dtype=self.obs_dtype)
         reward = np.empty(S, dtype=np.float64)
         term = np.zeros(S, dtype=bool)
         trunc = np.zeros(S, dtype=bool)
@@ -199,8 +205,8 @@ class TrialEnvs:
 
     # -- snapshots (resume) ----------------------------------------------------------------
     def load_stats_state(self, s: int, st: dict) -> None:
-        self.obs_rms.mean[s] = np.asarray(st["obs_mean"], dtype=np.float64)
-        self.obs_rms.var[s] = np.asarray(st["obs_var"], dtype=np.float64)
+        self.obs_rms.mean[s] = st["obs_mean"]
+        self.obs_rms.var[s] = st["obs_var"]
         self.obs_rms.count[s] = float(st["obs_count"])
         self.ret_rms.mean[s] = float(st["ret_mean"])
         self.ret_rms.var[s] = float(st["ret_var"])
@@ -225,7 +231,7 @@ class TrialEnvs:
             self.ep_length[s] = 0
             return
         restore_env(self.envs[s], st)
-        self.raw_obs[s] = np.asarray(st["raw_obs"], dtype=np.float64)
+        self.raw_obs[s] = st["raw_obs"]
         self.ep_return[s] = st["ep_return"]
         self.ep_length[s] = st["ep_length"]
 

@@ -1,0 +1,164 @@
+"""Loss maths against hand-computed values on tiny tensors, window masks on a known done
+pattern, and gradient isolation between the policy and the representation."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from kippo.losses import clip_grad_norm_per_trial_, koopman_losses, ppo_loss
+from kippo.networks import ActorCritic, KoopmanModel, trial_generators
+from kippo.rollout import build_windows, compute_gae
+
+
+def linear_model(enc=2.0, dec=0.25, act=1.0, K=0.5, B=1.0) -> KoopmanModel:
+    """1-d linear model: y = enc*x, x_hat = dec*y, v = act*u, y' = K y + B v."""
+    km = KoopmanModel(1, 1, 1, 1, 1, hidden_layers=0)
+    with torch.no_grad():
+        for mlp, w in ((km.encoder, enc), (km.decoder, dec), (km.action_encoder, act)):
+            mlp.layers[0].weight.fill_(w)
+            mlp.layers[0].bias.zero_()
+        km.K.fill_(K)
+        km.B.fill_(B)
+    return km
+
+
+def window(states, actions, mask):
+    s = torch.tensor(states, dtype=torch.float32).view(1, -1, len(states[0]), 1)
+    a = torch.tensor(actions, dtype=torch.float32).view(1, -1, len(actions[0]), 1)
+    m = torch.tensor(mask, dtype=torch.float32).view(1, -1, len(mask[0]))
+    return s, a, m
+
+
+def test_koopman_losses_hand_computed():
+    # x = (1, 2, 3), u = (1, -1): y0 = 2; y1 = 0.5*2 + 1 = 2; y2 = 0.5*2 - 1 = 0
+    # targets phi(x1) = 4, phi(x2) = 6; decoded x1_hat = 0.5, x2_hat = 0
+    km = linear_model()
+    s, a, m = window([[1.0, 2.0, 3.0]], [[1.0, -1.0]], [[1.0, 1.0]])
+    t = koopman_losses(km, s, a, m)
+    assert t.rec.item() == pytest.approx((0.5 - 1.0) ** 2)
+    assert t.pred_latent.item() == pytest.approx(((2 - 4) ** 2 + (0 - 6) ** 2) / 2)
+    assert t.pred_state.item() == pytest.approx(((0.5 - 2) ** 2 + (0 - 3) ** 2) / 2)
+    assert t.total(0.75, 0.1, 0.5).item() == pytest.approx(0.75 * 0.25 + 0.1 * 20 + 0.5 * 5.625)
+
+
+def test_masked_steps_contribute_nothing_and_batch_mean_divides_by_batch():
+    km = linear_model()
+    # second window: its episode ended after the first step; x2 is garbage that must not count
+    s, a, m = window([[1.0, 2.0, 3.0], [1.0, 2.0, 1e6]], [[1.0, -1.0], [1.0, 123.0]], [[1, 1], [1, 0]])
+    t = koopman_losses(km, s, a, m)
+    assert t.pred_latent.item() == pytest.approx((20 + (2 - 4) ** 2 / 2) / 2)
+    assert t.pred_state.item() == pytest.approx((5.625 + (0.5 - 2) ** 2 / 2) / 2)
+
+
+def test_build_windows_known_done_pattern():
+    T, H = 6, 3
+    obs = torch.arange(T, dtype=torch.float32).view(1, T, 1)
+    next_obs = 100 + torch.arange(T, dtype=torch.float32).view(1, T, 1)  # "real next obs" of step t
+    actions = 10 + torch.arange(T, dtype=torch.float32).view(1, T, 1)
+    ended = torch.tensor([[0, 1, 0, 0, 0, 0]], dtype=torch.float32)  # transition 1 ends an episode
+    states, acts, mask = build_windows(obs, next_obs, actions, ended, H)
+    assert states.shape == (1, T, H + 1, 1) and acts.shape == (1, T, H, 1) and mask.shape == (1, T, H)
+    expected = [[1, 1, 0], [1, 0, 0], [1, 1, 1], [1, 1, 1], [1, 1, 0], [1, 0, 0]]
+    assert mask[0].tolist() == expected
+    # window 0: x0 = obs[0], then the real next observations 100, 101 (the terminal obs, not a reset)
+    assert states[0, 0, :, 0].tolist()[:3] == [0, 100, 101]
+    assert acts[0, 2, :, 0].tolist() == [12, 13, 14]
+    # past the rollout's edge: zero-filled and masked
+    assert states[0, 5, 2:, 0].tolist() == [0, 0] and mask[0, 5, 1:].tolist() == [0, 0]
+
+
+def _agent_with_constant_heads(value=1.0):
+    ac = ActorCritic(1, 3, 1, trial_generators([0]))
+    with torch.no_grad():
+        ac.actor_mean.layers[-1].weight.zero_()
+        ac.actor_mean.layers[-1].bias.zero_()
+        ac.critic.layers[-1].weight.zero_()
+        ac.critic.layers[-1].bias.fill_(value)
+    return ac
+
+
+def test_ppo_loss_hand_computed():
+    ac = _agent_with_constant_heads(1.0)  # mean 0, log-std 0, value 1
+    c = 0.5 * math.log(2 * math.pi)
+    actions = torch.tensor([[[0.0], [1.0]]])
+    new_logprob = torch.tensor([[-c, -0.5 - c]])
+    ratio = torch.tensor([[1.5, 0.5]])
+    old_logprob = new_logprob - ratio.log()
+    t = ppo_loss(ac, torch.zeros(1, 2, 3), actions, old_logprob, torch.tensor([[1.0, -1.0]]),
+                 torch.tensor([[2.0, 0.0]]), torch.tensor([[0.5, 1.5]]), clip_coef=0.2)
+    # normalised advantages +-1/sqrt(2); clipped ratios 1.2 and 0.8 win the max
+    assert t.pg_loss.item() == pytest.approx(((-1.2 + 0.8) / math.sqrt(2)) / 2, rel=1e-5)
+    # value clipped to old +- 0.2: (0.7 - 2)^2 = (1.3 - 0)^2 = 1.69 beats the unclipped 1
+    assert t.v_loss.item() == pytest.approx(0.5 * 1.69, rel=1e-5)
+    assert t.entropy.item() == pytest.approx(0.5 + c, rel=1e-6)
+    assert t.approx_kl.item() == pytest.approx(((0.5 - math.log(1.5)) + (-0.5 - math.log(0.5))) / 2, rel=1e-5)
+    assert t.clipfrac.item() == 1.0
+    assert t.total(0.0, 0.5).item() == pytest.approx(t.pg_loss.item() + 0.5 * 0.845, rel=1e-5)
+
+
+def test_rpo_noise_shifts_the_mean_in_the_update():
+    ac = _agent_with_constant_heads()
+    c = 0.5 * math.log(2 * math.pi)  # old log-prob of action 0 under N(0, 1)
+    args = (torch.zeros(1, 1, 3), torch.zeros(1, 1, 1), torch.full((1, 1), -c), torch.ones(1, 1), torch.ones(1, 1),
+            torch.ones(1, 1))
+    plain = ppo_loss(ac, *args, clip_coef=0.2, norm_adv=False)
+    shifted = ppo_loss(ac, *args, clip_coef=0.2, norm_adv=False, rpo_noise=torch.full((1, 1, 1), 0.5))
+    # log-prob of action 0 under N(0.5, 1) is lower by 0.125: ratio exp(-0.125)
+    assert shifted.approx_kl.item() == pytest.approx(math.exp(-0.125) - 1 + 0.125, rel=1e-5)
+    assert plain.approx_kl.item() == 0.0
+
+
+def test_gae_matches_cleanrl_loop():
+    rng = np.random.default_rng(0)
+    T = 7
+    r, v, d = rng.normal(size=(1, T)).astype(np.float32), rng.normal(size=(1, T)).astype(np.float32), \
+        (rng.random((1, T)) < 0.3).astype(np.float32)
+    nv, nd = np.array([0.7], np.float32), np.array([True])
+    adv, ret = compute_gae(r, v, d, nv, nd, 0.99, 0.95)
+    # CleanRL's loop, scalar by scalar
+    last = 0.0
+    ref = np.zeros(T)
+    for t in reversed(range(T)):
+        nnt, nval = (1.0 - float(nd[0]), nv[0]) if t == T - 1 else (1.0 - d[0, t + 1], v[0, t + 1])
+        delta = r[0, t] + 0.99 * nval * nnt - v[0, t]
+        last = delta + 0.99 * 0.95 * nnt * last
+        ref[t] = last
+    np.testing.assert_allclose(adv[0], ref, rtol=1e-5)
+    np.testing.assert_allclose(ret[0], ref + v[0], rtol=1e-5)
+
+
+def test_gradient_isolation_both_ways():
+    gens = trial_generators([3])
+    km = KoopmanModel(1, 4, 2, 6, 6, 1, 16, gens)
+    ac = ActorCritic(1, 6, 2, gens)
+    states, acts = torch.randn(1, 8, 4, 4), torch.randn(1, 8, 3, 2)
+    mask = torch.ones(1, 8, 3)
+    kt = koopman_losses(km, states, acts, mask)
+    pt = ppo_loss(ac, kt.y0.detach(), acts[:, :, 0], torch.zeros(1, 8), torch.randn(1, 8), torch.randn(1, 8),
+                  torch.randn(1, 8), clip_coef=0.2)
+    pt.total(0.0, 0.5).sum().backward(retain_graph=True)
+    assert all(p.grad is None for p in km.parameters()), "PPO loss reached the representation"
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in ac.parameters())
+    ac.zero_grad(set_to_none=True)
+    kt.total(0.75, 0.1, 0.5).sum().backward()
+    assert all(p.grad is None for p in ac.parameters()), "representation loss reached the actor-critic"
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in (km.K, km.encoder.layers[0].weight))
+
+
+def test_per_trial_grad_clipping_matches_torch():
+    torch.manual_seed(0)
+    p = torch.nn.Parameter(torch.zeros(2, 3, 4))
+    q = torch.nn.Parameter(torch.zeros(2, 5))
+    p.grad, q.grad = torch.randn(2, 3, 4) * 3, torch.randn(2, 5) * 3
+    ref = []
+    for s in range(2):
+        a, b = torch.nn.Parameter(p[s].detach().clone()), torch.nn.Parameter(q[s].detach().clone())
+        a.grad, b.grad = p.grad[s].clone(), q.grad[s].clone()
+        torch.nn.utils.clip_grad_norm_([a, b], 0.5)
+        ref.append((a.grad, b.grad))
+    clip_grad_norm_per_trial_([p, q], 0.5)
+    for s in range(2):
+        torch.testing.assert_close(p.grad[s], ref[s][0])
+        torch.testing.assert_close(q.grad[s], ref[s][1])
