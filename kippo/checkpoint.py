@@ -36,7 +36,6 @@ import os
 import pickle
 import platform
 import tempfile
-import zipfile
 import numpy as np
 import torch
 
@@ -51,11 +50,11 @@ class CheckpointError(ValueError):
 
 def versions() -> dict:
     import gymnasium
-    out = {"torch": torch.__version__, "numpy": np.__version__, "gymnasium": gymnasium.__version__,
+    out = {"torch": str(torch.__version__), "numpy": np.__version__, "gymnasium": gymnasium.__version__,
            "python": platform.python_version()}
     try:
         import mujoco
-        out["mujoco"] = mujoco.__version__
+        out["mujoco"] = str(mujoco.__version__)
     except ImportError:  # pragma: no cover
         out["mujoco"] = ""
     try:
@@ -121,7 +120,15 @@ def load(path: str, map_location: str = "cpu") -> dict:
     p = resolve_path(path)
     try:
         ckpt = torch.load(p, map_location=map_location, weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as e:
+    except pickle.UnpicklingError as e:
+        if "Unsupported global" in str(e):
+            glob = str(e).split("Unsupported global:")[1].split(" was not")[0].strip()
+            raise CheckpointError(f"{p!r} holds pickled Python objects ({glob}); kippo loads checkpoints with "
+                                  "weights_only=True and refuses them, since unpickling can run code. "
+                                  "A kippo checkpoint holds only tensors and plain containers.") from None
+        raise CheckpointError(f"{p!r} is not a readable kippo checkpoint (UnpicklingError: "
+                              f"{str(e).splitlines()[0][:200]}); pass the checkpoints/latest.pt of a kippo run.") from None
+    except Exception as e:  # truncated zip, garbage bytes, ...: torch raises many kinds
         raise CheckpointError(f"{p!r} is not a readable kippo checkpoint ({type(e).__name__}: "
                               f"{str(e).splitlines()[0][:200]}). It may be truncated or not a checkpoint at all; "
                               "pass the checkpoints/latest.pt of a kippo run.") from None

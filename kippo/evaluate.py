@@ -9,6 +9,7 @@ from typing import Optional
 
 import numpy as np
 import torch
+import tyro
 
 from kippo import checkpoint as ckpt_mod
 from kippo.envs import make_raw_env
@@ -18,7 +19,7 @@ from kippo.envs import make_raw_env
 class EvalConfig:
     """Evaluate a trained checkpoint (file or run directory)."""
 
-    checkpoint: str
+    checkpoint: tyro.conf.Positional[str]
     """checkpoint file or run directory"""
     episodes: int = 10
     seed: int = 12345

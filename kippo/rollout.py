@@ -16,7 +16,8 @@ class RolloutStorage:
         S, T = num, steps
         self.obs = np.zeros((S, T, obs_dim), dtype=np.float32)
         self.next_obs = np.zeros((S, T, obs_dim), dtype=np.float32)  # real next obs of transition t
-        self.actions = np.zeros((S, T, act_dim), dtype=np.float32)
+        self.actions = np.zeros((S, T, act_dim), dtype=np.float32)  # policy samples (for the PPO ratio)
+        self.applied = np.zeros((S, T, act_dim), dtype=np.float32)  # clipped: what the env executed
         self.logprobs = np.zeros((S, T), dtype=np.float32)
         self.rewards = np.zeros((S, T), dtype=np.float32)
         self.dones = np.zeros((S, T), dtype=np.float32)

@@ -226,6 +226,7 @@ def train(cfg: TrainConfig, callback: Optional[Callable[[int, list[dict]], None]
                     storage.values[:, step] = ac.get_value(y)[:, 0].cpu().numpy()
                     a = action[:, 0].cpu().numpy()
                     storage.actions[:, step] = a
+                    storage.applied[:, step] = np.clip(a, envs.action_low, envs.action_high)
                     res = envs.step(a)
                     storage.rewards[:, step] = res.reward
                     storage.next_obs[:, step] = res.final_obs
@@ -245,7 +246,9 @@ def train(cfg: TrainConfig, callback: Optional[Callable[[int, list[dict]], None]
             b_obs, b_actions, b_logprobs = t(storage.obs), t(storage.actions), t(storage.logprobs)
             b_adv, b_returns, b_values = t(advantages), t(returns), t(storage.values)
             if km is not None:
-                w_states, w_acts, w_mask = build_windows(b_obs, t(storage.next_obs), b_actions, t(storage.ended), H)
+                # the representation learns the dynamics of the actions the env executed (clipped)
+                w_states, w_acts, w_mask = build_windows(b_obs, t(storage.next_obs), t(storage.applied),
+                                                         t(storage.ended), H)
             sums = {k: torch.zeros(S, device=device) for k in
                     ("pg", "v", "ent", "okl", "kl", "cf", "rec", "pls", "pss")}
             n_mb = 0
@@ -295,8 +298,8 @@ def train(cfg: TrainConfig, callback: Optional[Callable[[int, list[dict]], None]
                     n_mb += 1
 
             # ---------------- metrics ----------------
-            last = {"pg": pt.pg_loss, "v": pt.v_loss, "ent": pt.entropy, "okl": pt.old_approx_kl,
-                    "kl": pt.approx_kl}
+            last = {k: v.detach().cpu().numpy() for k, v in (("pg", pt.pg_loss), ("v", pt.v_loss),
+                    ("ent", pt.entropy), ("okl", pt.old_approx_kl), ("kl", pt.approx_kl))}
             if km is not None:
                 with torch.inference_mode():
                     ctes = _rollout_cte(km, w_states, w_acts, w_mask)
@@ -317,9 +320,10 @@ def train(cfg: TrainConfig, callback: Optional[Callable[[int, list[dict]], None]
                     "entropy": float(last["ent"][s]), "old_approx_kl": float(last["okl"][s]),
                     "approx_kl": float(last["kl"][s]), "clipfrac": float(mean_cf[s]),
                     "explained_variance": explained_variance(storage.values[s], returns[s]),
-                    "rec_loss": float(kt.rec[s]) if km is not None else float("nan"),
-                    "pred_latent_loss": float(kt.pred_latent[s]) if km is not None else float("nan"),
-                    "pred_state_loss": float(kt.pred_state[s]) if km is not None else float("nan"),
+                    # the representation's losses: mean over the iteration's minibatches (less noisy)
+                    "rec_loss": float(sums["rec"][s] / n_mb) if km is not None else float("nan"),
+                    "pred_latent_loss": float(sums["pls"][s] / n_mb) if km is not None else float("nan"),
+                    "pred_state_loss": float(sums["pss"][s] / n_mb) if km is not None else float("nan"),
                     "cte": last_cte[s] if km is not None else float("nan"),
                 }
                 rows.append(row)

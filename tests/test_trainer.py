@@ -1,0 +1,198 @@
+"""End-to-end trainer behaviour: short runs on every environment, determinism, resume ==
+uninterrupted, batched seeds == separate runs, checkpoints, and clear errors."""
+
+import csv
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from kippo import checkpoint as ckpt_mod
+from kippo.cli import main as cli_main
+from kippo.config import ConfigError
+from kippo.envs import EnvError
+from kippo.evaluate import evaluate
+from kippo.trainer import DivergenceError, train
+
+TIME_COLS = {"time_s", "sps"}
+
+
+def rows(run_dir):
+    with open(os.path.join(run_dir, "metrics.csv")) as f:
+        return [{k: v for k, v in r.items() if k not in TIME_COLS} for r in csv.DictReader(f)]
+
+
+def as_floats(rs):
+    return np.array([[float(v) if v != "" else np.nan for v in r.values()] for r in rs])
+
+
+SIX = ["InvertedPendulum-v4", "Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "LunarLanderContinuous-v3",
+       "BipedalWalker-v3"]
+
+
+@pytest.mark.parametrize("env_id", SIX)
+def test_short_kippo_run_on_each_environment(tiny, env_id):
+    (res,) = train(tiny(env_id=env_id))
+    rs = rows(res.run_dir)
+    assert len(rs) == 2
+    vals = as_floats(rs)
+    keys = list(rs[0])
+    for k in ("pg_loss", "value_loss", "rec_loss", "pred_latent_loss", "pred_state_loss", "cte"):
+        assert np.isfinite(vals[:, keys.index(k)]).all(), k
+    ck = ckpt_mod.load(res.run_dir)
+    assert ck["env"]["id"] == env_id and ck["global_step"] == 128
+    latent = ck["config"]["latent_dim"]
+    assert tuple(ck["model"]["koopman"]["K"].shape) == (latent, latent)
+
+
+def test_same_seed_twice_gives_identical_metrics(tiny, tmp_path):
+    a = train(tiny(run_dir=str(tmp_path / "a"), algo="kirpo"))[0]
+    b = train(tiny(run_dir=str(tmp_path / "b"), algo="kirpo"))[0]
+    c = train(tiny(run_dir=str(tmp_path / "c"), algo="kirpo", seed=2))[0]
+    assert rows(a.run_dir) == rows(b.run_dir)
+    assert rows(a.run_dir) != rows(c.run_dir)
+
+
+@pytest.mark.parametrize("algo", ["kippo", "ppo"])
+def test_interrupt_then_resume_equals_uninterrupted(tiny, tmp_path, algo):
+    kw = dict(algo=algo, total_timesteps=64 * 4)
+    full = train(tiny(run_dir=str(tmp_path / "full"), **kw))[0]
+
+    def stop_after_two(iteration, _rows):
+        if iteration == 2:
+            raise KeyboardInterrupt  # what Ctrl-C does mid-run
+
+    part = train(tiny(run_dir=str(tmp_path / "part"), **kw), callback=stop_after_two)[0]
+    assert part.interrupted and ckpt_mod.load(part.run_dir)["iteration"] == 2
+    assert len(rows(part.run_dir)) == 2
+    cfg = tiny(run_dir=None, total_timesteps=None)  # None: the saved run's budget
+    cfg.resume = [part.run_dir]
+    resumed = train(cfg)[0]
+    assert resumed.global_step == 64 * 4
+    assert rows(part.run_dir) == rows(full.run_dir)
+
+
+def test_batched_seeds_equal_separate_runs(tiny, tmp_path):
+    batched = train(tiny(run_dir=str(tmp_path / "batch"), seeds=[1, 2]))
+    assert [r.seed for r in batched] == [1, 2]
+    for r in batched:
+        alone = train(tiny(run_dir=str(tmp_path / f"alone{r.seed}"), seed=r.seed))[0]
+        a, b = as_floats(rows(r.run_dir)), as_floats(rows(alone.run_dir))
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, equal_nan=True)
+        ka, kb = ckpt_mod.load(r.run_dir), ckpt_mod.load(alone.run_dir)
+        for name, t in kb["model"]["koopman"].items():
+            torch.testing.assert_close(ka["model"]["koopman"][name], t, rtol=1e-4, atol=1e-5)
+        assert ka["config"]["seed"] == r.seed and ka["config"]["seeds"] is None
+
+
+def test_kippo_learns_the_linear_system(tiny):
+    """On x' = A x + B u the latent model can be exact: the state prediction loss must fall a lot."""
+    (res,) = train(tiny(env_id="kippo/LinearSystem-v0", total_timesteps=256 * 10, num_steps=256,
+                        num_minibatches=4, update_epochs=10, latent_dim=8, hidden_size=64,
+                        koopman_lr=1e-3))
+    pss = [float(r["pred_state_loss"]) for r in res.history]
+    assert pss[-1] < pss[0] / 10, pss
+
+
+def test_ppo_does_not_touch_the_representation_when_its_losses_are_off(tiny):
+    cfg = tiny(w_rec=0.0, w_pred_latent=0.0, w_pred_state=0.0)
+    (res,) = train(cfg)
+    ck = ckpt_mod.load(res.run_dir)
+    cfg0 = tiny(run_dir=res.run_dir + "_init", total_timesteps=64, w_rec=0.0, w_pred_latent=0.0, w_pred_state=0.0,
+                update_epochs=1)
+    # the same seed's initial weights: an untrained model built the way the trainer builds it
+    from kippo.networks import KoopmanModel, trial_generators
+    cfg0.resolve()
+    gens = trial_generators([1])
+    km0 = KoopmanModel(1, 4, 1, cfg0.latent_dim, cfg0.latent_action_dim, cfg0.hidden_layers, cfg0.hidden_size, gens)
+    for name, t in ck["model"]["koopman"].items():
+        torch.testing.assert_close(t, km0.state_dict()[name][0], rtol=0, atol=0)
+    # while the actor-critic did learn
+    assert ck["optim"]["actor_critic"]["step"] > 0
+
+
+def test_checkpoint_round_trip_and_frozen_eval(tiny):
+    (res,) = train(tiny())
+    ck = ckpt_mod.load(res.checkpoint)
+    assert ck["format_version"] == ckpt_mod.FORMAT_VERSION
+    ac, km = ckpt_mod.build_models(ck)
+    x = torch.zeros(1, 3, 4)
+    with torch.no_grad():
+        y = km.encode(x)
+        assert y.shape == (1, 3, ck["config"]["latent_dim"]) and ac.get_value(y).shape == (1, 3)
+    r1 = evaluate(res.run_dir, episodes=2, seed=5)
+    r2 = evaluate(res.run_dir, episodes=2, seed=5)
+    np.testing.assert_array_equal(r1, r2)
+    assert cli_main(["eval", res.run_dir, "--episodes", "1"]) == 0
+
+
+def test_corrupt_and_foreign_checkpoints_give_clear_errors(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"this is not a checkpoint")
+    with pytest.raises(ckpt_mod.CheckpointError, match="not a readable kippo checkpoint"):
+        ckpt_mod.load(str(bad))
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(2)}, foreign)
+    with pytest.raises(ckpt_mod.CheckpointError, match="not a kippo checkpoint"):
+        ckpt_mod.load(str(foreign))
+    old = tmp_path / "old.pt"
+    torch.save({"format": "kippo-checkpoint", "format_version": 0}, old)
+    with pytest.raises(ckpt_mod.CheckpointError, match="format version 0"):
+        ckpt_mod.load(str(old))
+    with pytest.raises(ckpt_mod.CheckpointError, match="no such checkpoint"):
+        ckpt_mod.load(str(tmp_path / "missing"))
+
+
+def test_checkpoint_refuses_pickled_code(tmp_path):
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("echo pwned > /dev/null",))
+
+    p = tmp_path / "evil.pt"
+    torch.save({"format": "kippo-checkpoint", "format_version": 1, "x": Evil()}, p)
+    with pytest.raises(ckpt_mod.CheckpointError):
+        ckpt_mod.load(str(p))
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--horizon", "0"], "horizon"),
+    (["--w-rec", "-0.5"], "w-rec"),
+    (["--num-minibatches", "7"], "num-minibatches"),
+    (["--env-id", "CartPole-v1"], "Box action space"),
+    (["--env-id", "NoSuchEnv-v0"], "unknown or unavailable environment"),
+])
+def test_bad_config_stops_before_work_with_a_clear_error(tmp_path, capsys, args, message):
+    run_dir = tmp_path / "never"
+    code = cli_main(["train", "--run-dir", str(run_dir), "--no-progress", "--total-timesteps", "2048"] + args)
+    assert code == 2
+    assert message in capsys.readouterr().err
+    assert not (run_dir / "checkpoints").exists()
+
+
+def test_nan_loss_stops_with_the_loss_named_and_keeps_the_last_checkpoint(tiny, monkeypatch):
+    import kippo.trainer as trainer_mod
+    real = trainer_mod.koopman_losses
+    calls = {"n": 0}
+
+    def poisoned(*a, **k):
+        out = real(*a, **k)
+        calls["n"] += 1
+        if calls["n"] > 8:  # iteration 1 has 2 epochs x 4 minibatches
+            out.pred_state = out.pred_state * float("nan")
+        return out
+
+    monkeypatch.setattr(trainer_mod, "koopman_losses", poisoned)
+    cfg = tiny(total_timesteps=64 * 3)
+    with pytest.raises(DivergenceError, match="state prediction loss of seed 1"):
+        train(cfg)
+    ck = ckpt_mod.load(cfg.run_dir)
+    assert ck["iteration"] == 1
+    assert all(torch.isfinite(t).all() for t in ck["model"]["koopman"].values())
+
+
+def test_existing_run_dir_is_not_overwritten(tiny):
+    cfg = tiny()
+    train(cfg)
+    with pytest.raises(ConfigError, match="--resume"):
+        train(tiny())
