@@ -88,19 +88,23 @@ def koopman_losses(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor
     else:
         y_all = None
         y0 = model.encode(states[:, :, 0])
-    rec = ((model.decode(y0) - states[:, :, 0]) ** 2).mean((1, 2))
     if not (need_latent or need_state):
+        rec = ((model.decode(y0) - states[:, :, 0]) ** 2).mean((1, 2))
         return KoopmanTerms(rec, zero, zero, y0)
     y_hat = model.predict_latent(y0, acts)  # [S, M, H, L]
     pred_latent = zero
     if need_latent:
         err = ((y_hat - y_all[:, :, 1:]) ** 2).mean(-1)  # [S, M, H]
         pred_latent = (err * mask).sum(-1).div(H).mean(1)
-    pred_state = zero
-    if need_state:
-        x_hat = model.decode(y_hat.reshape(S, M * H, -1)).reshape(S, M, H, d)
-        err = ((x_hat - states[:, :, 1:]) ** 2).mean(-1)
+    if need_state:  # one decoder pass for the reconstruction and the H predictions
+        L = y0.shape[-1]
+        x_dec = model.decode(torch.cat([y0.unsqueeze(2), y_hat], 2).reshape(S, M * H1, L)).reshape(S, M, H1, d)
+        rec = ((x_dec[:, :, 0] - states[:, :, 0]) ** 2).mean((1, 2))
+        err = ((x_dec[:, :, 1:] - states[:, :, 1:]) ** 2).mean(-1)
         pred_state = (err * mask).sum(-1).div(H).mean(1)
+    else:
+        rec = ((model.decode(y0) - states[:, :, 0]) ** 2).mean((1, 2))
+        pred_state = zero
     return KoopmanTerms(rec, pred_latent, pred_state, y0)
 
 
@@ -109,9 +113,11 @@ def clip_grad_norm_per_trial_(params: list[torch.Tensor], max_norm: float) -> to
     Every param is [S, ...]. Returns the per-trial total norms [S] (before clipping)."""
     grads = [p.grad for p in params if p.grad is not None]
     S = grads[0].shape[0]
-    sq = torch.stack([g.reshape(S, -1).pow(2).sum(1) for g in grads]).sum(0)
-    norms = sq.sqrt()
+    norms = torch.cat([g.reshape(S, -1) for g in grads], 1).norm(dim=1)  # one pass over all grads
     coef = torch.clamp(max_norm / (norms + 1e-6), max=1.0)
-    for g in grads:
-        g.mul_(coef.view(S, *([1] * (g.dim() - 1))))
+    if S == 1:
+        torch._foreach_mul_(grads, coef[0])
+    else:
+        for g in grads:
+            g.mul_(coef.view(S, *([1] * (g.dim() - 1))))
     return norms

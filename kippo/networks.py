@@ -17,11 +17,6 @@ from torch import nn
 LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
 
-def fast_tanh(x: torch.Tensor) -> torch.Tensor:
-    """tanh(x) = 2 sigmoid(2x) - 1: torch's CPU sigmoid is several times faster than its tanh."""
-    return torch.sigmoid(2.0 * x).mul_(2.0).sub_(1.0) if not x.requires_grad else 2.0 * torch.sigmoid(2.0 * x) - 1.0
-
-
 class BLinear(nn.Module):
     """S independent Linear layers: weight [S, out, in], bias [S, out]."""
 
@@ -57,7 +52,7 @@ class BMLP(nn.Module):
         for i, layer in enumerate(self.layers):
             x = layer(x)
             if i < last:
-                x = fast_tanh(x)
+                x = torch.tanh(x)
         return x
 
 
@@ -136,11 +131,13 @@ class KoopmanModel(nn.Module):
     def predict_latent(self, y0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """y0 [S, N, L], actions [S, N, H, A] -> predicted latents y_1..y_H [S, N, H, L]."""
         S, N, H, A = actions.shape
-        v = self.action_encoder(actions.reshape(S, N * H, A)).reshape(S, N, H, -1)
+        v = self.action_encoder(actions.reshape(S, N * H, A))  # [S, N*H, La]
+        bv = torch.bmm(v, self.B.transpose(1, 2)).reshape(S, N, H, -1)  # B phi_u(u_h) for every h at once
+        kt = self.K.transpose(1, 2)
         ys = []
         y = y0
         for h in range(H):  # the only loop: the latent recursion
-            y = self.step(y, v[:, :, h])
+            y = torch.baddbmm(bv[:, :, h], y, kt)
             ys.append(y)
         return torch.stack(ys, dim=2)
 

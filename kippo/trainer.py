@@ -112,8 +112,9 @@ def train(cfg: TrainConfig, callback: Optional[Callable[[int, list[dict]], None]
                           cfg.hidden_size, gens).to(device)
     policy_in = cfg.latent_dim if km is not None else obs_dim
     ac = ActorCritic(S, policy_in, act_dim, gens).to(device)
-    opt_ac = torch.optim.Adam(ac.parameters(), lr=cfg.learning_rate, eps=1e-5)
-    opt_km = torch.optim.Adam(km.parameters(), lr=cfg.koopman_lr, eps=1e-5) if km is not None else None
+    # fused Adam: one kernel for all parameters (the same update rule, far fewer ops per step)
+    opt_ac = torch.optim.Adam(ac.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True)
+    opt_km = torch.optim.Adam(km.parameters(), lr=cfg.koopman_lr, eps=1e-5, fused=True) if km is not None else None
 
     next_obs = envs.reset(seeds)
     next_done = np.zeros(S, dtype=bool)
@@ -280,9 +281,9 @@ def train(cfg: TrainConfig, callback: Optional[Callable[[int, list[dict]], None]
                     stacked = torch.stack(parts)
                     if not bool(torch.isfinite(stacked).all()):
                         _diverged(stacked, km is not None, seeds, global_step, snapshots, save_all)
-                    opt_ac.zero_grad(set_to_none=False)
+                    opt_ac.zero_grad()
                     if opt_km is not None:
-                        opt_km.zero_grad(set_to_none=False)
+                        opt_km.zero_grad()
                     loss.backward()
                     clip_grad_norm_per_trial_(list(ac.parameters()), cfg.max_grad_norm)
                     opt_ac.step()
