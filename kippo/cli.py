@@ -4,6 +4,7 @@ config with tyro and calls a function a notebook could call too."""
 from __future__ import annotations
 
 import sys
+from importlib.metadata import entry_points
 
 USAGE = """usage: kippo <command> [options]
 
@@ -13,6 +14,11 @@ commands:
   inspect   audit a checkpoint's latent dynamics (report.html, summary.json)
   view      watch rollouts and latent dynamics in the browser (viser)
   bench     measure steps per second (writes docs/benchmarks.md)
+  compare   PPO vs KIPPO (vs RPO) over seeds: table and training curves
+  ablate    KIPPO's loss subsets (thesis Table 4.7)
+  grid      latent dimension x horizon grid (Tables 4.5/4.6)
+  sweep     hyperparameter sweep on Ray Tune (Table 4.8)
+  analyze   hyperparameter importance, box and contour plots of a sweep
 
 `kippo <command> --help` lists a command's options."""
 
@@ -59,28 +65,29 @@ def _eval(argv: list[str]) -> int:
     return 0
 
 
+def _bench(argv: list[str]) -> int:
+    from kippo.bench import main as bench_main
+    return bench_main(argv)
+
+
+def _experiment_commands() -> dict:
+    try:
+        from kippo.experiments.cli import COMMANDS
+    except ImportError:  # the experiments package is optional until it lands
+        return {}
+    return COMMANDS
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(USAGE)
         return 0
     cmd, rest = argv[0], argv[1:]
-    handlers = {"train": _train, "eval": _eval}
-    try:
-        from koopman_tools.cli import COMMANDS as kt_commands  # inspect
-        handlers.update(kt_commands)
-    except ImportError:
-        pass
-    try:
-        from viz.cli import COMMANDS as viz_commands  # view
-        handlers.update(viz_commands)
-    except ImportError:
-        pass
-    try:
-        from kippo.bench import main as bench_main
-        handlers["bench"] = bench_main
-    except ImportError:
-        pass
+    handlers = {"train": _train, "eval": _eval, "bench": _bench}
+    handlers.update(_experiment_commands())
+    for ep in entry_points(group="kippo.commands"):  # inspect (koopman_tools), view (viz)
+        handlers.setdefault(ep.name, ep)
     if cmd not in handlers:
         print(f"kippo: unknown command {cmd!r}\n\n{USAGE}", file=sys.stderr)
         return 2
@@ -89,8 +96,11 @@ def main(argv: list[str] | None = None) -> int:
     from kippo.envs import EnvError
     from kippo.trainer import DivergenceError
 
+    handler = handlers[cmd]
+    if hasattr(handler, "load"):  # an entry point: import its package only when it is asked for
+        handler = handler.load()
     try:
-        return handlers[cmd](rest) or 0
+        return handler(rest) or 0
     except (ConfigError, EnvError, CheckpointError, DivergenceError) as e:
         print(f"kippo {cmd}: error: {e}", file=sys.stderr)
         return 2
