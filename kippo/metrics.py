@@ -60,7 +60,7 @@ def explained_variance(y_pred: np.ndarray, y_true: np.ndarray) -> float:
 
 
 METRIC_FIELDS = [
-    "iteration", "global_step", "time_s", "sps", "learning_rate", "episodes", "episodic_return",
+    "iteration", "global_step", "time_s", "sps", "rollout_s", "update_s", "learning_rate", "episodes", "episodic_return",
     "episodic_length", "ewma_return", "pg_loss", "value_loss", "entropy", "old_approx_kl", "approx_kl",
     "clipfrac", "explained_variance", "rec_loss", "pred_latent_loss", "pred_state_loss", "cte",
 ]

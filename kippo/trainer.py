@@ -239,6 +239,7 @@ def train(cfg: TrainConfig, callback: Optional[Callable[[int, list[dict]], None]
                         it_episodes[s].append((global_step, ret, length))
                 x = torch.from_numpy(next_obs).to(device).unsqueeze(1)
                 next_value = ac.get_value(km.encode(x) if km is not None else x)[:, 0].cpu().numpy()
+            t_rollout = time.time() - it_start
             advantages, returns = compute_gae(storage.rewards, storage.values, storage.dones, next_value,
                                               next_done, cfg.gamma, cfg.gae_lambda)
 
@@ -298,6 +299,7 @@ def train(cfg: TrainConfig, callback: Optional[Callable[[int, list[dict]], None]
                             sums["rec"] += kt.rec; sums["pls"] += kt.pred_latent; sums["pss"] += kt.pred_state
                     n_mb += 1
 
+            t_update = time.time() - it_start - t_rollout
             # ---------------- metrics ----------------
             last = {k: v.detach().cpu().numpy() for k, v in (("pg", pt.pg_loss), ("v", pt.v_loss),
                     ("ent", pt.entropy), ("okl", pt.old_approx_kl), ("kl", pt.approx_kl))}
@@ -312,7 +314,7 @@ def train(cfg: TrainConfig, callback: Optional[Callable[[int, list[dict]], None]
                 eps = it_episodes[s]
                 row = {
                     "iteration": iteration, "global_step": global_step, "time_s": elapsed0[s] + time.time() - t_start,
-                    "sps": T * S / it_time, "learning_rate": lr_now, "episodes": len(eps),
+                    "sps": T * S / it_time, "rollout_s": t_rollout, "update_s": t_update, "learning_rate": lr_now, "episodes": len(eps),
                     "episodic_return": float(np.mean([e[1] for e in eps])) if eps else float("nan"),
                     "episodic_length": float(np.mean([e[2] for e in eps])) if eps else float("nan"),
                     "ewma_return": ewmas[s].value if ewmas[s].value is not None else float("nan"),

@@ -15,7 +15,7 @@ from kippo.envs import EnvError
 from kippo.evaluate import evaluate
 from kippo.trainer import DivergenceError, train
 
-TIME_COLS = {"time_s", "sps"}
+TIME_COLS = {"time_s", "sps", "rollout_s", "update_s"}
 
 
 def rows(run_dir):

@@ -51,10 +51,15 @@ def geom_mesh(model: mujoco.MjModel, g: int) -> Optional[tuple[np.ndarray, np.nd
     return np.asarray(m.vertices, dtype=np.float32), np.asarray(m.faces, dtype=np.uint32)
 
 
+DEFAULT_GEOM_RGBA = np.array([0.5, 0.5, 0.5, 1.0], dtype=np.float32)
+
+
 def geom_rgba(model: mujoco.MjModel, g: int) -> np.ndarray:
-    """The geom's colour: its material's rgba where it has a material, else its own."""
+    """The geom's colour as MuJoCo's renderer picks it: the geom's own rgba, unless it is left
+    at the default and the geom has a material (then the material's)."""
     mat = int(model.geom_matid[g])
-    rgba = model.mat_rgba[mat] if 0 <= mat < model.nmat else model.geom_rgba[g]
+    own = np.asarray(model.geom_rgba[g], dtype=np.float32)
+    rgba = model.mat_rgba[mat] if 0 <= mat < model.nmat and np.allclose(own, DEFAULT_GEOM_RGBA) else own
     return np.clip(np.asarray(rgba, dtype=np.float64), 0.0, 1.0)
 
 
@@ -124,6 +129,28 @@ class MujocoScene:
     def set_visible(self, visible: bool) -> None:
         for b, f in self.frames.items():
             f.visible = visible
+
+
+def scene_bounds(model: mujoco.MjModel, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+    """(lo, hi) corners of the visible non-plane geoms at qpos (from their local AABBs), and
+    whether the model has a floor plane."""
+    d = mujoco.MjData(model)
+    d.qpos[:] = qpos
+    mujoco.mj_forward(model, d)
+    lo, hi, plane = np.full(3, np.inf), np.full(3, -np.inf), False
+    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+    for g in range(model.ngeom):
+        if int(model.geom_group[g]) not in VISIBLE_GROUPS or geom_rgba(model, g)[3] <= 0:
+            continue
+        if int(model.geom_type[g]) == mujoco.mjtGeom.mjGEOM_PLANE:
+            plane = True
+            continue
+        c, h = model.geom_aabb[g, :3], model.geom_aabb[g, 3:]
+        pts = (c + signs * h) @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g]
+        lo, hi = np.minimum(lo, pts.min(0)), np.maximum(hi, pts.max(0))
+    if not np.isfinite(lo).all():
+        lo, hi = np.full(3, -0.5), np.full(3, 0.5)
+    return lo, hi, plane
 
 
 def _clean(name: str) -> str:
