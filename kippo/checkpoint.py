@@ -162,7 +162,7 @@ def adam_load(opt: torch.optim.Optimizer, module: torch.nn.Module, slices: list[
         return
     for n, p in module.named_parameters():
         opt.state[p] = {
-            "step": torch.tensor(float(slices[0]["step"])),
+            "step": torch.tensor(float(slices[0]["step"]), dtype=torch.float32, device=p.device),
             "exp_avg": torch.stack([sl["exp_avg"][n] for sl in slices]).to(p.device),
             "exp_avg_sq": torch.stack([sl["exp_avg_sq"][n] for sl in slices]).to(p.device),
         }

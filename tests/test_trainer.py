@@ -46,6 +46,12 @@ def test_short_kippo_run_on_each_environment(tiny, env_id):
     assert tuple(ck["model"]["koopman"]["K"].shape) == (latent, latent)
 
 
+def test_any_box_action_env_trains_with_generic_defaults(tiny):
+    (res,) = train(tiny(env_id="Pendulum-v1"))
+    ck = ckpt_mod.load(res.run_dir)
+    assert ck["config"]["latent_dim"] == 48 and ck["config"]["horizon"] == 3
+
+
 def test_same_seed_twice_gives_identical_metrics(tiny, tmp_path):
     a = train(tiny(run_dir=str(tmp_path / "a"), algo="kirpo"))[0]
     b = train(tiny(run_dir=str(tmp_path / "b"), algo="kirpo"))[0]
