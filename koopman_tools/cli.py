@@ -1,0 +1,79 @@
+"""`kippo inspect CHECKPOINT [--out DIR] [--episodes N] [--h-max H] ...`: kippo.cli finds
+`inspect_main` through the `kippo.commands` entry point (COMMANDS lists it too). Thin: parse a
+dataclass with tyro, call koopman_tools.report.inspect."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Literal, Optional
+
+import tyro
+
+
+@dataclass
+class InspectConfig:
+    """Audit a checkpoint's latent dynamics: spectrum, multi-step prediction against DMDc/EDMDc
+    baselines, latent LQR; writes report.html, summary.json, PNGs and trajectories.npz."""
+
+    checkpoint: tyro.conf.Positional[str]
+    """checkpoint file or run directory"""
+    out: Optional[str] = None
+    """output directory (default: RUN_DIR/inspect, or CHECKPOINT_inspect next to a loose .pt file)"""
+    episodes: int = 10
+    """episodes to roll out with the saved policy (episode i resets with seed + i)"""
+    h_max: int = 20
+    """longest prediction horizon"""
+    seed: int = 0
+    stochastic: bool = False
+    """sample actions instead of taking the policy mean"""
+    train_frac: float = 0.7
+    """fraction of the episodes (the first ones) the baselines are fitted on"""
+    control_episodes: Optional[int] = None
+    """episodes for the latent LQR controller and the policy next to it (default: --episodes)"""
+    design: Literal["action", "latent"] = "action"
+    """LQR on (K, B dphi_u/du) over the action (action) or on (K, B) over phi_u(u) (latent)"""
+    q: float = 1.0
+    """LQR state weight: Q = q I"""
+    r: float = 1.0
+    """LQR input weight: R = r I"""
+    device: str = "cpu"
+    torch_threads: int = 1
+    """intra-op threads for torch (small networks: 1 is fastest)"""
+    progress: bool = True
+
+
+def default_out_dir(checkpoint: str) -> str:
+    p = os.path.abspath(checkpoint)
+    if os.path.isdir(p):
+        return os.path.join(p, "inspect")
+    parent = os.path.dirname(p)
+    if os.path.basename(parent) == "checkpoints":
+        return os.path.join(os.path.dirname(parent), "inspect")
+    return os.path.splitext(p)[0] + "_inspect"
+
+
+def inspect_main(argv: list[str]) -> int:
+    import torch
+
+    from kippo.config import ConfigError
+    from koopman_tools.report import inspect
+
+    cfg = tyro.cli(InspectConfig, args=argv, prog="kippo inspect")
+    for name in ("episodes", "h_max", "torch_threads") + (("control_episodes",) if cfg.control_episodes else ()):
+        if getattr(cfg, name) < 1:
+            raise ConfigError(f"--{name.replace('_', '-')} {getattr(cfg, name)}: must be a positive integer")
+    if not 0 < cfg.train_frac < 1:
+        raise ConfigError(f"--train-frac {cfg.train_frac}: must be in (0, 1)")
+    if cfg.q <= 0 or cfg.r <= 0:
+        raise ConfigError(f"--q {cfg.q} --r {cfg.r}: LQR weights must be > 0")
+    torch.set_num_threads(cfg.torch_threads)
+    out = cfg.out or default_out_dir(cfg.checkpoint)
+    res = inspect(cfg.checkpoint, out, episodes=cfg.episodes, h_max=cfg.h_max, seed=cfg.seed,
+                  deterministic=not cfg.stochastic, train_frac=cfg.train_frac, control_episodes=cfg.control_episodes,
+                  design=cfg.design, Q=cfg.q, R=cfg.r, device=cfg.device, progress=cfg.progress)
+    print(f"wrote {res.files['html']} and {res.files['summary']}")
+    return 0
+
+
+COMMANDS = {"inspect": inspect_main}

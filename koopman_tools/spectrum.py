@@ -1,0 +1,101 @@
+"""Eigen-analysis of the learned latent operator K: is the latent model stable, which modes
+oscillate at which frequency, how fast do they decay. K is discrete-time (one agent step, dt),
+so continuous-time eigenvalues are s = log(lambda) / dt."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Union
+
+import numpy as np
+
+from koopman_tools.loading import LoadedModel
+
+UNIT_CIRCLE_TOL = 1e-9
+
+
+@dataclass
+class Spectrum:
+    """Eigenvalues sorted by |lambda|, largest first (eigenvectors as columns, same order).
+
+    continuous = log(lambda)/dt (principal branch: a negative real lambda reads as the Nyquist
+    frequency); frequency_hz = |Im s| / 2 pi; damping_ratio = -Re s / |s| (1: pure decay,
+    0: undamped, < 0: growing; NaN for lambda = 1, where s = 0). lambda = 0 gives s = -inf."""
+
+    eigenvalues: np.ndarray  # [L] complex
+    eigenvectors: np.ndarray  # [L, L] complex
+    magnitude: np.ndarray  # [L]
+    spectral_radius: float
+    n_outside_unit_circle: int
+    continuous: np.ndarray  # [L] complex
+    frequency_hz: np.ndarray  # [L]
+    damping_ratio: np.ndarray  # [L]
+    dt: float
+
+    @property
+    def stable(self) -> bool:
+        return self.n_outside_unit_circle == 0
+
+    def to_dict(self) -> dict:
+        return {"eigenvalues_real": self.eigenvalues.real, "eigenvalues_imag": self.eigenvalues.imag,
+                "magnitude": self.magnitude, "spectral_radius": self.spectral_radius,
+                "n_outside_unit_circle": self.n_outside_unit_circle, "stable": self.stable,
+                "continuous_real": self.continuous.real, "continuous_imag": self.continuous.imag,
+                "frequency_hz": self.frequency_hz, "damping_ratio": self.damping_ratio, "dt": self.dt}
+
+
+def spectrum(source: Union[LoadedModel, np.ndarray], dt: Optional[float] = None,
+             tol: float = UNIT_CIRCLE_TOL) -> Spectrum:
+    """Spectrum of a checkpoint's K (dt from the checkpoint) or of any square matrix (give dt).
+    |lambda| > 1 + tol counts as outside the unit circle."""
+    if isinstance(source, LoadedModel):
+        source.require_latent_model("the spectrum of K")
+        K, dt = source.K, source.dt if dt is None else dt
+    else:
+        K = np.asarray(source, dtype=np.float64)
+        if dt is None:
+            raise ValueError("spectrum(matrix) needs dt (the time between two steps) for s = log(lambda)/dt")
+    if K.ndim != 2 or K.shape[0] != K.shape[1]:
+        raise ValueError(f"K must be square; got shape {K.shape}")
+    lam, vec = np.linalg.eig(K)
+    order = np.lexsort((-lam.imag, -np.abs(lam)))
+    lam, vec = lam[order].astype(complex), vec[:, order].astype(complex)
+    mag = np.abs(lam)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.log(lam) / dt
+        zeta = np.where(np.abs(s) > 0, -s.real / np.abs(s), np.nan)
+    return Spectrum(eigenvalues=lam, eigenvectors=vec, magnitude=mag, spectral_radius=float(mag.max(initial=0.0)),
+                    n_outside_unit_circle=int((mag > 1 + tol).sum()), continuous=s,
+                    frequency_hz=np.abs(s.imag) / (2 * np.pi), damping_ratio=zeta, dt=float(dt))
+
+
+def plot_spectrum(spec: Spectrum, path: str, title: str = "eigenvalues of K",
+                  others: Optional[dict[str, np.ndarray]] = None) -> str:
+    """PNG of the eigenvalues in the complex plane with the unit circle; `others` overlays e.g.
+    the eigenvalues of a DMDc fit ({label: eigenvalues})."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 5))
+    th = np.linspace(0, 2 * np.pi, 400)
+    ax.plot(np.cos(th), np.sin(th), color="0.6", lw=1, label="unit circle")
+    for i, (label, ev) in enumerate((others or {}).items()):
+        ev = np.asarray(ev)
+        ax.scatter(ev.real, ev.imag, marker="+x^v"[i % 4], s=40, alpha=0.8, label=label)
+    inside = spec.magnitude <= 1 + UNIT_CIRCLE_TOL
+    ax.scatter(spec.eigenvalues.real[inside], spec.eigenvalues.imag[inside], s=25, color="C0",
+               label="K (|λ| ≤ 1)", zorder=3)
+    if (~inside).any():
+        ax.scatter(spec.eigenvalues.real[~inside], spec.eigenvalues.imag[~inside], s=30, color="C3",
+                   label="K (|λ| > 1)", zorder=3)
+    lim = max(1.1, 1.05 * float(spec.magnitude.max(initial=0.0)))
+    ax.set(xlim=(-lim, lim), ylim=(-lim, lim), aspect="equal", xlabel="Re λ", ylabel="Im λ",
+           title=f"{title}\nspectral radius {spec.spectral_radius:.4f}, {spec.n_outside_unit_circle} outside")
+    ax.axhline(0, color="0.85", lw=0.5)
+    ax.axvline(0, color="0.85", lw=0.5)
+    ax.legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
