@@ -23,24 +23,9 @@ class NoLatentModelError(ValueError):
     """The checkpoint has no latent model (a PPO/RPO baseline), so K/B analyses cannot run."""
 
 
-def _torch_load_safe_globals() -> list:
-    """Classes allowed through torch.load(weights_only=True) in addition to torch's defaults.
-
-    Checkpoints written before kippo stored str(torch.__version__) hold a TorchVersion (a str
-    subclass with comparison methods; nothing executable), which weights_only refuses; allowing
-    it keeps those checkpoints readable. Nothing else is allowed."""
-    try:
-        from torch.torch_version import TorchVersion
-        return [TorchVersion]
-    except ImportError:  # pragma: no cover
-        return []
-
-
 def load_checkpoint(path: str, device: str = "cpu") -> dict:
-    """kippo.checkpoint.load (validation, clear CheckpointError), with the harmless TorchVersion
-    of older checkpoints allowed (see above)."""
-    with torch.serialization.safe_globals(_torch_load_safe_globals()):
-        return ckpt_mod.load(path, map_location=device)
+    """kippo.checkpoint.load: validation and a clear CheckpointError, weights_only=True."""
+    return ckpt_mod.load(path, map_location=device)
 
 
 @dataclass

@@ -103,17 +103,6 @@ def test_loaded_model_exposes_the_checkpoint(identity_model):
     assert y_hat.shape == (2, 4, 3)
 
 
-def test_checkpoints_from_before_the_str_version_fix_still_load(linear_ckpts, tmp_path):
-    from torch.torch_version import TorchVersion
-
-    ck = load_checkpoint(linear_ckpts["identity"])
-    ck["versions"]["torch"] = TorchVersion(torch.__version__)  # what kippo wrote before str(...)
-    ckpt_mod.save(ck, str(tmp_path / "old.pt"))
-    with pytest.raises(CheckpointError):
-        ckpt_mod.load(str(tmp_path / "old.pt"))
-    assert kt.load(str(tmp_path / "old.pt")).ckpt["versions"]["torch"] == torch.__version__
-
-
 def test_spectrum_equals_eig_A(identity_model):
     spec = kt.spectrum(identity_model)
     ref = np.linalg.eigvals(A)
