@@ -19,6 +19,7 @@ import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
 
@@ -36,6 +37,9 @@ class BenchConfig:
     """trials in the batched measurements"""
     out: str = "docs/benchmarks.md"
     """where to write the report ('' to skip)"""
+    cleanrl_script: Optional[str] = None
+    """a local copy of CleanRL's ppo_continuous_action.py (ported to gymnasium 1.x) to time beside
+    kippo's PPO; kippo ships none of CleanRL's code"""
 
 
 def env_only(env_id: str, steps: int, mode: str) -> float:
@@ -96,6 +100,20 @@ def training(env_id: str, algo: str, seeds: int, iterations: int) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def cleanrl(script: str, env_id: str, iterations: int) -> float:
+    """Steady-state SPS of CleanRL's script: it prints cumulative `SPS: n` after each iteration;
+    iterations after the first are timed from those prints (global step = i * 2048)."""
+    with tempfile.TemporaryDirectory() as d:
+        out = subprocess.run([sys.executable, os.path.abspath(script), "--env-id", env_id,
+                              "--total-timesteps", str(2048 * iterations)], capture_output=True, text=True, cwd=d,
+                             env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    sps = [int(line.split()[1]) for line in out.stdout.splitlines() if line.startswith("SPS:")]
+    if out.returncode != 0 or len(sps) < 2:
+        raise RuntimeError(f"CleanRL script failed or printed no SPS:\n{out.stderr[-2000:]}")
+    elapsed = [2048 * (i + 1) / v for i, v in enumerate(sps)]
+    return 2048 * (len(sps) - 1) / (elapsed[-1] - elapsed[0])
+
+
 def machine() -> str:
     cpu = platform.processor() or ""
     try:
@@ -119,6 +137,9 @@ def run(cfg: BenchConfig) -> str:
         with console.status(f"{env_id}: env only") as status:
             for mode in ("bare", "wrappers", "kippo"):
                 r[f"env_{mode}"] = env_only(env_id, cfg.env_steps, mode)
+            if cfg.cleanrl_script:
+                status.update(f"{env_id}: CleanRL's script")
+                r["cleanrl"] = cleanrl(cfg.cleanrl_script, env_id, cfg.iterations)
             for algo in ("ppo", "kippo"):
                 for n in (1, cfg.seeds):
                     status.update(f"{env_id}: {algo} x{n}")
@@ -132,6 +153,8 @@ def run(cfg: BenchConfig) -> str:
             f"| env only, CleanRL's wrapper stack | {r['env_wrappers']:.0f} | {r['env_wrappers'] / r['env_bare']:.2f} x bare |",
             f"| env only, kippo's vectorised statistics | {r['env_kippo']:.0f} | {r['env_kippo'] / r['env_bare']:.2f} x bare |",
             f"| PPO, 1 seed | {p1:.0f} | 1.00 |",
+        ] + ([f"| CleanRL ppo_continuous_action.py, 1 seed | {r['cleanrl']:.0f} | kippo PPO = {p1 / r['cleanrl']:.2f} x CleanRL |"]
+             if "cleanrl" in r else []) + [
             f"| KIPPO, 1 seed | {k1:.0f} | wall time {p1 / k1:.2f} x PPO's |",
             f"| PPO, {cfg.seeds} seeds batched (aggregate) | {pn:.0f} | {pn / p1:.2f} x PPO 1 seed |",
             f"| KIPPO, {cfg.seeds} seeds batched (aggregate) | {kn:.0f} | {kn / k1:.2f} x KIPPO 1 seed |",

@@ -12,8 +12,9 @@ from typing import Optional
 
 import mujoco
 import numpy as np
-import trimesh
 import viser
+
+from viz import shapes
 
 PLANE_HALF_SIZE_INFINITE = 20.0  # a plane of size 0 is infinite in MuJoCo: draw it this large
 VISIBLE_GROUPS = (0, 1, 2)  # MuJoCo's default visible geom groups
@@ -25,30 +26,25 @@ def geom_mesh(model: mujoco.MjModel, g: int) -> Optional[tuple[np.ndarray, np.nd
     t, size = int(model.geom_type[g]), np.asarray(model.geom_size[g], dtype=np.float64)
     G = mujoco.mjtGeom
     if t == G.mjGEOM_PLANE:
-        hx = size[0] if size[0] > 0 else PLANE_HALF_SIZE_INFINITE
-        hy = size[1] if size[1] > 0 else PLANE_HALF_SIZE_INFINITE
-        v = np.array([[-hx, -hy, 0], [hx, -hy, 0], [hx, hy, 0], [-hx, hy, 0]], dtype=np.float32)
-        return v, np.array([[0, 1, 2], [0, 2, 3]], dtype=np.uint32)
+        return shapes.plane(size[0] if size[0] > 0 else PLANE_HALF_SIZE_INFINITE,
+                            size[1] if size[1] > 0 else PLANE_HALF_SIZE_INFINITE)
     if t == G.mjGEOM_SPHERE:
-        m = trimesh.creation.icosphere(subdivisions=2, radius=size[0])
-    elif t == G.mjGEOM_BOX:
-        m = trimesh.creation.box(extents=2.0 * size)
-    elif t == G.mjGEOM_CAPSULE:  # trimesh's capsule is centred, along z, height between the caps' centres
-        m = trimesh.creation.capsule(height=2.0 * size[1], radius=size[0], count=[16, 16])
-    elif t == G.mjGEOM_CYLINDER:
-        m = trimesh.creation.cylinder(radius=size[0], height=2.0 * size[1], sections=24)
-    elif t == G.mjGEOM_ELLIPSOID:
-        m = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
-        m.apply_scale(size)
-    elif t == G.mjGEOM_MESH:
+        return shapes.sphere(size[0])
+    if t == G.mjGEOM_BOX:
+        return shapes.box(size)
+    if t == G.mjGEOM_CAPSULE:
+        return shapes.capsule(size[0], size[1])
+    if t == G.mjGEOM_CYLINDER:
+        return shapes.cylinder(size[0], size[1])
+    if t == G.mjGEOM_ELLIPSOID:
+        return shapes.ellipsoid(size)
+    if t == G.mjGEOM_MESH:
         mid = int(model.geom_dataid[g])
         va, vn = int(model.mesh_vertadr[mid]), int(model.mesh_vertnum[mid])
         fa, fn = int(model.mesh_faceadr[mid]), int(model.mesh_facenum[mid])
         return (np.asarray(model.mesh_vert[va:va + vn], dtype=np.float32),
                 np.asarray(model.mesh_face[fa:fa + fn], dtype=np.uint32))
-    else:
-        return None
-    return np.asarray(m.vertices, dtype=np.float32), np.asarray(m.faces, dtype=np.uint32)
+    return None
 
 
 DEFAULT_GEOM_RGBA = np.array([0.5, 0.5, 0.5, 1.0], dtype=np.float32)
