@@ -128,8 +128,8 @@ class MujocoScene:
 
 
 def scene_bounds(model: mujoco.MjModel, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
-    """(lo, hi) corners of the visible non-plane geoms at qpos (from their local AABBs), and
-    whether the model has a floor plane."""
+    """(lo, hi) corners of the agent's visible geoms at qpos (from their local AABBs; the world
+    body's geoms, floors and rails, are left out), and whether the model has a floor plane."""
     d = mujoco.MjData(model)
     d.qpos[:] = qpos
     mujoco.mj_forward(model, d)
@@ -140,6 +140,8 @@ def scene_bounds(model: mujoco.MjModel, qpos: np.ndarray) -> tuple[np.ndarray, n
             continue
         if int(model.geom_type[g]) == mujoco.mjtGeom.mjGEOM_PLANE:
             plane = True
+            continue
+        if int(model.geom_bodyid[g]) == 0:
             continue
         c, h = model.geom_aabb[g, :3], model.geom_aabb[g, 3:]
         pts = (c + signs * h) @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g]

@@ -1,0 +1,393 @@
+"""viz: `kippo view` in a real browser (headless Debian chromium through playwright, WebGL by
+SwiftShader), plus the pieces it is made of.
+
+Screenshots and the time-to-first-frame measurement go to $KIPPO_VIZ_ARTIFACTS (default
+/tmp/kippo_viz_artifacts). The browser tests never skip: without chromium they fail and say how
+to get it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+CHROMIUM = os.environ.get("KIPPO_CHROMIUM", "/usr/bin/chromium")
+CHROMIUM_ARGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                 "--disable-dev-shm-usage", "--disable-gpu-sandbox"]
+ARTIFACTS = Path(os.environ.get("KIPPO_VIZ_ARTIFACTS", "/tmp/kippo_viz_artifacts"))
+VIEWPORT = {"width": 1200, "height": 760}
+MIN_VARIANCE = 20.0  # per-pixel variance of the 3D-canvas region; a blank canvas is ~0
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ---- fixtures ---------------------------------------------------------------------------------
+
+def _train(run_dir: Path, env_id: str, algo: str = "kippo") -> str:
+    from kippo.config import TrainConfig
+    from kippo.trainer import train
+
+    cfg = TrainConfig(env_id=env_id, algo=algo, total_timesteps=256, num_steps=256, num_minibatches=2,
+                      update_epochs=1, run_dir=str(run_dir), progress=False, track_tensorboard=False,
+                      latent_dim=8, hidden_size=32)
+    train(cfg)
+    return str(run_dir)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("viz_runs")
+    return {
+        "ip": _train(root / "ip", "InvertedPendulum-v4"),
+        "ll": _train(root / "ll", "LunarLanderContinuous-v3"),
+        "ip_ppo": _train(root / "ip_ppo", "InvertedPendulum-v4", algo="ppo"),
+    }
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not os.path.exists(CHROMIUM):
+        pytest.fail(f"chromium not found at {CHROMIUM}: the viewer's browser tests need it. Run .ci/run, or "
+                    "`apt-get update && apt-get install -y chromium` (Debian's chromium; playwright's own "
+                    "browser downloads do not work offline). KIPPO_CHROMIUM overrides the path.")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError as e:  # pragma: no cover
+        pytest.fail(f"the playwright python package is missing ({e}): `uv sync` installs the dev group")
+    pw = sync_playwright().start()
+    b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+    yield b
+    b.close()
+    pw.stop()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _port_is_free(port: int) -> bool:
+    """Can a new server bind and listen on it (with SO_REUSEADDR, as viser's does)?"""
+    s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        s.bind(("127.0.0.1", port))
+        s.listen(1)
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+def _canvas_variance(png: bytes) -> float:
+    """Pixel variance of the part of the page only the 3D canvas covers (left of the control
+    panel, below the software-rendering notice)."""
+    import io
+
+    from PIL import Image
+    img = np.asarray(Image.open(io.BytesIO(png)).convert("L"), dtype=np.float64)
+    h, w = img.shape
+    return float(img[int(0.22 * h):, : int(0.68 * w)].var())
+
+
+def _open(browser, url: str):
+    """A page on the viewer; requests anywhere but the viewer itself are blocked and recorded."""
+    page = browser.new_page(viewport=VIEWPORT)
+    external: list[str] = []
+
+    def route(r):
+        if r.request.url.startswith(url) or r.request.url.startswith(url.replace("http", "ws")) \
+                or r.request.url.startswith("data:"):
+            r.continue_()
+        else:
+            external.append(r.request.url)
+            r.abort()
+
+    page.route("**/*", route)
+    page.goto(url)
+    return page, external
+
+
+def _wait(cond, timeout: float, what: str, step: float = 0.05):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        v = cond()
+        if v:
+            return v
+        time.sleep(step)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def _wait_rendered(page, name: str, timeout: float = 40.0) -> tuple[float, bytes]:
+    """Poll screenshots until the canvas shows something; save the last one."""
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    var, png = 0.0, b""
+    while time.monotonic() - t0 < timeout:
+        png = page.screenshot()
+        var = _canvas_variance(png)
+        if var > MIN_VARIANCE:
+            break
+        time.sleep(0.25)
+    (ARTIFACTS / name).write_bytes(png)
+    assert var > MIN_VARIANCE, f"canvas looks blank (variance {var:.1f}); screenshot at {ARTIFACTS / name}"
+    return var, png
+
+
+def _viewer(run: str, **kw):
+    from viz.cli import ViewConfig, build_viewer
+    return build_viewer(ViewConfig(checkpoint=run, port=_free_port(), **kw))
+
+
+def _wait_frame(viewer, ep: int, frame: int, timeout: float = 10.0) -> None:
+    _wait(lambda: viewer.last_rendered == (ep, frame), timeout, f"frame {(ep, frame)} to render")
+
+
+# ---- browser tests ------------------------------------------------------------------------------
+
+def test_mujoco_viewer_in_browser(runs, browser):
+    v = _viewer(runs["ip"], episodes=2, baselines=False)
+    port = v.port
+    try:
+        assert v.kind == "mujoco" and v.has_latent and v.ghost is not None and v.latent_view is not None
+        assert v.url == f"http://127.0.0.1:{port}"
+        page, external = _open(browser, v.url)
+        _wait(lambda: v.server.get_clients(), 30, "the browser to connect")
+        _wait_rendered(page, "mujoco_inverted_pendulum.png")
+
+        # the frame drives the posed bodies (server side)
+        _wait_frame(v, 0, 0)
+        pos0 = v.robot.body_positions()
+        last = v.timeline.length - 1
+        v.timeline.set_frame(last)
+        _wait_frame(v, 0, last)
+        pos1 = v.robot.body_positions()
+        assert np.abs(pos1 - pos0).max() > 1e-6, "changing the frame did not move the bodies"
+        ep = v.episodes[0]
+        v.robot.forward(ep.qpos[last], ep.qvel[last])
+        np.testing.assert_allclose(pos1[1:], v.robot.data.xpos[1:], atol=1e-9)
+
+        # the GUI drives the timeline: "+1" in the browser steps (and wraps with loop on)
+        page.get_by_role("button", name="+1").click()
+        _wait_frame(v, 0, 0)
+        page.get_by_role("button", name="Play").click()
+        _wait(lambda: v.timeline.playing and v.last_rendered[1] > 0, 10, "playback to advance")
+        v.timeline.set_playing(False)
+        v.timeline.set_episode(1)
+        _wait_frame(v, 1, 0)
+        assert v.timeline.ep_dropdown.value.startswith("episode 1")
+        assert v.ghost.frames[1].visible
+        page.screenshot(path=str(ARTIFACTS / "mujoco_inverted_pendulum_episode1.png"))
+        assert not external, f"the page tried to load from outside the viewer: {external[:5]}"
+        assert not v.errors, v.errors[0]
+        page.close()
+    finally:
+        v.stop()
+    assert _port_is_free(port), "the viewer's port is still taken after stop()"
+
+
+def test_box2d_viewer_in_browser(runs, browser):
+    v = _viewer(runs["ll"], episodes=1, baselines=False)
+    port = v.port
+    try:
+        assert v.kind == "frames" and v.robot is None
+        _wait(lambda: v.frames.ready(0), 30, "the replayed Box2D frames")
+        assert v.frames.mismatch[0] is None, f"replay diverged from the recording at step {v.frames.mismatch[0]}"
+        page, external = _open(browser, v.url)
+        _wait(lambda: v.server.get_clients(), 30, "the browser to connect")
+        _wait(lambda: v._image_key == (0, 0), 10, "the first frame image")
+        img0 = np.array(v.image.image)
+        _wait_rendered(page, "box2d_lunar_lander.png")
+        last = v.timeline.length - 1
+        v.timeline.set_frame(last)
+        _wait_frame(v, 0, last)
+        assert v._image_key == (0, last)
+        assert np.abs(np.asarray(v.image.image, np.int16) - img0).max() > 0, "the frame image did not change"
+        page.screenshot(path=str(ARTIFACTS / "box2d_lunar_lander_last_frame.png"))
+        assert not external, f"the page tried to load from outside the viewer: {external[:5]}"
+        assert not v.errors, v.errors[0]
+        page.close()
+    finally:
+        v.stop()
+    assert _port_is_free(port)
+
+
+def test_kippo_view_cli_busy_port_and_time_to_first_frame(runs, browser):
+    """The real command in a subprocess: a busy port moves on and the printed URL is the real
+    one; time from `kippo view` start to the first rendered frame in the browser is recorded."""
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen(1)
+    port = busy.getsockname()[1]
+    t0 = time.monotonic()
+    proc = subprocess.Popen([sys.executable, "-m", "kippo.cli", "view", runs["ip"], "--port", str(port),
+                             "--episodes", "1", "--no-baselines"], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    out: list[str] = []
+    try:
+        url = None
+        while url is None:
+            line = proc.stdout.readline()
+            if not line:
+                raise AssertionError("kippo view exited before printing a URL:\n" + "".join(out))
+            out.append(line)
+            m = re.search(r"open (http://\S+)", line)
+            url = m.group(1) if m else None
+        t_url = time.monotonic() - t0
+        real_port = int(url.rsplit(":", 1)[1])
+        assert real_port != port and "was busy" in "".join(out), "".join(out)
+        page, external = _open(browser, url)
+        _wait_rendered(page, "kippo_view_cli.png")
+        t_frame = time.monotonic() - t0
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        (ARTIFACTS / "time_to_first_frame.json").write_text(json.dumps(
+            {"url_printed_s": round(t_url, 2), "first_frame_in_browser_s": round(t_frame, 2)}))
+        print(f"\nkippo view: URL after {t_url:.1f} s, first rendered frame after {t_frame:.1f} s")
+        assert not external, external[:5]
+        page.close()
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=20) == 0, "".join(out) + proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        busy.close()
+    assert _port_is_free(real_port)
+
+
+# ---- without a browser ---------------------------------------------------------------------------
+
+def test_ppo_checkpoint_plays_without_latent_parts(runs):
+    v = _viewer(runs["ip_ppo"], episodes=1)
+    try:
+        assert not v.has_latent and v.latent_view is None and v.ghost is None and v.pred_chart is None
+        assert "no latent model" in v.info.content
+        _wait_frame(v, 0, 0)
+        pos0 = v.robot.body_positions()
+        last = v.timeline.length - 1
+        v.timeline.set_frame(last)
+        _wait_frame(v, 0, last)
+        assert np.abs(v.robot.body_positions() - pos0).max() > 1e-6
+        assert not v.errors, v.errors[0]
+    finally:
+        v.stop()
+
+
+def test_saved_trajectories_and_analysis_panels(runs, tmp_path):
+    """--trajectories shows a saved rollout; the spectrum and error-vs-horizon panels (with the
+    EDMDc baseline) come from koopman_tools."""
+    import koopman_tools
+
+    model = koopman_tools.load(runs["ip"])
+    path = koopman_tools.collect(model, episodes=3, seed=7, progress=False).save(str(tmp_path / "traj.npz"))
+    v = _viewer(runs["ip"], trajectories=path)
+    try:
+        assert len(v.episodes) == 3 and v.episodes[0].seed == 7
+        _wait(lambda: v.analysis_done or v.errors, 60, "the analysis panels")
+        assert not v.errors, v.errors[0]
+        assert "spectral radius" in v.analysis_md.content
+    finally:
+        v.stop()
+
+
+@pytest.mark.parametrize("kind", ["missing", "not_a_checkpoint", "dir_without_checkpoint", "bad_trajectories"])
+def test_bad_input_fails_before_any_server(runs, tmp_path, capsys, monkeypatch, kind):
+    import viser
+
+    from viz.cli import view
+
+    def no_server(*a, **k):
+        raise AssertionError("a server was started for bad input")
+
+    monkeypatch.setattr(viser, "ViserServer", no_server)
+    argv = {"missing": [str(tmp_path / "nope")],
+            "not_a_checkpoint": [str(tmp_path / "x.pt")],
+            "dir_without_checkpoint": [str(tmp_path)],
+            "bad_trajectories": [runs["ip"], "--trajectories", str(tmp_path / "x.pt")]}[kind]
+    (tmp_path / "x.pt").write_text("not a checkpoint")
+    assert view(argv) == 2
+    err = capsys.readouterr().err
+    expected = {"missing": "no such checkpoint", "not_a_checkpoint": "not a readable kippo checkpoint",
+                "dir_without_checkpoint": "directory without", "bad_trajectories": "not a saved Trajectories"}[kind]
+    assert err.startswith("kippo view: error:") and expected in err, err
+
+
+def test_timeline_guard_speed_and_loop():
+    import viser
+
+    from viz.timeline import Timeline
+
+    s = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    try:
+        calls = []
+        tl = Timeline(s, [10, 4], dt=0.125)
+        assert tl.tick(0.0) == (0, 0) and tl.tick(0.0) is None
+        tl.slider.value = 5  # what a client's slider change does: the callback moves the frame
+        assert tl.frame == 5 and tl.tick(0.0) == (0, 5)
+        tl._sync_gui()  # the loop's own writes to the handles are guarded: nothing changes or re-marks
+        assert not tl.dirty and tl.frame == 5
+        tl.set_playing(True)
+        tl._play_clock = 100.0
+        assert tl.tick(100.25) == (0, 7)  # 0.25 s / dt 0.125 at 1x: 2 frames
+        assert tl.tick(100.625) == (0, 0)  # 3 more: past the end, wrapped (loop on)
+        tl.speed = 4.0
+        assert tl.tick(100.75) == (0, 4)  # 4x
+        tl.loop = False
+        tl.set_episode(1)
+        tl.set_playing(True)
+        tl._play_clock = 200.0
+        assert tl.tick(200.0) == (1, 0)
+        assert tl.tick(210.0) == (1, 3) and not tl.playing  # without loop playback stops at the end
+        tl.step(-1)
+        assert tl.tick() == (1, 2) and tl.slider.max == 3 and tl.slider.value == 2
+        assert tl.play_button.label == "Play"
+    finally:
+        s.stop()
+
+
+def test_mujoco_scene_builds_every_geom_type():
+    import mujoco
+    import viser
+
+    from viz.mujoco_scene import MujocoScene, obs_qpos_skip, obs_to_qpos_qvel, root_joint_body
+
+    xml = """<mujoco><asset><mesh name="tet" vertex="0 0 0  1 0 0  0 1 0  0 0 1"/></asset>
+      <worldbody><geom type="plane" size="0 0 1"/>
+        <body name="torso" pos="0 0 1"><joint name="rootx" type="slide" axis="1 0 0"/>
+          <joint name="rootz" type="slide" axis="0 0 1"/><joint name="hinge" type="hinge" axis="0 1 0"/>
+          <geom type="box" size=".1 .2 .3"/><geom type="sphere" size=".1" pos="0 0 .4"/>
+          <geom type="capsule" size=".05 .2" pos=".3 0 0"/><geom type="cylinder" size=".05 .1" pos="-.3 0 0"/>
+          <geom type="ellipsoid" size=".1 .2 .05" pos="0 0 -.4"/><geom type="mesh" mesh="tet" pos="0 .3 0"/>
+          <geom type="box" size=".1 .1 .1" group="3"/>
+        </body></worldbody></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    s = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    try:
+        sc = MujocoScene(s, m, "/robot")
+        assert set(sc.frames) == {0, 1} and len(sc.meshes) == 7  # the group-3 geom is hidden
+        sc.pose(np.array([0.5, 0.1, 0.3]))
+        np.testing.assert_allclose(sc.frames[1].position, [0.5, 0, 1.1])
+        assert root_joint_body(m) == 1
+        ghost = MujocoScene(s, m, "/ghost", opacity=0.3, tint=(255, 0, 0), static=False)
+        assert set(ghost.frames) == {1} and len(ghost.meshes) == 6
+        # obs = [qpos[1:], qvel] is recognised and inverted (root x from the actual frame)
+        qpos, qvel = np.random.default_rng(0).normal(size=(2, 5, 3))
+        obs = np.concatenate([qpos[:, 1:], qvel], 1)
+        assert obs_qpos_skip(m, 5, obs, qpos, qvel) == 1
+        assert obs_qpos_skip(m, 5, obs[:, ::-1], qpos, qvel) is None
+        q, v = obs_to_qpos_qvel(obs[2], 1, qpos[2], m.nq)
+        np.testing.assert_allclose(q, qpos[2])
+        np.testing.assert_allclose(v, qvel[2])
+    finally:
+        s.stop()

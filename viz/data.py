@@ -1,0 +1,149 @@
+"""What the viewer shows, obtained through koopman_tools (the one place viz touches it).
+
+viz never trains and never re-implements an analysis koopman_tools provides: loading, rollouts,
+latent PCA, spectrum, prediction error and baselines all come from there. This module only
+slices the flat trajectory table into episodes and turns model outputs into plot-ready arrays.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+
+class ViewError(ValueError):
+    """Input the viewer cannot show (missing file, mismatched trajectories, ...)."""
+
+
+def load_model(path: str):
+    """koopman_tools' LoadedModel; raises kippo.checkpoint.CheckpointError for bad paths."""
+    import koopman_tools
+    load = getattr(koopman_tools, "load", None)
+    if load is None:  # the package may not re-export it yet
+        from koopman_tools.loading import load
+    return load(path)
+
+
+def get_trajectories(model, episodes: int, seed: int, trajectories_file: Optional[str] = None,
+                     deterministic: bool = True):
+    from koopman_tools import trajectories as kt_traj
+
+    if trajectories_file is not None:
+        if not os.path.isfile(trajectories_file):
+            raise ViewError(f"--trajectories {trajectories_file!r}: no such file (save one with "
+                            "koopman_tools.trajectories.collect(...).save(path))")
+        try:
+            traj = kt_traj.Trajectories.load(trajectories_file)
+        except Exception as e:  # zip/npz errors, missing arrays
+            raise ViewError(f"--trajectories {trajectories_file!r} is not a saved Trajectories file "
+                            f"({type(e).__name__}: {str(e)[:200]})") from None
+        if traj.obs.shape[1] != model.obs_dim or traj.actions.shape[1] != model.act_dim:
+            raise ViewError(f"--trajectories {trajectories_file!r} has obs/action dims "
+                            f"{traj.obs.shape[1]}/{traj.actions.shape[1]}; the checkpoint ({model.env_id}) has "
+                            f"{model.obs_dim}/{model.act_dim}")
+        env_id = (traj.meta or {}).get("env_id")
+        if env_id and env_id != model.env_id:
+            raise ViewError(f"--trajectories {trajectories_file!r} was collected on {env_id}, "
+                            f"the checkpoint is for {model.env_id}")
+        if model.has_latent_model and traj.latents is None:
+            traj.latents = model.encode(traj.obs)
+            traj.next_latents = model.encode(traj.next_obs)
+        return traj
+    if episodes < 1:
+        raise ViewError(f"--episodes {episodes}: show at least one episode")
+    return kt_traj.collect(model, episodes=episodes, seed=seed, deterministic=deterministic, progress=False)
+
+
+@dataclass
+class Episode:
+    """One episode's rows of the trajectory table (T steps): states obs[0..T-1] before each
+    action and states[1..T] after it (states = obs plus the final next_obs, T + 1 rows)."""
+
+    index: int
+    seed: Optional[int]
+    obs_raw: np.ndarray  # [T, d]
+    states_raw: np.ndarray  # [T + 1, d]
+    states: np.ndarray  # [T + 1, d] normalised
+    actions: np.ndarray  # [T, A] applied (clipped)
+    model_actions: np.ndarray  # [T, A] what the latent model is fed (the policy's unclipped output)
+    rewards: np.ndarray  # [T]
+    latents: Optional[np.ndarray]  # [T + 1, L]
+    qpos: Optional[np.ndarray]  # [T, nq]
+    qvel: Optional[np.ndarray]
+
+    @property
+    def length(self) -> int:
+        return len(self.rewards)
+
+
+def split_episodes(traj) -> list[Episode]:
+    seed0 = (traj.meta or {}).get("seed")
+    out = []
+    for e in range(traj.n_episodes):
+        r = np.flatnonzero(traj.episode == e)
+        r = r[np.argsort(traj.step[r], kind="stable")]
+        last = r[-1:]
+        lat = None
+        if traj.latents is not None:
+            nl = traj.next_latents if traj.next_latents is not None else traj.latents
+            lat = np.concatenate([traj.latents[r], nl[last]])
+        acts = traj.policy_actions if getattr(traj, "policy_actions", None) is not None else traj.actions
+        out.append(Episode(
+            index=e, seed=None if seed0 is None else int(seed0) + e,
+            obs_raw=traj.obs_raw[r],
+            states_raw=np.concatenate([traj.obs_raw[r], traj.next_obs_raw[last]]),
+            states=np.concatenate([traj.obs[r], traj.next_obs[last]]).astype(np.float64),
+            actions=traj.actions[r], model_actions=acts[r], rewards=traj.rewards[r], latents=lat,
+            qpos=None if traj.qpos is None else traj.qpos[r], qvel=None if traj.qvel is None else traj.qvel[r]))
+    return [ep for ep in out if ep.length > 0]
+
+
+def denormalize(model, x_norm: np.ndarray) -> np.ndarray:
+    """Normalised -> raw observations (inverse of the frozen NormalizeObservation; values the
+    [-10, 10] clip cut off cannot be recovered)."""
+    from kippo.envs import NORM_EPS
+    on = model.ckpt["obs_norm"]
+    mean = np.asarray(on["mean"], dtype=np.float64)
+    var = np.asarray(on["var"], dtype=np.float64)
+    return np.asarray(x_norm, dtype=np.float64) * np.sqrt(var + NORM_EPS) + mean
+
+
+@dataclass
+class Prediction:
+    """The model's open-loop prediction from step t of an episode, with what really happened."""
+
+    t: int
+    steps: np.ndarray  # [H + 1] t .. t + H
+    pred_raw: np.ndarray  # [H + 1, d]: decode(encode(x_t)), then x_hat_1..H
+    true_raw: np.ndarray  # [H + 1, d]
+    pred_norm: np.ndarray  # [H + 1, d]
+    true_norm: np.ndarray
+    latents: np.ndarray  # [H + 1, L]: y_t, y_hat_1..H
+
+
+def predict_from(model, ep: Episode, t: int, horizon: int) -> Optional[Prediction]:
+    """koopman_tools' LoadedModel.predict from step t with the recorded actions, clipped to the
+    episode's end; None without a latent model or at the last state."""
+    if not model.has_latent_model:
+        return None
+    H = min(int(horizon), ep.length - t)
+    if H < 1:
+        return None
+    x0 = ep.states[t:t + 1]
+    y_hat, x_hat = model.predict(x0, ep.model_actions[None, t:t + H])
+    y0 = model.encode(x0)
+    x0_rec = model.decode(y0)
+    pred_norm = np.concatenate([x0_rec, x_hat[0]])
+    true_norm = ep.states[t:t + H + 1]
+    return Prediction(t=t, steps=np.arange(t, t + H + 1), pred_raw=denormalize(model, pred_norm),
+                      true_raw=ep.states_raw[t:t + H + 1], pred_norm=pred_norm, true_norm=true_norm,
+                      latents=np.concatenate([y0, y_hat[0]]))
+
+
+def latent_pca(latents: np.ndarray, n: int = 3):
+    """koopman_tools' PCA of the latents (has .coords and .project(y))."""
+    from koopman_tools.trajectories import latent_pca as kt_pca
+    return kt_pca(latents, n=n)
