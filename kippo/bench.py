@@ -89,7 +89,8 @@ def _one(env_id: str, algo: str, seeds: int, iterations: int) -> dict:
         wall = time.perf_counter() - t
     rows = res[0].history[1:] or res[0].history
     sps = float(np.median([r["sps"] for r in rows]))
-    return {"sps": sps, "wall_s": wall, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    return {"sps": sps, "wall_s": wall, "rollout_s": float(np.median([r["rollout_s"] for r in rows])),
+            "update_s": float(np.median([r["update_s"] for r in rows])), "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
 def training(env_id: str, algo: str, seeds: int, iterations: int) -> dict:
@@ -163,6 +164,12 @@ def run(cfg: BenchConfig) -> str:
             f"KIPPO x{cfg.seeds} {r[f'kippo_x{cfg.seeds}']['peak_rss_mb']:.0f} MB "
             f"(1 seed: PPO {r['ppo_x1']['peak_rss_mb']:.0f} MB, KIPPO {r['kippo_x1']['peak_rss_mb']:.0f} MB). "
             f"1M steps x {cfg.seeds} seeds of KIPPO at this rate: {1e6 * cfg.seeds / kn / 60:.0f} min.", "",
+            "Where an iteration's time goes (median seconds per iteration: rollout = env steps + policy "
+            "forward; update = GAE, windows, 10 epochs x 32 minibatches):", "",
+            "| run | rollout s | update s |", "|---|---:|---:|",
+        ] + [f"| {k.replace('_x', ' x')} | {r[k]['rollout_s']:.2f} | {r[k]['update_s']:.2f} |"
+             for k in ("ppo_x1", "kippo_x1", f"ppo_x{cfg.seeds}", f"kippo_x{cfg.seeds}")] + [
+            "",
         ]
         console.print("\n".join(block))
         lines += block
