@@ -1,0 +1,82 @@
+"""`kippo ablate`: KIPPO's loss components (thesis Table 4.7). A loss is turned off by setting its
+weight to 0; an included loss keeps its weight (TrainConfig's default, or --w-rec / --w-pred-latent
+/ --w-pred-state). The baseline (PPO, or RPO for --algo kirpo) is the first row."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Literal, Optional
+
+from kippo.config import TrainConfig
+from kippo.experiments.common import PASS_THROUGH, ExperimentOptions, env_dir, parse, validate_options
+from kippo.experiments.runner import Reporter, make_config
+from kippo.experiments.tables import ewma_cte_markdown, summary_row, write_outputs
+
+# (label, losses included) in the order of Table 4.7
+SUBSETS = [
+    ("rec", ("w_rec",)),
+    ("rec_latent", ("w_rec", "w_pred_latent")),
+    ("rec_latent_state", ("w_rec", "w_pred_latent", "w_pred_state")),
+]
+LOSSES = ("w_rec", "w_pred_latent", "w_pred_state")
+LOSS_NAMES = {"w_rec": "L_rec", "w_pred_latent": "L_pred-ls", "w_pred_state": "L_pred-ss"}
+
+
+@dataclass
+class AblateConfig(ExperimentOptions):
+    algo: Literal["kippo", "kirpo"] = "kippo"
+    """the Koopman-inspired method whose losses are ablated"""
+    baseline: Optional[Literal["ppo", "rpo"]] = None
+    """the baseline of the first row (default: ppo for kippo, rpo for kirpo)"""
+    out: str = "runs/ablate"
+    """output directory: ablate.csv / ablate.md (Table 4.7), runs/"""
+
+
+DESCRIPTION = ("KIPPO's loss subsets (thesis Table 4.7): reconstruction only; + latent prediction; + state "
+               "prediction (all), with final EWMA and CTE over seeds; the baseline first. " + PASS_THROUGH)
+
+
+def plan(cfg: AblateConfig) -> list[tuple[str, str, TrainConfig, str]]:
+    """(env, label, TrainConfig, setting) per batch, baseline first per env."""
+    base_algo = cfg.baseline or ("rpo" if cfg.algo == "kirpo" else "ppo")
+    on = {k: cfg.overrides.get(k, getattr(TrainConfig, k)) for k in LOSSES}
+    out = []
+    for env_id in cfg.env:
+        out.append((env_id, base_algo, make_config(env_id, base_algo, cfg.seeds, cfg.steps, cfg.overrides),
+                    "baseline"))
+        for label, included in SUBSETS:
+            weights = {k: (on[k] if k in included else 0.0) for k in LOSSES}
+            tc = make_config(env_id, cfg.algo, cfg.seeds, cfg.steps, cfg.overrides, **weights)
+            out.append((env_id, f"{cfg.algo}_{label}", tc, " + ".join(LOSS_NAMES[k] for k in included)))
+    return out
+
+
+def ablate(cfg: AblateConfig) -> dict:
+    validate_options(cfg, "ablate")
+    batches = plan(cfg)
+    os.makedirs(cfg.out, exist_ok=True)
+    results, rows = [], []
+    with Reporter("kippo ablate", len(batches), cfg.progress) as rep:
+        for env_id, label, tc, setting in batches:
+            res = rep.run(tc, os.path.join(env_dir(cfg.out, env_id), label), f"{env_id} {label}")
+            results.append(res)
+            base = next(r for r in results if r.env_id == env_id)
+            rows.append(summary_row(res, setting, base))
+    md = ("# kippo ablate\n\nLoss components of the representation (thesis Table 4.7): ✓ included, – weight 0. "
+          f"Final EWMA and CTE, mean and std over seeds {list(cfg.seeds)}; the baseline is the first row.\n\n")
+
+    def marks(r: dict) -> list[str]:
+        if r["setting"] == "baseline":
+            return ["–", "–", "–"]
+        return ["✓" if float(r[k]) > 0 else "–" for k in LOSSES]
+
+    md += ewma_cte_markdown(rows, [LOSS_NAMES[k] for k in LOSSES], marks)
+    paths = write_outputs(cfg.out, "ablate", rows, results, md)
+    return {"rows": rows, "results": results, **paths}
+
+
+def main(argv: list[str]) -> int:
+    out = ablate(parse(AblateConfig, argv, "ablate", DESCRIPTION))
+    print(f"kippo ablate: wrote {out['md']}, {out['csv']}")
+    return 0

@@ -1,0 +1,72 @@
+"""What compare / ablate / grid share: the options (environments, seeds, steps, output folder,
+TrainConfig overrides), their validation before any work, and the parsing of a command line
+whose unknown options are `kippo train` options passed to every run."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from typing import Annotated, Optional, TypeVar
+
+import tyro
+
+from kippo.experiments.runner import CONTROLLED, ExperimentError, check_overrides, overrides_from_argv
+
+PASS_THROUGH = ("Any other `kippo train` option (e.g. --num-steps 64 --hidden-size 32) is passed "
+                "to every run.")
+
+
+@dataclass
+class ExperimentOptions:
+    env: tuple[str, ...] = ("InvertedPendulum-v4",)
+    """environment id(s): one table row / figure panel each"""
+    seeds: tuple[int, ...] = (1, 2, 3, 4)
+    """the same seeds for every method; each method trains its seeds batched in one process"""
+    steps: Optional[int] = None
+    """environment steps per run (default: kippo train's 1,000,000)"""
+    out: str = "runs/experiment"
+    """output directory (tables, figures, and the runs under runs/); re-run to continue"""
+    progress: bool = True
+    """show progress (rich)"""
+    overrides: Annotated[dict, tyro.conf.Suppress] = field(default_factory=dict)
+    """TrainConfig fields for every run (from the command line: any `kippo train` option)"""
+
+
+def validate_options(opts: ExperimentOptions, command: str, controlled=CONTROLLED, hint=None) -> None:
+    """Reject bad input before any work starts (the envs are made once to check them)."""
+    if not opts.env:
+        raise ExperimentError("give at least one environment (--env)")
+    if not opts.seeds:
+        raise ExperimentError("give at least one seed (--seeds)")
+    if len(set(opts.seeds)) != len(opts.seeds):
+        raise ExperimentError(f"--seeds {list(opts.seeds)}: seeds must be distinct")
+    if opts.steps is not None and opts.steps < 1:
+        raise ExperimentError(f"--steps {opts.steps}: must be a positive number of steps")
+    check_overrides(opts.overrides, command, controlled, hint)
+    probe_envs(opts.env)
+
+
+def probe_envs(env_ids) -> None:
+    """Make each env once (clear EnvError for unknown ids or discrete actions), quietly."""
+    import warnings
+
+    from kippo.envs import check_env_id
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        for env_id in dict.fromkeys(env_ids):
+            check_env_id(env_id).close()
+
+
+def env_dir(out: str, env_id: str) -> str:
+    return os.path.join(out, "runs", env_id.replace("/", "_"))
+
+
+T = TypeVar("T")
+
+
+def parse(cls: type[T], argv: list[str], command: str, description: str) -> T:
+    """tyro-parse `cls`; the arguments it does not know are parsed as `kippo train` options."""
+    opts, rest = tyro.cli(cls, args=argv, prog=f"kippo {command}", description=description,
+                          return_unknown_args=True)
+    return dataclasses.replace(opts, overrides=overrides_from_argv(rest, command))

@@ -1,0 +1,102 @@
+"""`kippo grid`: latent dimension and prediction horizon (thesis Tables 4.5 and 4.6). As the
+thesis: the latent dimensions at the environment's default horizon, and the horizons at its
+default latent dimension (ENV_DEFAULTS); `--full` trains every pair instead. The baseline first."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Literal, Optional
+
+from kippo.config import ENV_DEFAULTS, GENERIC_DEFAULTS, TrainConfig
+from kippo.experiments.common import PASS_THROUGH, ExperimentOptions, env_dir, parse, validate_options
+from kippo.experiments.runner import CONTROLLED, ExperimentError, Reporter, make_config
+from kippo.experiments.tables import ewma_cte_markdown, fmt, summary_row, write_outputs
+
+
+@dataclass
+class GridConfig(ExperimentOptions):
+    latent_dims: tuple[int, ...] = (16, 32, 48)
+    """latent dimensions (Table 4.5), at the env's default horizon"""
+    horizons: tuple[int, ...] = (1, 3, 5, 10)
+    """prediction horizons (Table 4.6), at the env's default latent dimension"""
+    full: bool = False
+    """train the full latent dimension x horizon grid"""
+    algo: Literal["kippo", "kirpo"] = "kippo"
+    baseline: Optional[Literal["ppo", "rpo"]] = None
+    """the baseline of the first row (default: ppo for kippo, rpo for kirpo)"""
+    out: str = "runs/grid"
+    """output directory: grid.csv / grid.md (Tables 4.5, 4.6), runs/"""
+
+
+DESCRIPTION = ("Latent dimension and prediction horizon (thesis Tables 4.5/4.6): each latent dimension at the "
+               "env's default horizon, each horizon at its default latent dimension (--full: every pair); "
+               "final EWMA and CTE over seeds, the baseline first. " + PASS_THROUGH)
+
+
+def pairs(cfg: GridConfig, env_id: str) -> list[tuple[int, int]]:
+    d = ENV_DEFAULTS.get(env_id, GENERIC_DEFAULTS)
+    if cfg.full:
+        out = [(L, H) for L in cfg.latent_dims for H in cfg.horizons]
+    else:
+        out = [(L, d["horizon"]) for L in cfg.latent_dims] + [(d["latent_dim"], H) for H in cfg.horizons]
+    return list(dict.fromkeys(out))
+
+
+def plan(cfg: GridConfig) -> list[tuple[str, str, TrainConfig, Optional[tuple[int, int]]]]:
+    base_algo = cfg.baseline or ("rpo" if cfg.algo == "kirpo" else "ppo")
+    out = []
+    for env_id in cfg.env:
+        out.append((env_id, base_algo, make_config(env_id, base_algo, cfg.seeds, cfg.steps, cfg.overrides), None))
+        for L, H in pairs(cfg, env_id):
+            tc = make_config(env_id, cfg.algo, cfg.seeds, cfg.steps, cfg.overrides, latent_dim=L, horizon=H)
+            out.append((env_id, f"{cfg.algo}_L{L}_H{H}", tc, (L, H)))
+    return out
+
+
+def grid(cfg: GridConfig) -> dict:
+    if not cfg.latent_dims or not cfg.horizons:
+        raise ExperimentError("give at least one --latent-dims and one --horizons value")
+    for name, vals in (("latent-dims", cfg.latent_dims), ("horizons", cfg.horizons)):
+        if any(v < 1 for v in vals):
+            raise ExperimentError(f"--{name} {list(vals)}: values must be positive integers")
+    validate_options(cfg, "grid", CONTROLLED | {"latent_dim", "horizon"},
+                     {"latent_dim": "use --latent-dims", "horizon": "use --horizons"})
+    batches = plan(cfg)
+    os.makedirs(cfg.out, exist_ok=True)
+    results, rows, keys = [], [], []
+    with Reporter("kippo grid", len(batches), cfg.progress) as rep:
+        for env_id, label, tc, key in batches:
+            res = rep.run(tc, os.path.join(env_dir(cfg.out, env_id), label), f"{env_id} {label}")
+            results.append(res)
+            base = next(r for r in results if r.env_id == env_id)
+            rows.append(summary_row(res, "baseline" if key is None else "", base))
+            keys.append((env_id, key))
+    md = f"# kippo grid\n\nFinal EWMA and CTE, mean and std over seeds {list(cfg.seeds)}; the baseline first.\n\n"
+    if cfg.full:
+        md += "## Latent dimension x prediction horizon\n\n"
+        md += ewma_cte_markdown(rows, ["Latent Dim.", "Pred. Horizon"], _lead("latent_dim", "horizon"))
+    else:
+        sel_l, sel_h = [], []
+        for row, (env_id, key) in zip(rows, keys):
+            d = ENV_DEFAULTS.get(env_id, GENERIC_DEFAULTS)
+            if key is None or (key[1] == d["horizon"] and key[0] in cfg.latent_dims):
+                sel_l.append(row)
+            if key is None or (key[0] == d["latent_dim"] and key[1] in cfg.horizons):
+                sel_h.append(row)
+        md += "## Latent dimension (Table 4.5), at the default horizon\n\n"
+        md += ewma_cte_markdown(sel_l, ["Latent Dim."], _lead("latent_dim"))
+        md += "\n## Prediction horizon (Table 4.6), at the default latent dimension\n\n"
+        md += ewma_cte_markdown(sel_h, ["Pred. Horizon"], _lead("horizon"))
+    paths = write_outputs(cfg.out, "grid", rows, results, md)
+    return {"rows": rows, "results": results, **paths}
+
+
+def _lead(*names):
+    return lambda r: ["–" if r["setting"] == "baseline" else fmt(r[n], 0) for n in names]
+
+
+def main(argv: list[str]) -> int:
+    out = grid(parse(GridConfig, argv, "grid", DESCRIPTION))
+    print(f"kippo grid: wrote {out['md']}, {out['csv']}")
+    return 0

@@ -1,0 +1,299 @@
+"""Run one batch of seeds (one method on one environment) so that re-running continues:
+seeds whose run directory holds a finished checkpoint are skipped, interrupted ones resume from
+their checkpoint, the others train (batched, in one process). Also: the TrainConfig overrides
+that every experiment command passes through, and the summary statistics over seeds."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import shutil
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+from rich.markup import escape
+
+from kippo import checkpoint as ckpt_mod
+from kippo.config import ConfigError, TrainConfig
+
+# Standard deviation over seeds: numpy's population std (ddof=0). The thesis does not say which;
+# with 4 seeds the sample std (ddof=1) would be 1.155 times larger.
+STD_DDOF = 0
+
+# Fields every experiment sets itself (never passed through from the command line).
+CONTROLLED = frozenset({"env_id", "algo", "seed", "seeds", "run_dir", "resume", "total_timesteps",
+                        "runs_root", "progress", "batch_size", "minibatch_size", "num_iterations"})
+# Fields that may differ between a saved run and the plan without making it another run.
+_NOT_IDENTITY = frozenset({"seed", "seeds", "run_dir", "resume", "progress", "device", "torch_threads",
+                           "track_tensorboard", "checkpoint_every", "runs_root", "total_timesteps",
+                           "num_iterations"})
+
+
+class ExperimentError(ConfigError):
+    """An experiment's input is invalid (bad option, unknown hyperparameter, empty sweep, ...).
+    A ConfigError, so `kippo` prints it as `kippo <command>: error: ...` with exit status 2."""
+
+
+def train_field_names() -> list[str]:
+    return [f.name for f in dataclasses.fields(TrainConfig)]
+
+
+def check_overrides(overrides: dict, command: str, controlled: frozenset | set = CONTROLLED,
+                    hint: Optional[dict] = None) -> dict:
+    """Validate TrainConfig overrides: known names, none that the command sets itself."""
+    names = set(train_field_names())
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise ExperimentError(f"unknown train option(s) {unknown}; "
+                              f"`kippo train --help` lists them: {sorted(names - CONTROLLED)}")
+    clash = sorted(set(overrides) & set(controlled))
+    if clash:
+        hint = hint or {}
+        why = "; ".join(f"--{k.replace('_', '-')}: {hint.get(k, f'set by kippo {command} itself')}" for k in clash)
+        raise ExperimentError(f"{why}")
+    return dict(overrides)
+
+
+def overrides_from_argv(rest: list[str], command: str) -> dict:
+    """Parse the arguments a command does not know as `kippo train` options; return the fields
+    that differ from TrainConfig's defaults."""
+    if not rest:
+        return {}
+    import tyro
+    parsed = tyro.cli(TrainConfig, args=rest, prog=f"kippo {command} (options passed to kippo train)")
+    default = TrainConfig()
+    return {f.name: getattr(parsed, f.name) for f in dataclasses.fields(TrainConfig)
+            if getattr(parsed, f.name) != getattr(default, f.name)}
+
+
+def make_config(env_id: str, algo: str, seeds, steps: Optional[int], overrides: dict, **fixed) -> TrainConfig:
+    """The TrainConfig of one batch (validated now, before any work starts)."""
+    kw = dict(overrides)
+    kw.update(fixed)
+    kw.update(env_id=env_id, algo=algo, seeds=list(seeds), seed=int(list(seeds)[0]), total_timesteps=steps,
+              progress=False)
+    cfg = TrainConfig(**kw)
+    dataclasses.replace(cfg).resolve()  # raises ConfigError on a bad value
+    return cfg
+
+
+def seed_dir(base_dir: str, seed: int) -> str:
+    return os.path.join(base_dir, f"s{seed}")
+
+
+@dataclass
+class SeedRun:
+    seed: int
+    run_dir: str
+    final_ewma: float
+    cte: float
+    wall_s: float
+    status: str  # "trained" | "resumed" | "skipped"
+
+
+@dataclass
+class BatchResult:
+    env_id: str
+    label: str
+    cfg: TrainConfig
+    runs: list[SeedRun] = field(default_factory=list)
+
+    @property
+    def trained(self) -> bool:
+        return any(r.status != "skipped" for r in self.runs)
+
+    @property
+    def ewma(self) -> tuple[float, float]:
+        return mean_std([r.final_ewma for r in self.runs])
+
+    @property
+    def cte(self) -> tuple[float, float]:
+        return mean_std([r.cte for r in self.runs])
+
+    @property
+    def wall_s(self) -> float:
+        return max((r.wall_s for r in self.runs), default=float("nan"))
+
+    def curves(self):
+        """Long DataFrame: seed, global_step, ewma_return (from each run's metrics.csv)."""
+        import pandas as pd
+        from kippo.metrics import read_metrics
+        frames = []
+        for r in self.runs:
+            m = read_metrics(r.run_dir)[["global_step", "ewma_return"]].copy()
+            m["seed"] = r.seed
+            frames.append(m)
+        return pd.concat(frames, ignore_index=True)
+
+
+def mean_std(values) -> tuple[float, float]:
+    """Mean and std over seeds, ignoring seeds without a value (no finished episode, no CTE)."""
+    v = np.array([np.nan if x is None else float(x) for x in values], dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if len(v) == 0:
+        return float("nan"), float("nan")
+    return float(v.mean()), float(v.std(ddof=STD_DDOF)) if len(v) > STD_DDOF else float("nan")
+
+
+def _planned(cfg: TrainConfig, seed: int, run_dir: str) -> dict:
+    return dataclasses.replace(cfg, seed=seed, seeds=None, run_dir=run_dir, resume=None).resolve().to_dict()
+
+
+def _check_same_run(saved: dict, planned: dict, run_dir: str) -> None:
+    diff = [k for k in planned if k not in _NOT_IDENTITY and saved.get(k) != planned[k]]
+    if diff:
+        what = ", ".join(f"{k}={saved.get(k)!r} (planned {planned[k]!r})" for k in diff)
+        raise ExperimentError(f"{run_dir!r} holds a run with other settings: {what}. Re-run with the options "
+                              "that made it, or choose another --out directory")
+
+
+def batch_state(cfg: TrainConfig, base_dir: str) -> dict[int, int]:
+    """Iterations completed per seed (0: nothing saved). Raises ExperimentError when a saved run
+    does not belong to this plan."""
+    out = {}
+    for s in cfg.trial_seeds:
+        d = seed_dir(base_dir, s)
+        planned = _planned(cfg, s, d)
+        if not os.path.exists(ckpt_mod.checkpoint_path(d)):
+            out[s] = 0
+            continue
+        ck = ckpt_mod.load(d)
+        _check_same_run(ck["config"], planned, d)
+        if ck["iteration"] > planned["num_iterations"]:
+            raise ExperimentError(f"{d!r} has trained {ck['iteration']} iterations, more than the "
+                                  f"{planned['num_iterations']} planned (--steps {planned['total_timesteps']}); "
+                                  "choose another --out directory")
+        out[s] = int(ck["iteration"])
+    return out
+
+
+def planned_iterations(cfg: TrainConfig) -> int:
+    return dataclasses.replace(cfg).resolve().num_iterations
+
+
+def run_batch(cfg: TrainConfig, base_dir: str, label: str = "",
+              callback: Optional[Callable[[int, list[dict]], None]] = None) -> BatchResult:
+    """Train the seeds of `cfg` into base_dir/s<seed>, continuing what a previous call left:
+    finished seeds are skipped, seeds with a checkpoint resume from it, the rest train batched.
+    A Ctrl-C in training saves the checkpoints and is raised again (KeyboardInterrupt)."""
+    from kippo.trainer import train
+
+    n_iter = planned_iterations(cfg)
+    state = batch_state(cfg, base_dir)
+    status = {s: ("skipped" if it == n_iter else "resumed" if it > 0 else "trained") for s, it in state.items()}
+    fresh = [s for s, it in state.items() if it == 0]
+    jobs: list[TrainConfig] = []
+    if fresh:
+        for s in fresh:  # a run directory without a checkpoint holds nothing to keep (stale metrics)
+            shutil.rmtree(seed_dir(base_dir, s), ignore_errors=True)
+        one = len(fresh) == 1
+        jobs.append(dataclasses.replace(cfg, seeds=None if one else fresh, seed=fresh[0], resume=None, progress=False,
+                                        run_dir=seed_dir(base_dir, fresh[0]) if one else base_dir))
+    by_iteration: dict[int, list[int]] = {}
+    for s, it in state.items():
+        if 0 < it < n_iter:
+            by_iteration.setdefault(it, []).append(s)
+    resolved_total = dataclasses.replace(cfg).resolve().total_timesteps
+    for _, group in sorted(by_iteration.items()):  # one resume per iteration reached
+        jobs.append(TrainConfig(resume=[seed_dir(base_dir, s) for s in group], total_timesteps=resolved_total,
+                                device=cfg.device, torch_threads=cfg.torch_threads, progress=False))
+    for job in jobs:
+        results = train(job, callback=callback)
+        if any(r.interrupted for r in results):
+            raise KeyboardInterrupt
+    out = BatchResult(env_id=cfg.env_id, label=label, cfg=cfg)
+    for s in cfg.trial_seeds:
+        out.runs.append(_read_run(seed_dir(base_dir, s), s, status[s]))
+    return out
+
+
+def _read_run(run_dir: str, seed: int, status: str) -> SeedRun:
+    from kippo.metrics import read_metrics
+    m = read_metrics(run_dir)
+    if len(m) == 0:
+        raise ExperimentError(f"{run_dir!r}: metrics.csv has no rows")
+    last = m.iloc[-1]
+    return SeedRun(seed=seed, run_dir=run_dir, final_ewma=_f(last["ewma_return"]), cte=_f(last["cte"]),
+                   wall_s=_f(last["time_s"]), status=status)
+
+
+def _f(x) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def pct_diff(value: float, baseline: float) -> float:
+    """Percent difference to the baseline, as Table 4.3: 100 (value - baseline) / |baseline|."""
+    if not (math.isfinite(value) and math.isfinite(baseline)) or baseline == 0:
+        return float("nan")
+    return 100.0 * (value - baseline) / abs(baseline)
+
+
+class Reporter:
+    """rich progress for a list of batches: one bar over the batches, one over the current
+    batch's environment steps (the trainer's own bar is off: rich shows one live display)."""
+
+    def __init__(self, title: str, total: int, enabled: bool = True):
+        from rich.console import Console
+        self.console = Console(stderr=False)
+        self.enabled = enabled
+        self.title = title
+        self.total = total
+        self.p = None
+
+    def __enter__(self):
+        if self.enabled:
+            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn)
+            self.p = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                              TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=self.console)
+            self.p.start()
+            self.overall = self.p.add_task(self.title, total=self.total, info="")
+            self.current = None
+        return self
+
+    def __exit__(self, *exc):
+        if self.p is not None:
+            self.p.stop()
+
+    def log(self, msg: str) -> None:
+        """Print a line (rich markup) above the bars."""
+        if self.enabled:
+            self.console.print(msg)
+
+    def step(self) -> None:
+        """One item of the overall bar done (for work that is not a training batch)."""
+        if self.p is not None:
+            self.p.advance(self.overall)
+
+    def run(self, cfg: TrainConfig, base_dir: str, label: str) -> BatchResult:
+        """run_batch with progress."""
+        n_iter = planned_iterations(cfg)
+        if self.p is not None:
+            done = min(batch_state(cfg, base_dir).values()) if cfg.trial_seeds else 0
+            if self.current is not None:
+                self.p.remove_task(self.current)
+            self.current = self.p.add_task(f"  {label}", total=n_iter, completed=done, info="")
+        t0 = time.time()
+
+        def cb(iteration: int, rows: list[dict]) -> None:
+            if self.p is not None:
+                ew = [r["ewma_return"] for r in rows if r["ewma_return"] == r["ewma_return"]]
+                info = f"step {rows[0]['global_step']}" + (f"  EWMA {np.mean(ew):.1f}" if ew else "")
+                self.p.update(self.current, completed=iteration, info=info)
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            res = run_batch(cfg, base_dir, label, callback=cb)
+        m, s = res.ewma
+        how = "finished before: skipped" if not res.trained else f"trained in {time.time() - t0:.0f} s"
+        self.log(f"{escape(label)}: final EWMA {m:.2f} ± {s:.2f} over {len(res.runs)} seeds ({how})")
+        if self.p is not None:
+            self.p.update(self.current, completed=n_iter)
+            self.p.advance(self.overall)
+        return res

@@ -1,0 +1,259 @@
+"""kippo.experiments: the Section 4.3 analysis on synthetic sweeps with a known structure, tiny
+real compare / sweep runs that continue instead of repeating, resume of an interrupted batch,
+and clear errors for bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from kippo import checkpoint as ckpt_mod
+from kippo.cli import main as cli_main
+from kippo.experiments.ablate import AblateConfig
+from kippo.experiments.ablate import plan as ablate_plan
+from kippo.experiments.analysis import (AnalyzeConfig, analyze, baseline_table, importance, load_sweep,
+                                        standardise)
+from kippo.experiments.compare import CompareConfig, compare
+from kippo.experiments.grid import GridConfig, pairs
+from kippo.experiments.runner import ExperimentError, make_config, run_batch
+from kippo.experiments.space import THESIS_SPACE, load_space, normalise, sample, trial_id
+from kippo.experiments.sweep import SweepConfig, read_results, result_columns, run_trial_env, sweep
+
+TINY = dict(num_steps=64, num_minibatches=4, update_epochs=2, hidden_size=32, track_tensorboard=False)
+TINY_ARGS = ["--num-steps", "64", "--num-minibatches", "4", "--update-epochs", "2", "--hidden-size", "32",
+             "--no-track-tensorboard"]
+ENV = "InvertedPendulum-v4"
+
+
+# ---------------------------------------------------------------- analysis on synthetic sweeps
+
+def synthetic_sweep(path, space: dict, n: int, z_mean, z_std, envs=None, seed=0):
+    """A results.csv as `kippo sweep` writes it, whose standardised metrics are z_mean(params) and
+    z_std(params) (plus a little noise) on every env; the baseline rows are the sweep's own."""
+    envs = envs or {"EnvA-v0": (100.0, 10.0), "EnvB-v1": (2000.0, 300.0)}
+    space = normalise(space)
+    rng = np.random.default_rng(seed)
+    rows = [{"trial_id": trial_id("ppo", {}), "kind": "baseline", "algo": "ppo", "env": e, "status": "ok",
+             "final_ewma_mean": mu, "final_ewma_std": sd} for e, (mu, sd) in envs.items()]
+    for p in sample(space, n, seed):
+        for e, (mu, sd) in envs.items():
+            zm = z_mean(p) + 0.02 * rng.normal()
+            zs = z_std(p) + 0.02 * rng.normal()
+            rows.append({"trial_id": trial_id("kippo", p), "kind": "trial", "algo": "kippo", "env": e,
+                         "status": "ok", **p, "final_ewma_mean": mu + zm * sd, "final_ewma_std": zs * sd})
+    os.makedirs(path, exist_ok=True)
+    pd.DataFrame(rows, columns=result_columns(list(space))).to_csv(os.path.join(path, "results.csv"), index=False)
+    return str(path)
+
+
+def test_analysis_finds_the_hyperparameter_each_metric_depends_on_and_writes_the_plots(tmp_path):
+    space = {"latent_dim": [16, 32, 48, 64], "horizon": [1, 3, 5, 10], "w_rec": {"low": 0, "high": 1, "step": 0.05}}
+    d = synthetic_sweep(tmp_path / "sweep", space, 48,
+                        z_mean=lambda p: (p["latent_dim"] - 40) / 16,  # the mean depends on the latent dim only
+                        z_std=lambda p: 0.4 + 0.15 * p["horizon"])      # the std on the horizon only
+    out = analyze(AnalyzeConfig(sweep_dir=d, n_estimators=100, progress=False))
+    imp = out["importance"]
+    assert imp["z_mean"].idxmax() == "latent_dim" and imp["z_mean"]["latent_dim"] > 0.8
+    assert imp["z_std"].idxmax() == "horizon" and imp["z_std"]["horizon"] > 0.8
+    # the standardisation: z_mean = (mean - mu_b) / sigma_b, z_std = std / sigma_b, averaged over envs
+    s = out["standardized_df"]
+    row = s.iloc[0]
+    assert row["z_mean"] == pytest.approx((row["latent_dim"] - 40) / 16, abs=0.1)
+    assert row["z_std"] == pytest.approx(0.4 + 0.15 * row["horizon"], abs=0.1)
+    expected = {"importance.png", "box_latent_dim.png", "box_horizon.png", "box_w_rec.png",
+                "contour_w_rec__latent_dim.png", "contour_w_rec__horizon.png", "contour_latent_dim__horizon.png",
+                "analysis.md", "standardized.csv", "importance.csv"}
+    written = set(os.listdir(out["out"]))
+    assert expected <= written, expected - written
+    for name in expected:
+        assert os.path.getsize(os.path.join(out["out"], name)) > 0
+    md = open(out["md"]).read()
+    assert "latent_dim" in md and "![importance](importance.png)" in md
+
+
+def test_importance_finds_an_interacting_pair(tmp_path):
+    space = {"w_rec": {"low": 0, "high": 1, "step": 0.05}, "w_pred_latent": {"low": 0, "high": 1, "step": 0.05},
+             "w_pred_state": {"low": 0, "high": 1, "step": 0.05}, "hidden_layers": [1, 2, 3]}
+    d = synthetic_sweep(tmp_path / "sweep", space, 120,
+                        z_mean=lambda p: 3 * (p["w_rec"] - 0.5) * (p["w_pred_latent"] - 0.5) * 4,  # a pure interaction
+                        z_std=lambda p: 1.0)
+    df, params = load_sweep(d)
+    base, _ = baseline_table(df, AnalyzeConfig(sweep_dir=d))
+    imp = importance(standardise(df, params, base), params, n_estimators=100)
+    top2 = set(imp["z_mean"].sort_values(ascending=False).index[:2])
+    assert top2 == {"w_rec", "w_pred_latent"}, imp
+
+
+def test_baseline_from_a_published_results_like_csv(tmp_path):
+    envs = {"LunarLanderContinuous-v3": (100.0, 10.0), "Hopper-v4": (1000.0, 100.0)}
+    d = synthetic_sweep(tmp_path / "sweep", {"horizon": [1, 3, 5]}, 3, lambda p: 0.0, lambda p: 1.0, envs=envs)
+    csv = tmp_path / "published.csv"
+    csv.write_text("source,table,env,method,setting,final_ewma_mean,final_ewma_std\n"
+                   "kippo_thesis,4.3,LunarLanderContinuous-v2,PPO,baseline,208.38,11.59\n"
+                   "kippo_thesis,4.3,LunarLanderContinuous-v2,KIPPO,latent=48 H=5,280.81,8.27\n"
+                   "kippo_thesis,4.3,Hopper-v4,PPO,baseline,2315.43,226.87\n"
+                   "cleanrl_docs_ppo,benchmark,Hopper-v4,PPO,cleanrl defaults,2382.86,271.74\n")
+    df, _ = load_sweep(d)
+    base, notes = baseline_table(df, AnalyzeConfig(sweep_dir=d, baseline=str(csv)))
+    # Gymnasium 0.29's -v2 stands for 1.x's -v3; of two PPO rows, the "baseline" setting is used
+    assert base == {"LunarLanderContinuous-v3": (208.38, 11.59), "Hopper-v4": (2315.43, 226.87)}
+    base, _ = baseline_table(df, AnalyzeConfig(sweep_dir=d, baseline=str(csv), baseline_source="cleanrl_docs_ppo"))
+    assert base == {"Hopper-v4": (2382.86, 271.74)}
+
+
+# ---------------------------------------------------------------- tiny real runs
+
+def test_tiny_compare_writes_table_and_plot_and_a_rerun_trains_nothing(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    code = cli_main(["compare", "--env", ENV, "--seeds", "1", "2", "--algos", "ppo", "kippo", "--steps", "128",
+                     "--out", str(out), "--no-progress"] + TINY_ARGS)
+    assert code == 0
+    for name in ("compare.csv", "compare.md", "compare_runs.csv", "curves.png"):
+        assert os.path.getsize(out / name) > 0, name
+    table = pd.read_csv(out / "compare.csv")
+    assert list(table["method"]) == ["PPO", "KIPPO"] and (table["seeds"] == 2).all() and (table["steps"] == 128).all()
+    runs = pd.read_csv(out / "compare_runs.csv")
+    assert len(runs) == 4 and set(runs["status"]) == {"trained"}
+    # Table 4.3's % differences, from the per-seed final EWMAs
+    k = runs[runs["algo"] == "kippo"]["final_ewma"].to_numpy()
+    p = runs[runs["algo"] == "ppo"]["final_ewma"].to_numpy()
+    kippo = table.iloc[1]
+    assert kippo["final_ewma_mean"] == pytest.approx(k.mean(), rel=1e-4)
+    assert kippo["final_ewma_std"] == pytest.approx(k.std(), rel=1e-4)
+    assert kippo["pct_diff_mean"] == pytest.approx(100 * (k.mean() - p.mean()) / abs(p.mean()), rel=1e-3)
+    assert "| Environment | PPO Mean | PPO Std. | KIPPO Mean | KIPPO Std. | KIPPO % Diff. Mean" in \
+        (out / "compare.md").read_text()
+    for r in runs["run_dir"]:  # every method trained the same seeds, each run to the end
+        assert ckpt_mod.load(r)["iteration"] == 2
+    mtimes = {r: os.path.getmtime(os.path.join(r, "metrics.csv")) for r in runs["run_dir"]}
+
+    again = compare(CompareConfig(env=(ENV,), seeds=(1, 2), algos=("ppo", "kippo"), steps=128, out=str(out),
+                                  progress=False, overrides=dict(TINY)))
+    assert [r.status for b in again["results"] for r in b.runs] == ["skipped"] * 4
+    assert {r: os.path.getmtime(os.path.join(r, "metrics.csv")) for r in runs["run_dir"]} == mtimes
+    assert pd.read_csv(out / "compare.csv")["final_ewma_mean"].tolist() == pytest.approx(
+        table["final_ewma_mean"].tolist())
+
+
+def test_an_interrupted_batch_resumes_and_a_changed_plan_is_refused(tmp_path):
+    cfg = make_config(ENV, "kippo", [1, 2], 192, TINY)  # 3 iterations
+
+    def stop_after_two(iteration, _rows):
+        if iteration == 2:
+            raise KeyboardInterrupt
+
+    base = str(tmp_path / "batch")
+    with pytest.raises(KeyboardInterrupt):
+        run_batch(cfg, base, callback=stop_after_two)
+    assert ckpt_mod.load(os.path.join(base, "s1"))["iteration"] == 2
+    res = run_batch(cfg, base)
+    assert [r.status for r in res.runs] == ["resumed", "resumed"]
+    for r in res.runs:
+        assert ckpt_mod.load(r.run_dir)["iteration"] == 3
+        assert len(pd.read_csv(os.path.join(r.run_dir, "metrics.csv"))) == 3
+    assert [r.status for r in run_batch(cfg, base).runs] == ["skipped", "skipped"]
+    with pytest.raises(ExperimentError, match="latent_dim"):
+        run_batch(make_config(ENV, "kippo", [1, 2], 192, {**TINY, "latent_dim": 8}), base)
+
+
+def test_tiny_sweep_on_local_ray_then_a_rerun_skips_both_trials(tmp_path):
+    space = tmp_path / "space.json"
+    space.write_text(json.dumps({"latent_dim": [8, 16], "w_pred_latent": {"low": 0.0, "high": 0.5, "step": 0.25}}))
+    out = tmp_path / "sweep"
+    cfg = SweepConfig(envs=(ENV,), seeds=(1,), num_samples=2, space=str(space), steps=64, out=str(out),
+                      baseline=False, num_cpus=2, progress=False, overrides=dict(TINY))
+    first = sweep(cfg)
+    assert first["todo"] == 2 and first["rows"] == 2 and first["trained"] == 2
+    res = read_results(str(out))
+    assert len(res) == 2 and set(res["status"]) == {"ok"} and set(res["env"]) == {ENV}
+    assert np.isfinite(res["final_ewma_mean"]).all() and np.isfinite(res["cte_mean"]).all()
+    trials = json.loads((out / "trials.json").read_text())
+    assert {t["trial_id"] for t in trials} == set(res["trial_id"])
+    assert [t["params"] for t in trials] == sample(load_space(str(space)), 2, 0)  # deterministic in --seed
+    run_files = {p: os.path.getmtime(p) for p in (str(x) for x in out.glob("runs/*/*/s1/metrics.csv"))}
+    assert len(run_files) == 2
+    results_before = (out / "results.csv").read_text()
+
+    second = sweep(cfg)
+    assert second["todo"] == 0 and second["rows"] == 0 and second["trained"] == 0
+    assert (out / "results.csv").read_text() == results_before
+    assert {p: os.path.getmtime(p) for p in run_files} == run_files
+
+
+def test_a_crashing_trial_is_recorded_with_its_error(tmp_path, monkeypatch):
+    import kippo.experiments.runner as runner
+
+    def boom(*a, **k):
+        raise RuntimeError("simulated crash")
+
+    monkeypatch.setattr(runner, "run_batch", boom)
+    spec = {"param_names": ["latent_dim"], "seeds": [1], "steps": 64, "overrides": dict(TINY),
+            "sweep_dir": str(tmp_path)}
+    row, _ = run_trial_env(spec, {"trial_id": "t1", "kind": "trial", "algo": "kippo", "params": {"latent_dim": 8}},
+                           ENV)
+    assert row["status"] == "error" and "simulated crash" in row["error"] and row["latent_dim"] == 8
+
+
+# ---------------------------------------------------------------- plans and search spaces
+
+def test_plans_of_ablate_and_grid_follow_the_thesis():
+    batches = ablate_plan(AblateConfig(env=(ENV,), seeds=(1, 2), steps=128, overrides=dict(TINY)))
+    assert [b[1] for b in batches] == ["ppo", "kippo_rec", "kippo_rec_latent", "kippo_rec_latent_state"]
+    weights = [(b[2].w_rec, b[2].w_pred_latent, b[2].w_pred_state) for b in batches[1:]]
+    assert weights == [(0.75, 0.0, 0.0), (0.75, 0.1, 0.0), (0.75, 0.1, 0.5)]
+    # InvertedPendulum's defaults are latent 32, horizon 3 (Tables 4.5/4.6): its pair is trained once
+    g = GridConfig(env=(ENV,), latent_dims=(16, 32, 48), horizons=(1, 3, 5, 10))
+    assert pairs(g, ENV) == [(16, 3), (32, 3), (48, 3), (32, 1), (32, 5), (32, 10)]
+    g.full = True
+    assert len(pairs(g, ENV)) == 12
+
+
+def test_thesis_space_and_a_deterministic_sampler():
+    space = normalise(THESIS_SPACE)
+    assert space["w_rec"]["choice"] == [round(0.05 * i, 10) for i in range(21)]
+    assert space["hidden_size"]["choice"] == [64, 128, 192, 256]
+    a, b = sample(space, 5, seed=3), sample(space, 12, seed=3)
+    assert b[:5] == a and len({json.dumps(p, sort_keys=True) for p in b}) == 12
+    assert sample(space, 5, seed=4) != a
+    assert trial_id("kippo", a[0]) == trial_id("kippo", dict(reversed(list(a[0].items()))))
+    assert trial_id("kippo", a[0]) != trial_id("kirpo", a[0])
+
+
+# ---------------------------------------------------------------- bad input
+
+def test_unknown_hyperparameter_in_a_search_space_is_a_clear_error_before_any_work(tmp_path, capsys):
+    bad = tmp_path / "space.yaml"
+    bad.write_text("latent_dim: [16, 32]\nlatnet_dim: [8]\n")
+    out = tmp_path / "sweep"
+    with pytest.raises(ExperimentError) as e:
+        sweep(SweepConfig(envs=(ENV,), space=str(bad), out=str(out), progress=False))
+    msg = str(e.value)
+    assert "latnet_dim" in msg and "known:" in msg and "latent_dim" in msg and "w_pred_state" in msg
+    assert not out.exists()  # nothing was started
+    assert cli_main(["sweep", "--envs", ENV, "--space", str(bad), "--out", str(out)]) == 2
+    assert "unknown hyperparameter" in capsys.readouterr().err
+
+
+def test_empty_or_missing_sweep_directory_is_a_clear_error(tmp_path, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(ExperimentError, match="holds no results.csv"):
+        analyze(AnalyzeConfig(sweep_dir=str(empty), progress=False))
+    (empty / "results.csv").write_text(",".join(result_columns(["horizon"])) + "\n")
+    with pytest.raises(ExperimentError, match="no results rows"):
+        analyze(AnalyzeConfig(sweep_dir=str(empty), progress=False))
+    assert cli_main(["analyze", str(tmp_path / "missing")]) == 2
+    assert "is not a directory" in capsys.readouterr().err
+
+
+def test_options_an_experiment_sets_itself_are_refused(tmp_path, capsys):
+    with pytest.raises(ExperimentError, match="--algo: set by kippo compare"):
+        compare(CompareConfig(env=(ENV,), out=str(tmp_path / "c"), overrides={"algo": "ppo"}, progress=False))
+    assert cli_main(["grid", "--env", ENV, "--out", str(tmp_path / "g"), "--latent-dim", "8"]) == 2
+    assert "use --latent-dims" in capsys.readouterr().err
+    assert cli_main(["compare", "--env", "CartPole-v1", "--out", str(tmp_path / "c")]) == 2
+    assert "Box action space" in capsys.readouterr().err
