@@ -276,7 +276,9 @@ def sweep(cfg: SweepConfig) -> dict:
     from rich.console import Console
     console = Console()
     if cfg.progress:
-        console.print(f"kippo sweep {sweep_dir}: {len(trials)} trials x {len(spec['envs'])} envs, "
+        n_trials = sum(t["kind"] == "trial" for t in trials)
+        console.print(f"kippo sweep {sweep_dir}: {n_trials} trials{' + the baseline' if cfg.baseline else ''} "
+                      f"x {len(spec['envs'])} envs, "
                       f"{n_rows} (trial, env) to run, {len(trials) * len(spec['envs']) - n_rows} done")
     if not todo:
         return summary
