@@ -71,10 +71,7 @@ def _bench(argv: list[str]) -> int:
 
 
 def _experiment_commands() -> dict:
-    try:
-        from kippo.experiments.cli import COMMANDS
-    except ImportError:  # the experiments package is optional until it lands
-        return {}
+    from kippo.experiments.cli import COMMANDS  # compare, ablate, grid, sweep, analyze
     return COMMANDS
 
 
