@@ -50,6 +50,7 @@ def runs(tmp_path_factory):
         "ip": _train(root / "ip", "InvertedPendulum-v4"),
         "ll": _train(root / "ll", "LunarLanderContinuous-v3"),
         "ip_ppo": _train(root / "ip_ppo", "InvertedPendulum-v4", algo="ppo"),
+        "hop": _train(root / "hop", "Hopper-v4"),
     }
 
 
@@ -284,14 +285,37 @@ def test_ppo_checkpoint_plays_without_latent_parts(runs):
         v.stop()
 
 
+def test_hopper_follow_and_ghost(runs):
+    """Locomotion: the scene follows the torso; obs = [qpos[1:], clipped qvel] is recognised, so
+    the predicted state is drawn as a ghost with the actual frame's root x."""
+    v = _viewer(runs["hop"], episodes=1, baselines=False)
+    try:
+        assert v.follow_body is not None and v.skip == 1 and v.ghost is not None
+        last = v.timeline.length - 1
+        v.timeline.set_frame(last)
+        _wait_frame(v, 0, last)
+        torso = v.robot.data.xpos[v.follow_body]
+        np.testing.assert_allclose(v.scene_root.position, [-torso[0], -torso[1], 0.0], atol=1e-9)
+        v.timeline.set_frame(0)
+        _wait_frame(v, 0, 0)
+        k = min(int(v.ghost_step.value), v.episodes[0].length)
+        assert v.ghost.frames[1].visible
+        # the ghost's root x is the actual one at t + k; its height comes from the prediction
+        np.testing.assert_allclose(v.ghost.data.qpos[0], v.episodes[0].qpos[min(k, last), 0])
+        assert not v.errors, v.errors[0]
+    finally:
+        v.stop()
+
+
 def test_saved_trajectories_and_analysis_panels(runs, tmp_path):
-    """--trajectories shows a saved rollout; the spectrum and error-vs-horizon panels (with the
-    EDMDc baseline) come from koopman_tools."""
+    """--trajectories shows a saved rollout; the spectrum and error-vs-horizon panels come from
+    koopman_tools (without the EDMDc baseline here: importing pykoopman alone takes 10-30 s on a
+    loaded CI machine; --baselines only adds names to the same koopman_tools call)."""
     import koopman_tools
 
     model = koopman_tools.load(runs["ip"])
     path = koopman_tools.collect(model, episodes=3, seed=7, progress=False).save(str(tmp_path / "traj.npz"))
-    v = _viewer(runs["ip"], trajectories=path)
+    v = _viewer(runs["ip"], trajectories=path, baselines=False)
     try:
         assert len(v.episodes) == 3 and v.episodes[0].seed == 7
         _wait(lambda: v.analysis_done or v.errors, 60, "the analysis panels")
@@ -389,5 +413,21 @@ def test_mujoco_scene_builds_every_geom_type():
         q, v = obs_to_qpos_qvel(obs[2], 1, qpos[2], m.nq)
         np.testing.assert_allclose(q, qpos[2])
         np.testing.assert_allclose(v, qvel[2])
+    finally:
+        s.stop()
+
+
+def test_error_chart_caps_a_diverging_baseline():
+    import viser
+
+    from viz.panels import add_error_chart
+
+    s = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    try:
+        h = np.arange(1, 6)
+        chart = add_error_chart(s.gui, h, {"learned": 0.1 * h, "persistence": 0.2 * h, "edmdc_rbf": 10.0 ** h}, "e")
+        labels = [se["label"] for se in chart.series]
+        assert labels[:3] == ["horizon", "learned", "persistence"] and labels[3].startswith("edmdc_rbf (capped at 30")
+        assert chart.data[3].max() == pytest.approx(30.0) and chart.scales["y"]["distr"] == 3
     finally:
         s.stop()

@@ -110,6 +110,15 @@ class Viewer:
                                  returns=[float(ep.rewards.sum()) for ep in self.episodes],
                                  seeds=[ep.seed for ep in self.episodes] if ep0.seed is not None else None)
 
+        self.follow_checkbox = None
+        if self.follow_body is not None:
+            with s.gui.add_folder("View"):
+                self.follow_checkbox = s.gui.add_checkbox("Follow agent", initial_value=True,
+                                                          hint="keep the agent centred: the scene moves under the camera")
+                self.follow_checkbox.on_update(lambda _: self._force.set())
+        if self.kind == "none":
+            s.gui.add_markdown(f"*{self.model.env_id} has no 3D scene here (neither MuJoCo nor Box2D): charts only.*")
+
         self.latent_view = None
         with s.gui.add_folder("Prediction"):
             if self.has_latent:
@@ -156,8 +165,8 @@ class Viewer:
         vertical field of view is 75 degrees). Returns the latent view's (centre, half-size)."""
         side = max(float(np.max(hi - lo)), 0.3)
         cz = float(0.5 * (lo[2] + hi[2]))
-        hs = 0.45 * side
-        lat = (float(lo[0]) - 0.35 * side - hs, 0.0, cz)
+        hs = 0.45 * min(max(float(hi[2] - lo[2]), 0.3), side)  # as tall as the agent (a Box2D frame: its height)
+        lat = (float(lo[0]) - 0.1 * side - 1.2 * hs, 0.0, cz)
         x0 = lat[0] - hs if self.has_latent else float(lo[0])
         z0, z1 = min(float(lo[2]), cz - hs), max(float(hi[2]), cz + hs)
         width, height = float(hi[0]) - x0, z1 - z0
@@ -260,7 +269,7 @@ class Viewer:
         if self.frames is not None:
             self.frames.stop()
         if self._analysis_thread is not None and self._analysis_thread.is_alive():
-            self._analysis_thread.join(timeout=10)
+            self._analysis_thread.join(timeout=2)  # a baseline fit may still run: it is a daemon thread
         self.server.stop()
 
     def wait(self) -> None:
@@ -295,9 +304,7 @@ class Viewer:
                 pred = vdata.predict_from(self.model, ep, t, int(self.horizon_slider.value))
             frame_img = None
             if self.frames is not None:
-                frame_img = self.frames.frame(e, t)
-                if frame_img is None:
-                    self._force.set()  # not rendered yet: come back
+                frame_img = self.frames.frame(e, t)  # None until replayed: on_ready redraws
             with self.server.atomic():
                 if self.robot is not None:
                     self._pose_mujoco(ep, t, pred)
@@ -314,8 +321,10 @@ class Viewer:
                 if self.pred_chart is not None:
                     self.pred_chart.update(pred)
                 if self.latent_view is not None:
-                    self.latent_view.set_visible(bool(self.latent_checkbox.value))
-                    self.latent_view.update(e, ep.latents, t, None if pred is None else pred.latents)
+                    shown = bool(self.latent_checkbox.value)
+                    self.latent_view.set_visible(shown)
+                    if shown:
+                        self.latent_view.update(e, ep.latents, t, None if pred is None else pred.latents)
             self.rendered_frames += 1
             self.last_rendered = (e, t)
             if self.first_frame_time is None:
@@ -324,9 +333,11 @@ class Viewer:
     def _pose_mujoco(self, ep, t: int, pred) -> None:
         T = ep.length
         self.robot.pose(ep.qpos[t], ep.qvel[t])
-        if self.follow_body is not None:
+        if self.follow_body is not None and self.follow_checkbox.value:
             p = self.robot.data.xpos[self.follow_body]
             self.scene_root.position = (-float(p[0]), -float(p[1]), 0.0)
+        elif self.follow_body is not None:
+            self.scene_root.position = (0.0, 0.0, 0.0)
         if self.ghost is None:
             return
         show = pred is not None and bool(self.ghost_checkbox.value)

@@ -41,7 +41,7 @@ class LatentView:
         txt = "latent PCA"
         if ratio is not None and len(ratio):
             txt += " (" + ", ".join(f"{100 * r:.0f}%" for r in ratio[:3]) + " var)"
-        server.scene.add_label(f"{root}/label", txt, position=(-hs, -hs, hs * 1.15))
+        server.scene.add_label(f"{root}/label", txt, position=(0.0, -hs, hs * 1.08), anchor="bottom-center")
         self.track = server.scene.add_line_segments(f"{root}/track", np.zeros((1, 2, 3), np.float32),
                                                     colors=(90, 140, 230), thickness=0.012)
         self.branch = server.scene.add_line_segments(f"{root}/branch", np.zeros((1, 2, 3), np.float32),

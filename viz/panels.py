@@ -25,14 +25,29 @@ def _series(label: str, stroke: str, dash: Optional[tuple] = None, scale: Option
     return s  # type: ignore[return-value]
 
 
-def add_error_chart(gui: viser.GuiApi, horizons: np.ndarray, curves: dict[str, np.ndarray], ylabel: str):
-    """Prediction error vs horizon, one line per model (learned, EDMDc, ...)."""
+def add_error_chart(gui: viser.GuiApi, horizons: np.ndarray, curves: dict[str, np.ndarray], ylabel: str,
+                    reference: tuple[str, ...] = ("learned", "persistence"), cap_factor: float = 30.0):
+    """Prediction error vs horizon, one line per model (learned, EDMDc, ...), log scale. A
+    baseline that blows up would squash the others: values above cap_factor x the largest
+    reference curve are drawn at that cap and the legend says so."""
     colors = [BLUE, ORANGE, GREEN, GREY]
-    data = (np.asarray(horizons, dtype=np.float64),) + tuple(np.asarray(v, dtype=np.float64) for v in curves.values())
+    curves = {k: np.asarray(v, dtype=np.float64) for k, v in curves.items()}
+    refs = [np.nanmax(curves[k]) for k in reference if k in curves and np.isfinite(curves[k]).any()]
+    labels = {k: k for k in curves}
+    if refs:
+        cap = cap_factor * max(refs)
+        for k, v in curves.items():
+            if np.nanmax(v) > cap:
+                curves[k] = np.minimum(v, cap)
+                labels[k] = f"{k} (capped at {cap:.3g})"
+    data = (np.asarray(horizons, dtype=np.float64),) + tuple(curves.values())
     series = (_series("horizon", GREY),) + tuple(
-        _series(k, colors[i % len(colors)], points=True) for i, k in enumerate(curves))
-    return gui.add_uplot(data, series, title="prediction error vs horizon", scales={"x": X_LINEAR},
-                         axes=({"label": "steps ahead"}, {"label": ylabel}), aspect=1.6)
+        _series(labels[k], colors[i % len(colors)], points=True) for i, k in enumerate(curves))
+    positive = all(np.all(v > 0) for v in curves.values())
+    scales = {"x": X_LINEAR, "y": {"distr": 3, "log": 10} if positive else {"auto": True}}
+    return gui.add_uplot(data, series, title="prediction error vs horizon" + (" (log)" if positive else ""),
+                         scales=scales, axes=({"label": "steps ahead"}, {"label": ylabel, "scale": "y", "size": 56}),
+                         aspect=1.4)
 
 
 class RewardChart:

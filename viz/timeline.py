@@ -3,7 +3,7 @@
 GUI callbacks only change the state and mark it dirty; the viewer's one render loop asks
 `tick()` for the frame to show and renders it. Setting a handle's `.value` from Python runs its
 callbacks again (viser calls them synchronously), so writes from here happen under `_syncing`
-and the callbacks ignore them.
+and the callbacks ignore events that come from Python (client_id None) while it is set.
 """
 
 from __future__ import annotations
@@ -56,16 +56,16 @@ class Timeline:
             self.loop_checkbox = gui.add_checkbox("Loop", initial_value=True)
 
         @self.slider.on_update
-        def _(_) -> None:
-            if self._syncing:
+        def _(event) -> None:
+            if self._syncing and event.client_id is None:  # our own write from _sync_gui
                 return
             with self._lock:
                 self.frame = int(self.slider.value)
                 self.dirty = True
 
         @self.ep_dropdown.on_update
-        def _(_) -> None:
-            if self._syncing:
+        def _(event) -> None:
+            if self._syncing and event.client_id is None:
                 return
             self.set_episode(self._ep_labels.index(self.ep_dropdown.value))
 
