@@ -130,7 +130,7 @@ class Viewer:
                                                    initial_value=self.horizon, disabled=self.ghost is None)
                 self.latent_checkbox = s.gui.add_checkbox("Latent view", initial_value=True)
                 note = ("ghost: magenta, the model's prediction of step t+k decoded to qpos/qvel "
-                        "(root x from the actual frame)" if self.ghost is not None else
+                        "(the root coordinates the observation omits, e.g. x, from the actual frame)" if self.ghost is not None else
                         "no ghost: " + ("this env is not a MuJoCo scene" if self.kind != "mujoco" else
                                         "the observation is not [qpos[skip:], qvel]"))
                 s.gui.add_markdown(f"<small>{note}</small>")

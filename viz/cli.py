@@ -69,6 +69,8 @@ def view(argv: list[str]) -> int:
     except (CheckpointError, ViewError, EnvError) as e:
         print(f"kippo view: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # during the rollout
+        return 130
     moved = f" (port {cfg.port} was busy)" if viewer.port != cfg.port else ""
     n = len(viewer.episodes)
     print(f"kippo view: {viewer.model.env_id}, {n} episode{'s' * (n != 1)}, ready in "
