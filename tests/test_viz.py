@@ -203,6 +203,9 @@ def test_box2d_viewer_in_browser(runs, browser):
     port = v.port
     try:
         assert v.kind == "frames" and v.robot is None
+        import viser.transforms as vtf
+        R = vtf.SO3(np.asarray(v.image.wxyz))  # upright (checked by eye: viser puts row 0 at local -y)
+        np.testing.assert_allclose(R.apply(np.array([0.0, -1.0, 0.0])), [0, 0, 1], atol=1e-9)
         _wait(lambda: v.frames.ready(0), 30, "the replayed Box2D frames")
         assert v.frames.mismatch[0] is None, f"replay diverged from the recording at step {v.frames.mismatch[0]}"
         page, external = _open(browser, v.url)

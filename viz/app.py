@@ -213,10 +213,11 @@ class Viewer:
                                     on_ready=lambda e: self._force.set())
         self._image_w, self._image_h = 6.0, 4.0
         placeholder = np.full((40, 60, 3), 235, dtype=np.uint8)
-        # The image lies in its local xy plane; +90 deg about x stands it up, facing -y.
+        # viser draws an image in its local xy plane with the top row towards local -y, seen from
+        # local -z: -90 deg about x stands it upright (top up, +z) facing a camera at -y.
         c = np.cos(np.pi / 4)
         self.image = s.scene.add_image("/frame", placeholder, render_width=self._image_w, render_height=self._image_h,
-                                       wxyz=(c, c, 0.0, 0.0), position=(0.0, 0.0, self._image_h / 2),
+                                       wxyz=(c, -c, 0.0, 0.0), position=(0.0, 0.0, self._image_h / 2),
                                        format="jpeg", cast_shadow=False, receive_shadow=False)
         self._image_key: Optional[tuple[int, int]] = None
         self._image_size_set = False
