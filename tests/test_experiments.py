@@ -11,6 +11,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from kippo.metrics import read_metrics
+
 from kippo import checkpoint as ckpt_mod
 from kippo.cli import main as cli_main
 from kippo.experiments.ablate import AblateConfig
@@ -137,6 +139,15 @@ def test_tiny_compare_writes_table_and_plot_and_a_rerun_trains_nothing(tmp_path,
     assert {r: os.path.getmtime(os.path.join(r, "metrics.csv")) for r in runs["run_dir"]} == mtimes
     assert pd.read_csv(out / "compare.csv")["final_ewma_mean"].tolist() == pytest.approx(
         table["final_ewma_mean"].tolist())
+
+    # --report-only reads the runs as they are, here at the first iteration (64 steps): no training
+    early = compare(CompareConfig(env=(ENV,), seeds=(1, 2), algos=("ppo", "kippo"), out=str(out), progress=False,
+                                  overrides=dict(TINY), report_only=True, at_step=64))
+    assert [r.status for b in early["results"] for r in b.runs] == ["read"] * 4
+    assert pd.read_csv(out / "compare.csv")["steps"].tolist() == [64, 64]
+    first = [float(read_metrics(r).ewma_return.iloc[0]) for r in runs["run_dir"][runs["algo"] == "kippo"]]
+    assert pd.read_csv(out / "compare.csv")["final_ewma_mean"].iloc[1] == pytest.approx(np.mean(first), rel=1e-4)
+    assert {r: os.path.getmtime(os.path.join(r, "metrics.csv")) for r in runs["run_dir"]} == mtimes
 
 
 def test_an_interrupted_batch_resumes_and_a_changed_plan_is_refused(tmp_path):

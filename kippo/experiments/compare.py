@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Optional
 
 from kippo.experiments.common import PASS_THROUGH, ExperimentOptions, env_dir, parse, validate_options
-from kippo.experiments.runner import ExperimentError, Reporter, make_config
+from kippo.experiments.runner import ExperimentError, Reporter, make_config, read_batch
 from kippo.experiments.tables import METHOD_NAMES, compare_markdown, summary_row, write_outputs
 
 Algo = Literal["ppo", "rpo", "kippo", "kirpo"]
@@ -20,6 +20,10 @@ class CompareConfig(ExperimentOptions):
     """methods, the first is the baseline (e.g. --algos ppo kippo rpo kirpo)"""
     out: str = "runs/compare"
     """output directory: compare.csv / compare.md (Table 4.3), curves.png (Figure 4.2), runs/"""
+    report_only: bool = False
+    """write the table and figure from the runs as they are now (no training), e.g. for runs still going"""
+    at_step: Optional[int] = None
+    """with --report-only: read every run at the last iteration at or before this step (same step for all)"""
 
 
 DESCRIPTION = ("PPO vs KIPPO (vs RPO / KIRPO) over the same seeds: Table 4.3 (mean and std of the final "
@@ -40,9 +44,13 @@ def compare(cfg: CompareConfig) -> dict:
             for env_id in cfg.env for algo in cfg.algos]
     os.makedirs(cfg.out, exist_ok=True)
     results, rows, curves = [], [], {}
-    with Reporter("kippo compare", len(plan), cfg.progress) as rep:
-        for env_id, algo, tc in plan:
-            results.append(rep.run(tc, os.path.join(env_dir(cfg.out, env_id), algo), f"{env_id} {algo}"))
+    if cfg.report_only:
+        results = [read_batch(tc, os.path.join(env_dir(cfg.out, env_id), algo), f"{env_id} {algo}", cfg.at_step)
+                   for env_id, algo, tc in plan]
+    else:
+        with Reporter("kippo compare", len(plan), cfg.progress) as rep:
+            for env_id, algo, tc in plan:
+                results.append(rep.run(tc, os.path.join(env_dir(cfg.out, env_id), algo), f"{env_id} {algo}"))
     for env_id in cfg.env:
         batch = [r for r in results if r.env_id == env_id]
         for r in batch:

@@ -92,7 +92,8 @@ class SeedRun:
     final_ewma: float
     cte: float
     wall_s: float
-    status: str  # "trained" | "resumed" | "skipped"
+    status: str  # "trained" | "resumed" | "skipped" | "read"
+    global_step: int = 0  # the step its numbers were read at
 
 
 @dataclass
@@ -101,6 +102,7 @@ class BatchResult:
     label: str
     cfg: TrainConfig
     runs: list[SeedRun] = field(default_factory=list)
+    at_step: Optional[int] = None  # curves end here (report-only reads of runs still going)
 
     @property
     def trained(self) -> bool:
@@ -125,6 +127,8 @@ class BatchResult:
         frames = []
         for r in self.runs:
             m = read_metrics(r.run_dir)[["global_step", "ewma_return"]].copy()
+            if self.at_step is not None:
+                m = m[m.global_step <= self.at_step]
             m["seed"] = r.seed
             frames.append(m)
         return pd.concat(frames, ignore_index=True)
@@ -175,6 +179,15 @@ def planned_iterations(cfg: TrainConfig) -> int:
     return dataclasses.replace(cfg).resolve().num_iterations
 
 
+def read_batch(cfg: TrainConfig, base_dir: str, label: str = "", at_step: Optional[int] = None) -> BatchResult:
+    """The seeds of `cfg` as they are in base_dir (no training), read at `at_step` (default: the
+    last iteration each run reached); cfg.total_timesteps becomes the step the runs were read at."""
+    runs = [_read_run(seed_dir(base_dir, s), s, "read", at_step) for s in cfg.trial_seeds]
+    steps = min(r.global_step for r in runs)
+    return BatchResult(env_id=cfg.env_id, label=label, cfg=dataclasses.replace(cfg, total_timesteps=steps),
+                       runs=runs, at_step=at_step)
+
+
 def run_batch(cfg: TrainConfig, base_dir: str, label: str = "",
               callback: Optional[Callable[[int, list[dict]], None]] = None) -> BatchResult:
     """Train the seeds of `cfg` into base_dir/s<seed>, continuing what a previous call left:
@@ -211,14 +224,17 @@ def run_batch(cfg: TrainConfig, base_dir: str, label: str = "",
     return out
 
 
-def _read_run(run_dir: str, seed: int, status: str) -> SeedRun:
+def _read_run(run_dir: str, seed: int, status: str, at_step: Optional[int] = None) -> SeedRun:
+    """A run's final numbers: its last metrics row, or the last one at or before `at_step`."""
     from kippo.metrics import read_metrics
     m = read_metrics(run_dir)
+    if at_step is not None:
+        m = m[m.global_step <= at_step]
     if len(m) == 0:
-        raise ExperimentError(f"{run_dir!r}: metrics.csv has no rows")
+        raise ExperimentError(f"{run_dir!r}: metrics.csv has no rows" + (f" up to step {at_step}" if at_step else ""))
     last = m.iloc[-1]
     return SeedRun(seed=seed, run_dir=run_dir, final_ewma=_f(last["ewma_return"]), cte=_f(last["cte"]),
-                   wall_s=_f(last["time_s"]), status=status)
+                   wall_s=_f(last["time_s"]), status=status, global_step=int(last["global_step"]))
 
 
 def _f(x) -> float:
