@@ -3,6 +3,7 @@ Run `uv run python notebooks/make_notebooks.py` after editing; git stores the .i
 
 from __future__ import annotations
 
+import hashlib
 import os
 import sys
 
@@ -68,8 +69,441 @@ m.tail()"""),
 ])
 
 
+
+notebook("02_audit_latent_dynamics.ipynb", [
+    ("md", """# 02 · Audit a checkpoint's latent dynamics
+
+KIPPO learns, next to the policy, a linear latent model of the environment:
+
+$$y_t = \\phi_x(x_t), \\qquad y_{t+1} \\approx K\\, y_t + B\\, \\phi_u(u_t), \\qquad \\hat x_t = \\phi_x^{-1}(y_t).$$
+
+This notebook audits that model with `koopman_tools`, in the order a reviewer would ask:
+
+1. **Spectrum** of $K$: does the latent model predict growth, decay or oscillation?
+2. **Latent trajectories**: what the encoder does with real rollouts (3D PCA).
+3. **Multi-step prediction**: error vs horizon of the learned model against DMDc / EDMDc baselines.
+4. **Control**: is $(K, B)$ controllable, and does an LQR designed on it balance the real system?
+
+`CHECKPOINT` is the one input: a KIPPO / KIRPO run directory or its `checkpoints/latest.pt` (a PPO
+checkpoint has no latent model to audit). If it does not exist, the notebook first trains a short
+KIPPO run on `InvertedPendulum-v4` there (32k steps: 2-4 minutes on 2 CPU cores; the rest of the
+notebook takes under a minute). `kippo inspect CHECKPOINT --out DIR` writes the same analyses as an
+HTML report; this notebook shows the steps one by one."""),
+    ("code", """import os
+CHECKPOINT = os.environ.get("KIPPO_NB_CHECKPOINT", "runs/notebook_audit")
+TRAIN_STEPS = int(os.environ.get("KIPPO_NB_STEPS", "32768"))  # only used to train a missing CHECKPOINT
+EPISODES = int(os.environ.get("KIPPO_NB_EPISODES", "10"))      # rollouts for the analyses and for control
+H_MAX = int(os.environ.get("KIPPO_NB_H_MAX", "20"))            # longest prediction horizon, in agent steps"""),
+    ("code", """%matplotlib inline
+import tempfile
+import warnings
+from IPython.display import Image, display
+from kippo import checkpoint
+
+import gymnasium  # noqa: F401  (first: importing it installs gymnasium's own warning filters)
+warnings.filterwarnings("ignore", message=".*is out of date.*")  # the -v4 MuJoCo envs have a v5
+warnings.filterwarnings("ignore", message="pkg_resources is deprecated")  # pykoopman's import
+figures = tempfile.TemporaryDirectory(prefix="kippo_audit_")  # koopman_tools' plots write PNGs (for kippo inspect)
+FIG_DIR = figures.name  # displayed inline below; removed when the kernel stops
+
+ckpt_file = CHECKPOINT if CHECKPOINT.endswith(".pt") else checkpoint.checkpoint_path(CHECKPOINT)
+if not os.path.exists(ckpt_file):
+    if CHECKPOINT.endswith(".pt"):
+        raise FileNotFoundError(f"{CHECKPOINT}: no such checkpoint; give a run directory to train one here")
+    from kippo.config import TrainConfig
+    from kippo.trainer import train
+    small = TRAIN_STEPS < 2048  # the test suite runs this notebook on a tiny budget
+    cfg = TrainConfig(env_id="InvertedPendulum-v4", algo="kippo", total_timesteps=TRAIN_STEPS,
+                      run_dir=CHECKPOINT, progress=False,
+                      **(dict(num_steps=64, num_minibatches=4, update_epochs=2, hidden_size=32, latent_dim=8,
+                              track_tensorboard=False) if small else {}))
+    results = train(cfg)
+    print(f"trained {TRAIN_STEPS} steps: final EWMA {results[0].final_ewma}, CTE {results[0].cte}")
+print("checkpoint:", ckpt_file)"""),
+    ("md", """## Load
+
+`koopman_tools.load` reads the checkpoint once: the policy, the latent model, $K$ and $B$ as
+float64 arrays, and the observation statistics saved at training time, kept frozen (every
+analysis below sees exactly the inputs the policy saw)."""),
+    ("code", """import numpy as np
+import pandas as pd
+import koopman_tools as kt
+
+model = kt.load(CHECKPOINT)
+print(model.name)
+print(f"dt = {model.dt} s, obs dim {model.obs_dim}, action dim {model.act_dim}, "
+      f"latent dim {model.latent_dim}, latent action dim {model.latent_action_dim}, "
+      f"trained on {model.config['horizon']}-step predictions")"""),
+    ("md", """## 1 · Eigenvalues of K
+
+$K$ is a discrete-time operator (one agent step of `dt` seconds), so each eigenvalue $\\lambda$ says
+what one latent mode does per step: $|\\lambda| < 1$ decays, $|\\lambda| = 1$ persists,
+$|\\lambda| > 1$ **grows**, and the angle of $\\lambda$ is its oscillation per step
+(frequency $|\\arg\\lambda| / (2\\pi\\,dt)$ Hz).
+
+* **Healthy:** every eigenvalue on or inside the unit circle, most well inside (fast-decaying
+  modes), a few close to 1 (slow modes: positions, slowly varying quantities), complex pairs at
+  plausible frequencies.
+* **Suspicious:** eigenvalues outside the circle mean the latent model predicts exponential
+  growth — open-loop predictions blow up with the horizon (a mode with $|\\lambda| = 1.1$ grows
+  $1.1^{20} \\approx 6.7\\times$ in 20 steps). One eigenvalue just above 1 can be physics (the upright
+  pendulum *is* unstable without control); several, or far outside, are a badly trained model.
+  Many eigenvalues near 0 are latent dimensions the model does not use; eigenvalues on the
+  negative real axis flip sign every step (an oscillation at the Nyquist frequency), rarely
+  physical.
+
+The line `SPECTRAL_RADIUS = ...` (the largest $|\\lambda|$, full precision) is for scripts that read
+this notebook's output."""),
+    ("code", """spec = kt.spectrum(model)
+print(f"SPECTRAL_RADIUS = {spec.spectral_radius!r}")
+print(f"{spec.n_outside_unit_circle} of {len(spec.eigenvalues)} eigenvalues outside the unit circle "
+      f"({'stable' if spec.stable else 'UNSTABLE'} latent dynamics)")
+display(Image(kt.plot_spectrum(spec, os.path.join(FIG_DIR, "spectrum.png"), f"eigenvalues of K ({model.env_id})")))
+pd.DataFrame({"Re λ": spec.eigenvalues.real, "Im λ": spec.eigenvalues.imag, "|λ|": spec.magnitude,
+              "f (Hz)": spec.frequency_hz, "damping ζ": spec.damping_ratio}).head(10)"""),
+    ("md", """## 2 · Latent trajectories
+
+`collect` rolls out the saved (deterministic) policy and encodes every observation,
+$y_t = \\phi_x(x_t)$. The latent space has many dimensions; its first three principal axes usually
+carry most of the variance (printed below). Look for smooth, repeatable curves: episodes from
+similar starts should follow similar paths. A tangled cloud or jumps between consecutive steps
+mean the encoder is not giving the linear model an easy state to propagate. The plot is
+interactive when `plotly` is installed (`uv pip install plotly`), otherwise a matplotlib 3D view."""),
+    ("code", """traj = kt.collect(model, episodes=EPISODES, seed=0, progress=False)
+print(f"{traj.n_episodes} episodes, {len(traj)} transitions; policy return "
+      f"{traj.episode_returns.mean():.1f} ± {traj.episode_returns.std():.1f}, lengths {traj.episode_lengths.tolist()}")
+pca = kt.latent_pca(traj.latents, n=3)
+print("explained variance ratio of the first principal axes:", np.round(pca.explained_variance_ratio, 3))
+coords = np.zeros((len(traj), 3))
+coords[:, :pca.coords.shape[1]] = pca.coords  # pad when the latent space has fewer than 3 dimensions"""),
+    ("code", """from matplotlib.figure import Figure
+try:
+    import plotly.graph_objects as go
+except ImportError:
+    go = None
+
+if go is not None:
+    fig = go.Figure()
+    for e in range(traj.n_episodes):
+        r = traj.episode == e
+        fig.add_trace(go.Scatter3d(x=coords[r, 0], y=coords[r, 1], z=coords[r, 2], mode="lines",
+                                   name=f"episode {e}", line=dict(width=3)))
+    starts = traj.step == 0
+    fig.add_trace(go.Scatter3d(x=coords[starts, 0], y=coords[starts, 1], z=coords[starts, 2], mode="markers",
+                               name="starts", marker=dict(size=4, color="black")))
+    fig.update_layout(scene=dict(xaxis_title="PC1", yaxis_title="PC2", zaxis_title="PC3"), height=600,
+                      title="latent trajectories (first three principal axes)")
+    fig.show()
+else:  # matplotlib's object API: koopman_tools' plots switch pyplot to the Agg backend
+    fig = Figure(figsize=(7, 6))
+    ax = fig.add_subplot(projection="3d")
+    for e in range(traj.n_episodes):
+        r = traj.episode == e
+        ax.plot(coords[r, 0], coords[r, 1], coords[r, 2], lw=1, alpha=0.8)
+    starts = traj.step == 0
+    ax.scatter(coords[starts, 0], coords[starts, 1], coords[starts, 2], color="k", s=12, label="episode starts")
+    ax.set(xlabel="PC1", ylabel="PC2", zlabel="PC3", title="latent trajectories (first three principal axes)")
+    ax.legend()
+    display(fig)"""),
+    ("md", """## 3 · Multi-step prediction vs DMDc / EDMDc
+
+From real states $x_t$ of held-out episodes and the actions actually applied, each model predicts
+$k = 1 \\dots H_{max}$ steps ahead open loop; $e(k)$ is the mean absolute error of $\\hat x_{t+k}$ in
+normalised-observation space and CTE$(H)$ the thesis' cumulative error (Eq. 4.2). The first 70% of
+the episodes fit the baselines, the rest score every model; windows never cross an episode end.
+
+* **persistence** ($\\hat x_k = x_0$) is the floor: a model that does not beat it has learned nothing.
+* **EDMDc (Identity)** is the natural linear baseline: it is the same structure as the learned
+  model — $z_{k+1} = A z_k + B u_k$ — with the encoder replaced by the identity, fitted by least
+  squares on the same data. Beating it is what the nonlinear encoder/decoder has to earn. (DMDc at
+  full rank is the same model; the dashes keep the coinciding curves visible.)
+* **EDMDc (RBF, poly2)** lift the state with fixed nonlinear dictionaries: a learned encoder should
+  do at least as well as a hand-picked one.
+
+An error that grows with the horizon is expected — errors compound — but how it grows matters:
+linear-ish growth that flattens is a usable model; exponential growth (a straight line rising on
+the log axis) means unstable modes (see the spectrum) amplify every error; a curve that beats the
+baselines at $k = 1$ and loses to them later has learned the one-step map but not the dynamics.
+The trainer fits the latent model on predictions up to its `horizon` (printed above): a kink in
+the learned curve at $k$ = horizon marks the end of what it was trained for.
+
+The data matter too: a policy that balances well barely moves the state, so persistence is hard to
+beat and a linear fit of near-equilibrium data is almost exact (tiny baseline errors). Sampled
+actions (`kt.collect(model, deterministic=False)`) excite more of the dynamics."""),
+    ("code", """import time
+t0 = time.perf_counter()
+import pykoopman  # noqa: F401  (the baselines' library; the first import takes ~10 s)
+print(f"pykoopman imported in {time.perf_counter() - t0:.1f} s")
+report, fitted = kt.evaluate_predictions(model, traj, h_max=H_MAX, seed=0)
+for note in report.notes:
+    print("note:", note)
+display(Image(kt.plot_errors(report, os.path.join(FIG_DIR, "errors.png"), model.name)))
+pd.DataFrame(report.table()).T"""),
+    ("md", """The baselines' own spectra, next to $K$'s: a linear model of the observation with eigenvalues
+outside the unit circle says the *data* (under this policy, with this `dt`) look unstable; if only
+$K$ has them, the learned model added the growth."""),
+    ("code", """radii = {"learned K": spec.spectral_radius}
+radii.update({name: float(np.abs(b.eigenvalues).max()) for name, b in fitted.items() if hasattr(b, "eigenvalues")})
+pd.Series(radii, name="spectral radius").to_frame()"""),
+    ("md", """## 4 · Controllability and LQR on (K, B)
+
+If $(K, B)$ is a faithful model, a controller designed on it should work on the real system.
+
+**Controllability** asks whether the latent input $B v$ can steer every latent direction: rank of
+$[B, KB, \\dots, K^{n-1}B]$ equal to $n$. A lower rank means some modes cannot be moved by any
+input; the PBH test names them. If an uncontrollable mode decays on its own ($|\\lambda| < 1$) the
+pair is still **stabilisable** and an LQR exists; an uncontrollable mode on or outside the circle
+makes LQR impossible (`NotStabilisableError`). Note $B$ is $L \\times L_u$ with $L_u = L$ by default,
+so $(K, B)$ is usually controllable in the latent space — the real bottleneck is that the latent
+input $\\phi_u(u)$ only spans an `act_dim`-dimensional set.
+
+`kt.lqr` solves the discrete-time LQR ($Q = I$, $R = I$) for $v = -G y$; the closed-loop
+eigenvalues $K - BG$ must lie inside the unit circle."""),
+    ("code", """ctrb = kt.controllability(model)
+print(f"controllability rank {ctrb.rank} of {ctrb.n} ({'controllable' if ctrb.controllable else 'NOT controllable'}), "
+      f"stabilisable: {ctrb.stabilisable}, uncontrollable modes: {len(ctrb.uncontrollable_modes)}")
+try:
+    design = kt.lqr(model)
+    cl = np.abs(design.closed_loop_eigenvalues).max()
+    print(f"LQR on (K, B): |G| = {np.linalg.norm(design.gain):.3g}, closed-loop spectral radius {cl:.4f} "
+          f"(open loop {spec.spectral_radius:.4f})")
+except kt.NotStabilisableError as e:
+    design = None
+    print("no LQR:", e)"""),
+    ("md", """### Closed loop in the real environment
+
+`run_controller` runs a latent LQR controller and the trained policy on the same episode seeds.
+The controller encodes each observation, regulates $y$ toward $y^* = \\phi_x(x^*)$ ($x^*$ the zero
+raw state: upright and centred) and turns the latent command into an action through
+$\\phi_u(u) \\approx \\phi_u(0) + J u$, $J = \\partial\\phi_u / \\partial u$ at $u = 0$:
+
+* `design="latent"`: the LQR on $(K, B)$ above, the action by least squares from $v$;
+* `design="action"` (the default of `kippo inspect`): an LQR on $(K, BJ)$ directly over the action,
+  optimal for the latent inputs $\\phi_u$ can actually produce.
+
+A controller that balances as long as the policy (returns close to the policy's) says the latent
+model is control-grade; one that fails within a few steps says it predicts well only along the
+policy's own trajectories."""),
+    ("code", """rows, reports = {}, {}
+for how in ("latent", "action"):
+    try:
+        reports[how] = kt.run_controller(model, episodes=EPISODES, seed=0, design=how,
+                                         policy_report=next(iter(reports.values()), None))
+    except kt.NotStabilisableError as e:
+        print(f"design={how}: not stabilisable: {e}")
+        continue
+    r = reports[how]
+    rows[f"latent LQR (design={how})"] = {"return mean": r.controller_returns.mean(), "return std": r.controller_returns.std(),
+                                           "length mean": r.controller_lengths.mean()}
+if reports:
+    r = next(iter(reports.values()))
+    rows["trained policy"] = {"return mean": r.policy_returns.mean(), "return std": r.policy_returns.std(),
+                              "length mean": r.policy_lengths.mean()}
+pd.DataFrame(rows).T"""),
+    ("code", """if reports:
+    fig = Figure(figsize=(8, 3.5))
+    ax = fig.subplots()
+    first = next(iter(reports.values()))
+    curves = [(f"LQR design={k}", r.controller_obs_norms) for k, r in reports.items()]
+    for j, (label, norms) in enumerate(curves + [("trained policy", first.policy_obs_norms)]):
+        for i, n in enumerate(norms[:3]):
+            ax.semilogy(n, color=f"C{j}", alpha=0.8, label=label if i == 0 else None)
+    ax.set(xlabel="step", ylabel="|x_raw − x*|", title="distance to the target state (first episodes)")
+    ax.grid(alpha=0.3); ax.legend(fontsize=8)
+    display(fig)"""),
+    ("md", """## Next
+
+* `kippo inspect CHECKPOINT --out DIR` runs all of this (plus an LQR on the EDMDc-Identity fit as a
+  reference controller) and writes `report.html`, `summary.json` and `trajectories.npz`.
+* Compare checkpoints of one run over training, or KIPPO settings (latent dimension, horizon,
+  loss weights) with `kippo grid` / `kippo sweep` — notebook 03 analyses a sweep."""),
+])
+
+
+notebook("03_sweep_analysis.ipynb", [
+    ("md", """# 03 · Analyse a hyperparameter sweep
+
+`kippo sweep` trains KIPPO configurations sampled from a search space (thesis Table 4.8: latent
+dimension, horizon, layers, neurons and the three loss weights) on several environments, plus the
+PPO baseline, and writes one row per (trial, environment) to `SWEEP_DIR/results.csv`.
+`kippo analyze SWEEP_DIR` turns that into the thesis' Section 4.3: each trial standardised against
+the baseline, random-forest importance of each hyperparameter, box plots and contour plots. This
+notebook runs the same analysis step by step with the `kippo.experiments.analysis` functions.
+
+`SWEEP_DIR` is the one input: the `--out` of a `kippo sweep`.
+
+**If `SWEEP_DIR` holds no results.csv, the notebook writes a *synthetic* sweep there** — results.csv and
+sweep.json in the sweep's format, with numbers made up from a formula shown below, not trained.
+A real sweep trains every trial on every environment with several seeds (the thesis: 300 trials ×
+6 environments × 4 seeds, days of CPU time; even a toy sweep takes minutes), far too slow for a
+notebook default. The synthetic results have a known, planted structure, so you can check that the
+analysis recovers it. To analyse real results, point `SWEEP_DIR` at a sweep directory
+(environment variable `KIPPO_NB_SWEEP_DIR`), e.g. after
+
+```
+kippo sweep --envs InvertedPendulum-v4 --num-samples 20 --seeds 1 2 --steps 50000 --out runs/my_sweep
+```"""),
+    ("code", """import os
+SWEEP_DIR = os.environ.get("KIPPO_NB_SWEEP_DIR", "runs/notebook_sweep_synthetic")
+N_TRIALS = int(os.environ.get("KIPPO_NB_TRIALS", "120"))  # only used to synthesise a missing SWEEP_DIR
+N_TREES = int(os.environ.get("KIPPO_NB_TREES", "500"))    # random-forest size (kippo analyze --n-estimators)"""),
+    ("md", """## The sweep format (and the synthetic default)
+
+`results.csv` has one row per (trial, env): `trial_id`, `kind` (`trial` or `baseline`), `algo`,
+`env`, `status` (`ok` / `error`), one column per hyperparameter, then the final EWMA return's mean
+and std over the seeds (`final_ewma_mean`, `final_ewma_std`), the CTE, wall time, seeds, steps,
+`finished_at` and `error`. `sweep.json` records the search space and the hyperparameter names.
+
+The cell below writes that format only when `SWEEP_DIR` holds no results.csv, with the sweep's own
+writer (`ResultsFile`), sampler and trial ids. The planted truth: the standardised mean return rises
+with the state-prediction weight ω3, falls with the horizon, and peaks when ω1 ≈ ω2 (an
+interaction); the layers and neurons do nothing; a few trials "diverged" (status `error`).
+Its `sweep.json` names the method `kippo (synthetic)`, so `kippo sweep` refuses to continue it as a
+real sweep."""),
+    ("code", """import json
+import numpy as np
+from kippo.experiments.space import load_space, sample, trial_id
+from kippo.experiments.sweep import ResultsFile, result_columns, results_path
+
+# made-up PPO baselines: (mean, std over seeds) of the final EWMA return
+SYNTHETIC_BASELINES = {"InvertedPendulum-v4": (850.0, 120.0), "Hopper-v4": (1600.0, 350.0)}
+
+
+def planted(p: dict) -> tuple[float, float]:
+    \"\"\"The synthetic truth (a real sweep has no formula): standardised mean and std of a trial.\"\"\"
+    z_mean = 1.5 * p["w_pred_state"] - 0.1 * p["horizon"] - 2.0 * (p["w_rec"] - p["w_pred_latent"]) ** 2 + 0.3
+    z_std = np.exp(0.6 * p["horizon"] / 10 - 0.4 * p["w_pred_state"])
+    return z_mean, z_std
+
+
+def synthesise_sweep(sweep_dir: str, n_trials: int, seed: int = 0) -> None:
+    rng = np.random.default_rng(seed)
+    space = load_space(None)  # thesis Table 4.8
+    params = list(space)
+    os.makedirs(sweep_dir, exist_ok=True)
+    with open(os.path.join(sweep_dir, "sweep.json"), "w") as f:
+        json.dump({"synthetic": True, "algo": "kippo (synthetic)", "baseline_algo": "ppo", "space": space,
+                   "param_names": params, "envs": list(SYNTHETIC_BASELINES), "seeds": [1, 2, 3, 4],
+                   "steps": None, "seed": seed, "overrides": {}, "sweep_dir": os.path.abspath(sweep_dir)}, f, indent=2)
+    out = ResultsFile(results_path(sweep_dir), result_columns(params))
+    common = {"seeds": "1 2 3 4", "steps": 1_000_000, "finished_at": "synthetic"}
+    for env, (mu, sigma) in SYNTHETIC_BASELINES.items():
+        out.append({"trial_id": trial_id("ppo", {}), "kind": "baseline", "algo": "ppo", "env": env, "status": "ok",
+                    "final_ewma_mean": mu, "final_ewma_std": sigma, **common})
+    for i, p in enumerate(sample(space, n_trials, seed)):
+        z_mean, z_std = planted(p)
+        for env, (mu, sigma) in SYNTHETIC_BASELINES.items():
+            row = {"trial_id": trial_id("kippo", p), "kind": "trial", "algo": "kippo", "env": env, **p, **common}
+            if i % 25 == 7:  # a few failed trials: the analysis leaves them out
+                row.update(status="error", error="DivergenceError: a loss became NaN (synthetic)")
+            else:
+                row.update(status="ok", final_ewma_mean=mu + sigma * (z_mean + rng.normal(0, 0.25)),
+                           final_ewma_std=sigma * z_std * np.exp(rng.normal(0, 0.15)),
+                           cte_mean=0.05 + 0.02 * p["horizon"] * rng.uniform(0.5, 1.5), cte_std=0.01,
+                           wall_s=rng.uniform(3000, 6000))
+            out.append(row)
+
+
+if not os.path.exists(results_path(SWEEP_DIR)):
+    synthesise_sweep(SWEEP_DIR, N_TRIALS)
+    print(f"wrote a SYNTHETIC sweep ({N_TRIALS} trials, {len(SYNTHETIC_BASELINES)} envs) to {SWEEP_DIR}")
+print("sweep:", os.path.abspath(SWEEP_DIR))"""),
+    ("md", """## Load
+
+`load_sweep` reads the last row per (trial, env) of results.csv (a continued sweep may have
+appended a row twice) and the hyperparameter names from sweep.json."""),
+    ("code", """import pandas as pd
+from kippo.experiments.analysis import AnalyzeConfig, analyze, baseline_table, load_sweep, standardise
+from kippo.experiments.plots import ordered
+
+df, params = load_sweep(SWEEP_DIR)
+params = ordered(params)  # the thesis' order (Table 4.8), as kippo analyze lists them
+trials = df[df["kind"] != "baseline"]
+print(f"{trials['trial_id'].nunique()} trials (+ baseline) x {df['env'].nunique()} envs; "
+      f"hyperparameters: {', '.join(params)}")
+print(df.groupby(["kind", "status"]).size().to_string())
+df.head()"""),
+    ("md", """## Standardise against the baseline
+
+Environments have different return scales, so each trial is measured in units of the baseline's
+spread on that environment, from the baseline's mean $\\mu_b$ and std $\\sigma_b$ over seeds:
+
+$$z_{mean} = \\frac{\\text{mean} - \\mu_b}{\\sigma_b} \\quad (0 = \\text{baseline}, > 0 \\text{ better}), \\qquad
+z_{std} = \\frac{\\text{std}}{\\sigma_b} \\quad (1 = \\text{baseline}, < 1 \\text{ less variable}),$$
+
+then averaged over the environments. Only trials with an `ok` row on every environment enter.
+The baseline comes from the sweep's own baseline trial, or from `--baseline CSV` (`baseline=` in
+`AnalyzeConfig`, e.g. the `compare.csv` of `kippo compare`)."""),
+    ("code", """from kippo.experiments.space import THESIS_SPACE
+
+# contour plots: the thesis' 13 pairs when the sweep searched Table 4.8's space, else every pair
+PAIRS = "thesis" if set(THESIS_SPACE) <= set(params) else "all"
+cfg = AnalyzeConfig(SWEEP_DIR, pairs=PAIRS, n_estimators=N_TREES, progress=False)
+base, notes = baseline_table(df, cfg)
+for n in notes:
+    print(n)
+print(pd.DataFrame(base, index=["mu_b", "sigma_b"]).T.to_string())
+std_df = standardise(df, params, base)
+print(f"{len(std_df)} trials standardised; best by z_mean:")
+std_df.sort_values("z_mean", ascending=False).head(5)"""),
+    ("md", """## Importance, box and contour plots: `analyze`
+
+`analyze(cfg)` is `kippo analyze SWEEP_DIR`: it repeats the two steps above, fits the random
+forests (`importance`), draws every figure with `kippo.experiments.plots` and writes the PNGs,
+`standardized.csv`, `importance.csv` and `analysis.md` into `SWEEP_DIR/analysis`.
+
+**Hyperparameter importance.** A random forest predicts $z_{mean}$ (and, separately, $z_{std}$) from
+the hyperparameters; the impurity importance of each (summing to 1) says how much of the forest's
+explained variation it carries. Read it as *where to look*, not as an effect size: it has no sign
+(the box plots give the direction), it shares credit between interacting parameters, and with few
+trials it is noisy — parameters with many distinct values (the loss weights, 21 levels) can pick
+up importance from noise that 3-level ones (layers) cannot."""),
+    ("code", """from IPython.display import Image, display
+
+result = analyze(cfg)
+print(f"wrote {len(result['pngs'])} figures and {os.path.basename(result['md'])} to {result['out']}")
+imp = result["importance"]
+display(Image(result["pngs"]["importance"]))
+imp.sort_values("z_mean", ascending=False)"""),
+    ("md", """## Box plots: one hyperparameter at a time
+
+Trials grouped by one hyperparameter's value (the loss weights in four ranges). Left: standardised
+mean, each box coloured by its median — blue better than the baseline, white equal, red worse.
+Right: standardised std — green less variable than the baseline, purple more. The dashed line is
+the baseline (0 and 1). A trend across boxes, larger than the boxes' spread, is an effect; boxes
+that all look alike mean the parameter does not matter over this range."""),
+    ("code", """for key, path in result["pngs"].items():
+    if key.startswith("box_"):
+        display(Image(path))"""),
+    ("md", """## Contour plots: pairs of hyperparameters
+
+The standardised mean and std over two hyperparameters at once (trials averaged per distinct pair,
+then interpolated; the dots are the trials). They show interactions a box plot averages away —
+e.g. a diagonal ridge means the two parameters must move together. Interpolation between sparse
+points is a guess: trust regions with many dots. Shown here: the pairs among the four most
+important hyperparameters (all the others are PNGs in the analysis folder)."""),
+    ("code", """top = list(imp.sort_values("z_mean", ascending=False).index[:4])
+shown = [k for k in result["pngs"] if k.startswith("contour_")
+         and all(p in top for p in k[len("contour_"):].split("__"))]
+for key in shown:
+    display(Image(result["pngs"][key]))
+print(f"{len(shown)} of {sum(k.startswith('contour_') for k in result['pngs'])} contour plots shown; "
+      f"the rest are in {result['out']}")"""),
+    ("md", """## Reading the synthetic default
+
+With the synthetic sweep, the analysis should find what was planted: for the mean, ω3
+(`w_pred_state`) first, then ω2, the horizon and ω1 (ω1 and ω2 matter only through their
+difference), and the latent dimension, layers and neurons at the bottom; for the std, the horizon
+and ω3 (the only inputs of the planted std). The box plots rise with ω3 and fall with the horizon;
+the ω1 × ω2 contour is blue along its diagonal and red in the off-diagonal corners. The noise added
+per environment blurs all of it — with 120 trials, as with a real sweep of that size. With a real
+sweep nothing is planted: the same reading applies, without the answer key."""),
+])
+
 def build(name: str) -> nbformat.NotebookNode:
     cells = [new_markdown_cell(src) if kind == "md" else new_code_cell(src) for kind, src in NOTEBOOKS[name]]
+    for i, cell in enumerate(cells):  # stable ids: regenerating an unchanged notebook changes nothing
+        cell.id = hashlib.sha1(f"{name}:{i}:{cell.source}".encode()).hexdigest()[:8]
     nb = new_notebook(cells=cells)
     nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
     return nb
