@@ -142,11 +142,10 @@ def evaluate_predictions(model: LoadedModel, traj: Trajectories, h_max: int = 20
 
 def plot_errors(report: PredictionReport, path: str, title: str = "") -> str:
     """One PNG, two panels: e(k) and CTE(H) for every model, side by side (log scale)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # object API: never switches a notebook's pyplot backend
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig = Figure(figsize=(11, 4))
+    axes = fig.subplots(1, 2)
     for i, name in enumerate(report.step_error):
         # dashes keep coinciding curves visible (full-rank DMDc equals EDMDc with Identity)
         style = dict(lw=2.5, color="k") if name == LEARNED else dict(lw=1.3, color=f"C{i}", ls="-:--"[i % 3])
@@ -163,5 +162,4 @@ def plot_errors(report: PredictionReport, path: str, title: str = "") -> str:
     fig.suptitle(title + f"  (normalised observations; {len(report.test_episodes)} test episodes)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path

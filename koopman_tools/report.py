@@ -71,12 +71,11 @@ class _Timer:
 def _plot_pca(traj, path: str) -> Optional[str]:
     if traj.latents is None or len(traj) < 3:
         return None
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # object API: never switches a notebook's pyplot backend
 
     p = latent_pca(traj.latents, n=3)
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    fig = Figure(figsize=(10, 4))
+    axes = fig.subplots(1, 2)
     for e in range(traj.n_episodes):
         r = traj.episode == e
         axes[0].plot(p.coords[r, 0], p.coords[r, 1] if p.coords.shape[1] > 1 else 0 * p.coords[r, 0], lw=0.8, alpha=0.8)
@@ -85,16 +84,14 @@ def _plot_pca(traj, path: str) -> Optional[str]:
     axes[1].set(xlabel="principal axis", ylabel="explained variance ratio", title="latent variance")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 
 def _plot_control(reps: dict, path: str) -> str:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # object API: never switches a notebook's pyplot backend
 
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+    fig = Figure(figsize=(7, 3.5))
+    ax = fig.subplots()
     first = next(iter(reps.values()))
     for j, (label, rep) in enumerate([*reps.items(), ("trained policy", None)]):
         norms = first.policy_obs_norms if rep is None else rep.controller_obs_norms
@@ -106,7 +103,6 @@ def _plot_control(reps: dict, path: str) -> str:
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 

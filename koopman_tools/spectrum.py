@@ -73,11 +73,10 @@ def plot_spectrum(spec: Spectrum, path: str, title: str = "eigenvalues of K",
                   others: Optional[dict[str, np.ndarray]] = None) -> str:
     """PNG of the eigenvalues in the complex plane with the unit circle; `others` overlays e.g.
     the eigenvalues of a DMDc fit ({label: eigenvalues})."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # object API: never switches a notebook's pyplot backend
 
-    fig, ax = plt.subplots(figsize=(5, 5))
+    fig = Figure(figsize=(5, 5))
+    ax = fig.subplots()
     th = np.linspace(0, 2 * np.pi, 400)
     ax.plot(np.cos(th), np.sin(th), color="0.6", lw=1, label="unit circle")
     for i, (label, ev) in enumerate((others or {}).items()):
@@ -97,5 +96,4 @@ def plot_spectrum(spec: Spectrum, path: str, title: str = "eigenvalues of K",
     ax.legend(loc="upper right", fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
