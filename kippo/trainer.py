@@ -157,6 +157,7 @@ def train(cfg: TrainConfig, callback: Optional[Callable[[int, list[dict]], None]
     writers = [RunWriter(d, cfg.track_tensorboard, resume_iteration=start_iteration - 1) for d in run_dirs]
 
     storage = RolloutStorage(S, T, obs_dim, act_dim)
+    ac_params, km_params = list(ac.parameters()), list(km.parameters()) if km is not None else []
     ar = torch.arange(S, device=device)[:, None]
     history: list[list[dict]] = [[] for _ in range(S)]
     weights = (cfg.w_rec, cfg.w_pred_latent, cfg.w_pred_state)
@@ -251,8 +252,7 @@ def train(cfg: TrainConfig, callback: Optional[Callable[[int, list[dict]], None]
                 # the representation learns the dynamics of the actions the env executed (clipped)
                 w_states, w_acts, w_mask = build_windows(b_obs, t(storage.next_obs), t(storage.applied),
                                                          t(storage.ended), H)
-            sums = {k: torch.zeros(S, device=device) for k in
-                    ("pg", "v", "ent", "okl", "kl", "cf", "rec", "pls", "pss")}
+            sums = {k: torch.zeros(S, device=device) for k in ("cf", "rec", "pls", "pss")}
             n_mb = 0
             for epoch in range(cfg.update_epochs):
                 perms = torch.from_numpy(np.stack([r.permutation(T) for r in np_rngs])).to(device)  # [S, T]
@@ -286,15 +286,14 @@ def train(cfg: TrainConfig, callback: Optional[Callable[[int, list[dict]], None]
                     if opt_km is not None:
                         opt_km.zero_grad()
                     loss.backward()
-                    clip_grad_norm_per_trial_(list(ac.parameters()), cfg.max_grad_norm)
+                    clip_grad_norm_per_trial_(ac_params, cfg.max_grad_norm)
                     opt_ac.step()
                     if opt_km is not None:
                         if cfg.koopman_max_grad_norm > 0:
-                            clip_grad_norm_per_trial_(list(km.parameters()), cfg.koopman_max_grad_norm)
+                            clip_grad_norm_per_trial_(km_params, cfg.koopman_max_grad_norm)
                         opt_km.step()
                     with torch.no_grad():
-                        sums["pg"] += pt.pg_loss; sums["v"] += pt.v_loss; sums["ent"] += pt.entropy
-                        sums["okl"] += pt.old_approx_kl; sums["kl"] += pt.approx_kl; sums["cf"] += pt.clipfrac
+                        sums["cf"] += pt.clipfrac
                         if km is not None:
                             sums["rec"] += kt.rec; sums["pls"] += kt.pred_latent; sums["pss"] += kt.pred_state
                     n_mb += 1
