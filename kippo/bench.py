@@ -127,6 +127,23 @@ def machine() -> str:
             f"({torch.backends.cpu.get_cpu_capability()}), torch threads {torch.get_num_threads()} default / 1 used")
 
 
+def write_section(path: str, name: str, body: str) -> None:
+    """Replace the section `name` of the benchmarks file (between its markers), keeping the others:
+    kippo bench and koopman_tools.bench each own one section of docs/benchmarks.md."""
+    begin, end = f"<!-- {name}: begin -->", f"<!-- {name}: end -->"
+    section = f"{begin}\n{body.strip()}\n{end}"
+    text = open(path).read() if os.path.exists(path) else "# Benchmarks\n"
+    if begin in text and end in text:
+        text = text[:text.index(begin)] + section + text[text.index(end) + len(end):]
+    else:
+        text = text.rstrip("\n") + "\n\n" + section + "\n"
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
 def run(cfg: BenchConfig) -> str:
     from rich.console import Console
 
@@ -174,7 +191,7 @@ def run(cfg: BenchConfig) -> str:
         console.print("\n".join(block))
         lines += block
     report = "\n".join([
-        "# Benchmarks", "",
+        "## Training throughput", "",
         f"Written by `{' '.join(['kippo bench'] + sys.argv[2:])}` on {started}.", "",
         f"Machine: {machine()}.", "",
         "Ratios are measured in the same run, on the same machine; absolute numbers move with the load "
@@ -182,9 +199,7 @@ def run(cfg: BenchConfig) -> str:
         "2048 steps per trial per iteration, CleanRL's defaults, CPU.", "",
     ] + lines)
     if cfg.out:
-        os.makedirs(os.path.dirname(cfg.out) or ".", exist_ok=True)
-        with open(cfg.out, "w") as f:
-            f.write(report + "\n")
+        write_section(cfg.out, "kippo.bench", report)
         console.print(f"wrote {cfg.out}")
     return report
 
