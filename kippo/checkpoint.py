@@ -193,3 +193,11 @@ def normalize_observation(ckpt: dict, raw: np.ndarray) -> np.ndarray:
     mean, var = on["mean"].numpy(), on["var"].numpy()
     return normalize_obs(np.asarray(raw, dtype=mean.dtype), mean, var)
 
+
+def denormalize_observation(ckpt: dict, x_norm: np.ndarray) -> np.ndarray:
+    """Inverse of `normalize_observation` (float64), e.g. to show a decoded or predicted state in
+    the env's own units. Values the clip cut off cannot be recovered."""
+    on = ckpt["obs_norm"]
+    mean, var = on["mean"].numpy().astype(np.float64), on["var"].numpy().astype(np.float64)
+    return np.asarray(x_norm, dtype=np.float64) * np.sqrt(var + float(on["epsilon"])) + mean
+

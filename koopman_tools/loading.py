@@ -114,6 +114,10 @@ class LoadedModel:
         """Raw observations [..., d] -> what the policy and the latent model see (float32)."""
         return ckpt_mod.normalize_observation(self.ckpt, raw)
 
+    def denormalize(self, x_norm: np.ndarray) -> np.ndarray:
+        """Normalised observations [..., d] -> raw units (float64; clipped values stay clipped)."""
+        return ckpt_mod.denormalize_observation(self.ckpt, x_norm)
+
     def policy(self, deterministic: bool = True, seed: int = 0):
         """kippo.evaluate.Policy: the saved policy as a callable on raw observations (unclipped
         action; `policy.clip(a)` applies the action box)."""

@@ -84,6 +84,16 @@ def ip_run(tmp_path_factory):
     return run_dir
 
 
+def test_denormalize_inverts_the_frozen_statistics(linear_ckpts):
+    ck = ckpt_mod.load(linear_ckpts["identity"])
+    ck["obs_norm"]["mean"] = torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
+    ck["obs_norm"]["var"] = torch.tensor([4.0, 0.25, 9.0], dtype=torch.float64) - 1e-8
+    raw = np.array([[3.0, -1.5, 0.5], [1.0, -2.25, -5.5]])
+    # by hand: (raw - mean) / std with std = 2, 0.5, 3
+    np.testing.assert_allclose(ckpt_mod.normalize_observation(ck, raw), [[1, 1, 0], [0, -0.5, -2]], atol=1e-6)
+    np.testing.assert_allclose(ckpt_mod.denormalize_observation(ck, [[1, 1, 0], [0, -0.5, -2]]), raw, atol=1e-6)
+
+
 # ---- the identity linear checkpoint: exact answers ---------------------------------------
 
 def test_loaded_model_exposes_the_checkpoint(identity_model):

@@ -101,16 +101,6 @@ def split_episodes(traj) -> list[Episode]:
     return [ep for ep in out if ep.length > 0]
 
 
-def denormalize(model, x_norm: np.ndarray) -> np.ndarray:
-    """Normalised -> raw observations (inverse of the frozen NormalizeObservation; values the
-    [-10, 10] clip cut off cannot be recovered)."""
-    from kippo.envs import NORM_EPS
-    on = model.ckpt["obs_norm"]
-    mean = np.asarray(on["mean"], dtype=np.float64)
-    var = np.asarray(on["var"], dtype=np.float64)
-    return np.asarray(x_norm, dtype=np.float64) * np.sqrt(var + NORM_EPS) + mean
-
-
 @dataclass
 class Prediction:
     """The model's open-loop prediction from step t of an episode, with what really happened."""
@@ -138,7 +128,7 @@ def predict_from(model, ep: Episode, t: int, horizon: int) -> Optional[Predictio
     x0_rec = model.decode(y0)
     pred_norm = np.concatenate([x0_rec, x_hat[0]])
     true_norm = ep.states[t:t + H + 1]
-    return Prediction(t=t, steps=np.arange(t, t + H + 1), pred_raw=denormalize(model, pred_norm),
+    return Prediction(t=t, steps=np.arange(t, t + H + 1), pred_raw=model.denormalize(pred_norm),
                       true_raw=ep.states_raw[t:t + H + 1], pred_norm=pred_norm, true_norm=true_norm,
                       latents=np.concatenate([y0, y_hat[0]]))
 
