@@ -73,6 +73,9 @@ class TrainConfig:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     """gradient-norm clip of the actor-critic (as CleanRL)"""
+    target_kl: Optional[float] = None
+    """CleanRL's early stop: end an iteration's epochs once the last minibatch's approx_kl exceeds
+    this (default off; one trial per process)"""
     rpo_alpha: float = 0.5
     """RPO: the action mean is perturbed by U(-alpha, alpha) in the update (rpo / kirpo only)"""
 
@@ -185,5 +188,11 @@ def validate(cfg: TrainConfig) -> None:
             bad("seeds", cfg.seeds, "give at least one seed")
         if len(set(cfg.seeds)) != len(cfg.seeds):
             bad("seeds", cfg.seeds, "seeds must be distinct (each trial gets its own run directory)")
+    if cfg.target_kl is not None:
+        if not cfg.target_kl > 0:
+            bad("target_kl", cfg.target_kl, "must be > 0 (leave it out to turn the early stop off)")
+        if len(cfg.trial_seeds) > 1:
+            bad("target_kl", cfg.target_kl, "the early stop needs one trial per process (batched trials share "
+                "one Adam step count, so one cannot stop alone); train each seed with --seed, without --seeds")
     if cfg.device not in ("cpu",) and not cfg.device.startswith("cuda"):
         bad("device", cfg.device, "use cpu or cuda[:N]")

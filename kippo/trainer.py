@@ -297,6 +297,8 @@ def train(cfg: TrainConfig, callback: Optional[Callable[[int, list[dict]], None]
                         if km is not None:
                             sums["rec"] += kt.rec; sums["pls"] += kt.pred_latent; sums["pss"] += kt.pred_state
                     n_mb += 1
+                if cfg.target_kl is not None and float(pt.approx_kl[0]) > cfg.target_kl:
+                    break  # as CleanRL: the policy moved far enough this iteration (one trial, S == 1)
 
             t_update = time.time() - it_start - t_rollout
             # ---------------- metrics ----------------

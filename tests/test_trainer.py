@@ -92,6 +92,21 @@ def test_batched_seeds_equal_separate_runs(tiny, tmp_path):
         assert ka["config"]["seed"] == r.seed and ka["config"]["seeds"] is None
 
 
+@pytest.mark.parametrize("algo", ["kippo", "ppo"])
+def test_target_kl_stops_the_epochs_as_cleanrl(tiny, tmp_path, algo):
+    """approx_kl of the last minibatch is > 0 once the policy has moved: a tiny target stops
+    after the first epoch (== update_epochs 1), a huge one never stops (== no target)."""
+    kw = dict(algo=algo, update_epochs=3, total_timesteps=64 * 3)
+    one = train(tiny(run_dir=str(tmp_path / "one"), **{**kw, "update_epochs": 1}))[0]
+    tiny_kl = train(tiny(run_dir=str(tmp_path / "tiny"), target_kl=1e-12, **kw))[0]
+    off = train(tiny(run_dir=str(tmp_path / "off"), **kw))[0]
+    huge = train(tiny(run_dir=str(tmp_path / "huge"), target_kl=1e9, **kw))[0]
+    drop = lambda rs: [{k: v for k, v in r.items() if k != "clipfrac"} for r in rs]  # a mean over the minibatches run
+    assert rows(tiny_kl.run_dir) == rows(one.run_dir)
+    assert rows(huge.run_dir) == rows(off.run_dir)
+    assert drop(rows(tiny_kl.run_dir)) != drop(rows(off.run_dir))
+
+
 def test_kippo_learns_the_linear_system(tiny):
     """On x' = A x + B u the latent model can be exact: the state prediction loss must fall a lot."""
     (res,) = train(tiny(env_id="kippo/LinearSystem-v0", total_timesteps=256 * 10, num_steps=256,
@@ -165,6 +180,8 @@ def test_checkpoint_refuses_pickled_code(tmp_path):
     (["--horizon", "0"], "horizon"),
     (["--w-rec", "-0.5"], "w-rec"),
     (["--num-minibatches", "7"], "num-minibatches"),
+    (["--target-kl", "0"], "target-kl"),
+    (["--target-kl", "0.01", "--seeds", "1", "2"], "one trial per process"),
     (["--env-id", "CartPole-v1"], "Box action space"),
     (["--env-id", "NoSuchEnv-v0"], "unknown or unavailable environment"),
 ])
