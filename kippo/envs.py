@@ -58,14 +58,20 @@ def make_raw_env(env_id: str, env_kwargs: Optional[dict] = None) -> gym.Env:
 
 
 def control_dt(env: gym.Env) -> float:
-    """The time between two agent steps: MuJoCo timestep x frame_skip; Box2D 1/FPS."""
+    """The time between two agent steps: MuJoCo timestep x frame_skip; Box2D 1/FPS. An env that
+    says neither gets 1.0 (time in steps) with a warning: dt only scales the continuous-time
+    eigenvalues of the analysis, so it must not stop a training."""
     u = env.unwrapped
     if hasattr(u, "dt"):
         return float(u.dt)
     fps = u.metadata.get("render_fps")
     if fps:
         return 1.0 / float(fps)
-    raise EnvError(f"cannot tell the control step of {env.spec.id if env.spec else env}")
+    import warnings
+    warnings.warn(f"{env.spec.id if env.spec else env} has no `dt` attribute and no metadata['render_fps']: "
+                  "taking dt = 1.0, so continuous-time eigenvalues and frequencies are per step, not per "
+                  "second (give the env a `dt` property to fix this)", stacklevel=2)
+    return 1.0
 
 
 class RunningMeanStd:

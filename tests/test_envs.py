@@ -63,3 +63,15 @@ def test_control_dt():
     assert control_dt(env) == pytest.approx(0.002 * 4)
     env = check_env_id("LunarLanderContinuous-v3")
     assert control_dt(env) == pytest.approx(1 / 50)
+
+
+def test_control_dt_of_an_env_without_one_is_one_step_with_a_warning():
+    import gymnasium as gym
+
+    class NoClock(gym.Env):
+        observation_space = gym.spaces.Box(-1, 1, (2,))
+        action_space = gym.spaces.Box(-1, 1, (1,))
+        metadata = {}
+
+    with pytest.warns(UserWarning, match="taking dt = 1.0"):
+        assert control_dt(NoClock()) == 1.0

@@ -195,6 +195,52 @@ def test_tiny_sweep_on_local_ray_then_a_rerun_skips_both_trials(tmp_path):
     assert {p: os.path.getmtime(p) for p in run_files} == run_files
 
 
+DIES_ON_STEP = """
+import os
+import gymnasium as gym
+import numpy as np
+
+class DiesOnStep(gym.Env):
+    observation_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+    action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+    dt = 0.05
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action):
+        os._exit(3)  # the process dies outright: no Python exception (as a segfault or the OOM killer)
+
+gym.register("DiesOnStep-v0", entry_point=DiesOnStep, max_episode_steps=10)
+"""
+
+
+def test_a_ray_worker_that_dies_is_recorded_as_failed_and_the_sweep_goes_on(tmp_path, monkeypatch):
+    mod_dir = tmp_path / "mods"
+    mod_dir.mkdir()
+    (mod_dir / "kippo_dies_env.py").write_text(DIES_ON_STEP)
+    monkeypatch.syspath_prepend(str(mod_dir))  # the driver probes the env (makes it, never steps it)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(mod_dir), os.environ.get("PYTHONPATH")])))
+    dies = "kippo_dies_env:DiesOnStep-v0"
+    space, out = tmp_path / "space.json", tmp_path / "sweep"
+    space.write_text(json.dumps({"latent_dim": [8, 16]}))
+    cfg = SweepConfig(envs=(ENV, dies), seeds=(1,), num_samples=2, space=str(space), steps=64, out=str(out),
+                      baseline=False, num_cpus=2, progress=False, overrides=dict(TINY))
+    first = sweep(cfg)
+    assert first["todo"] == 4 and first["rows"] == 4
+    res = read_results(str(out))
+    ok, failed = res[res["env"] == ENV], res[res["env"] == dies]
+    assert len(ok) == 2 and set(ok["status"]) == {"ok"} and np.isfinite(ok["final_ewma_mean"]).all()
+    assert len(failed) == 2 and set(failed["status"]) == {"failed"}
+    assert all(e.startswith("Ray trial failed: The actor died") and "Worker exit type: SYSTEM_ERROR" in e
+               for e in failed["error"]), list(failed["error"])
+    second = sweep(cfg)  # failed rows run again (a worker death may be the machine's, not the trial's)
+    assert second["todo"] == 2 and second["rows"] == 2
+    assert len(pd.read_csv(out / "results.csv")) == 6  # appended; read_results keeps the last per (trial, env)
+    assert set(read_results(str(out))["status"]) == {"ok", "failed"}
+
+
 def test_a_crashing_trial_is_recorded_with_its_error(tmp_path, monkeypatch):
     import kippo.experiments.runner as runner
 

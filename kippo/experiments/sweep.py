@@ -363,8 +363,7 @@ def _recorder_class():
             if self.on_row is None:
                 return
             t, spec = trial.config["trial"], self.spec
-            err = trial.get_error()
-            msg = str(err).strip().splitlines()[-1] if err is not None and str(err).strip() else "worker failed"
+            msg = _error_summary(trial)
             for env_id in t["envs"]:
                 if (t["trial_id"], env_id) not in self.reported:
                     self.reported.add((t["trial_id"], env_id))
@@ -376,6 +375,29 @@ def _recorder_class():
 
     _RECORDER = Recorder
     return Recorder
+
+
+def _error_summary(trial) -> str:
+    """One line from Tune's error.txt of a failed trial (its last failure): the exception, and the
+    worker's exit detail when it died. Read locally: the callback can run before Tune syncs the
+    file to its storage."""
+    import re
+    text = ""
+    for read in (lambda: open(trial.error_file).read(), lambda: str(trial.get_error() or "")):
+        try:
+            text = read()
+        except Exception:  # noqa: BLE001 - no error file yet: fall back
+            continue
+        if text.strip():
+            break
+    block = re.split(r"^Failure # \d+.*$", text, flags=re.M)[-1]
+    lines = [ln.strip() for ln in block.splitlines() if ln.strip()]
+    if not lines:
+        return "worker failed (no error text)"
+    head = next((ln for ln in reversed(lines) if re.match(r"^[\w.]+(Error|Exception)\b", ln)), lines[0])
+    exit_line = next((ln for ln in lines if "Worker exit type" in ln), "")
+    exit_detail = exit_line[exit_line.find("Worker exit type"):].split(" Some common causes")[0] if exit_line else ""
+    return " ".join(x for x in (head, exit_detail) if x)
 
 
 def _trial_name(trial) -> str:
