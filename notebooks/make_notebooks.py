@@ -500,6 +500,120 @@ per environment blurs all of it — with 120 trials, as with a real sweep of tha
 sweep nothing is planted: the same reading applies, without the answer key."""),
 ])
 
+notebook("04_compare_and_ablate.ipynb", [
+    ("md", """# 04 · Baseline comparison and loss ablation (thesis Section 4.2)
+
+Does the Koopman-inspired representation help, and which of its losses does the work? This
+notebook runs the thesis' two experiments from Python, with the functions behind `kippo compare`
+(Table 4.3, Figure 4.2) and `kippo ablate` (Table 4.7):
+
+- **compare**: PPO and KIPPO over the *same* seeds; mean and std over seeds of the final EWMA of
+  the episodic return, and the % difference to PPO;
+- **ablate**: KIPPO with its loss subsets — reconstruction only; + latent prediction; + state
+  prediction (all three) — with the final EWMA and the CTE of the latent model.
+
+Everything goes into `OUT`; re-running continues (finished runs are skipped, interrupted ones
+resume). The default budget (2 seeds x 20,480 steps on InvertedPendulum-v4) takes a few minutes on
+2 CPU cores and says little; the thesis uses 4 seeds x 1M steps. To read a finished reproduction
+instead of training, point `KIPPO_NB_COMPARE_OUT` at its folder (e.g. `runs/repro`, made by the
+command in `docs/results/README.md`) with `KIPPO_NB_STEPS=1000000` and `KIPPO_NB_SEEDS="1 2 3 4"`."""),
+    ("code", """import os
+ENV = os.environ.get("KIPPO_NB_ENV", "InvertedPendulum-v4")
+SEEDS = tuple(int(s) for s in os.environ.get("KIPPO_NB_SEEDS", "1 2").split())
+STEPS = int(os.environ.get("KIPPO_NB_STEPS", "20480"))  # per run: 10 iterations of 2048 steps
+COMPARE_OUT = os.environ.get("KIPPO_NB_COMPARE_OUT", "runs/notebook_compare")
+ABLATE_OUT = os.environ.get("KIPPO_NB_ABLATE_OUT", "runs/notebook_ablate")
+
+# the test suite runs this notebook on a tiny budget: shorter rollouts, smaller networks
+TINY = dict(num_steps=64, num_minibatches=4, update_epochs=2, hidden_size=32) if STEPS < 2048 else {}
+print(f"{ENV}, seeds {list(SEEDS)}, {STEPS} steps per run{' (tiny settings)' if TINY else ''}")"""),
+    ("md", """## Compare PPO and KIPPO
+
+`compare` trains each method's seeds batched in one process (`kippo train --seeds`), then writes
+`compare.csv` / `compare.md` (Table 4.3), `compare_runs.csv` (one row per seed) and `curves.png`
+(Figure 4.2: mean EWMA over seeds, the std shaded)."""),
+    ("code", """import pandas as pd
+from kippo.experiments.compare import CompareConfig, compare
+
+cmp = compare(CompareConfig(env=(ENV,), seeds=SEEDS, steps=STEPS, algos=("ppo", "kippo"), out=COMPARE_OUT,
+                            progress=False, overrides=dict(TINY)))
+cols = ["method", "setting", "final_ewma_mean", "final_ewma_std", "pct_diff_mean", "pct_diff_std", "cte_mean", "wall_s"]
+table = pd.DataFrame(cmp["rows"])[cols]
+print(f"wrote {cmp['md']}, {cmp['csv']}, {cmp['png']}")
+table"""),
+    ("code", """from IPython.display import Image, display
+display(Image(cmp["png"]))"""),
+    ("md", """## Per seed: how sure is the difference?
+
+Four seeds is what the thesis (and CleanRL's benchmarks) use, and four seeds carry little
+evidence: a mean difference can come from one lucky seed. The dots below are the seeds; Welch's
+t-test (unequal variances) and a bootstrap interval of the difference of the means say how far
+the difference stands above the seed-to-seed spread. Read them as a sanity check, not a verdict:
+with 2-4 seeds per method they are rough, and final EWMAs near a return ceiling (1000 on
+InvertedPendulum) are not normally distributed."""),
+    ("code", """import matplotlib.pyplot as plt
+import numpy as np
+from scipy import stats
+
+per_seed = {r.label.split()[-1].upper(): np.array([run.final_ewma for run in r.runs]) for r in cmp["results"]}
+fig, ax = plt.subplots(figsize=(4.5, 3.2))
+for i, (name, v) in enumerate(per_seed.items()):
+    ax.scatter(np.full(len(v), i), v, s=40, zorder=3)
+    ax.hlines(v.mean(), i - 0.25, i + 0.25, color="k")
+ax.set_xticks(range(len(per_seed)), list(per_seed))
+ax.set_xlim(-0.6, len(per_seed) - 0.4)
+ax.set_ylabel("final EWMA return")
+ax.set_title(f"{ENV}: one dot per seed, line = mean")
+ax.grid(alpha=0.3)
+plt.show()
+
+ppo, kippo = per_seed["PPO"], per_seed["KIPPO"]
+rng = np.random.default_rng(0)
+boot = [rng.choice(kippo, len(kippo)).mean() - rng.choice(ppo, len(ppo)).mean() for _ in range(5000)]
+lo, hi = np.percentile(boot, [2.5, 97.5])
+print(f"KIPPO - PPO: {kippo.mean() - ppo.mean():+.2f} (bootstrap 95% interval {lo:+.2f} .. {hi:+.2f}, "
+      f"{len(kippo)} + {len(ppo)} seeds)")
+if len(kippo) > 1 and len(ppo) > 1 and (kippo.std() > 0 or ppo.std() > 0):
+    t = stats.ttest_ind(kippo, ppo, equal_var=False)
+    print(f"Welch's t-test: t = {t.statistic:.2f}, p = {t.pvalue:.3f}")
+else:
+    print("Welch's t-test: needs at least 2 seeds per method and some spread")"""),
+    ("md", """## Ablate the representation's losses
+
+`ablate` trains the baseline and the three loss subsets of Table 4.7. A loss is switched off by
+giving it weight 0; the others keep their weights (0.75 / 0.1 / 0.5). The CTE is the latent
+model's multi-step prediction error on the last rollout (thesis Eq. 4.2): with the reconstruction
+loss alone nothing trains K and B to predict, so its CTE should be the worst."""),
+    ("code", """from kippo.experiments.ablate import AblateConfig, ablate
+
+abl = ablate(AblateConfig(env=(ENV,), seeds=SEEDS, steps=STEPS, out=ABLATE_OUT, progress=False,
+                          overrides=dict(TINY)))
+ab = pd.DataFrame(abl["rows"])[["method", "setting", "final_ewma_mean", "final_ewma_std", "cte_mean", "cte_std"]]
+print(f"wrote {abl['md']}, {abl['csv']}")
+ab"""),
+    ("code", """fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.4))
+labels = [s.replace(" + ", "\\n+ ") for s in ab["setting"]]
+a1.bar(range(len(ab)), ab["final_ewma_mean"], yerr=ab["final_ewma_std"], capsize=4, color="tab:blue")
+a1.set_xticks(range(len(ab)), labels, fontsize=8)
+a1.set_ylabel("final EWMA return (mean ± std over seeds)")
+koop = ab[ab["setting"] != "baseline"]
+a2.bar(range(len(koop)), koop["cte_mean"].astype(float), yerr=koop["cte_std"].astype(float), capsize=4,
+       color="tab:orange")
+a2.set_xticks(range(len(koop)), [s.replace(" + ", "\\n+ ") for s in koop["setting"]], fontsize=8)
+a2.set_yscale("log")
+a2.set_ylabel("CTE (lower: better prediction)")
+fig.suptitle(f"{ENV}: loss ablation (thesis Table 4.7)")
+fig.tight_layout()
+plt.show()"""),
+    ("md", """## Reading it
+
+The thesis found (Table 4.3) that KIPPO ends higher than PPO on most environments and with a
+smaller spread over seeds, and (Table 4.7) that the state-space prediction loss is what lowers the
+CTE. With this notebook's default budget, returns are still near their starting values and the
+comparison is noise; the mechanics are the same at 1M steps. `docs/results/` holds this
+repository's own 4 x 1M reproductions next to the thesis' numbers."""),
+])
+
 def build(name: str) -> nbformat.NotebookNode:
     cells = [new_markdown_cell(src) if kind == "md" else new_code_cell(src) for kind, src in NOTEBOOKS[name]]
     for i, cell in enumerate(cells):  # stable ids: regenerating an unchanged notebook changes nothing

@@ -119,3 +119,23 @@ def test_sweep_analysis_notebook_runs_on_a_synthetic_sweep(tmp_path):
     assert "importance.png" in pngs and len(boxes) == 7 and len(contours) == 13, pngs
     assert (out / "analysis.md").exists() and (out / "importance.csv").exists()
     assert images(nb) >= 1 + len(boxes) + 1  # importance, every box plot, at least one contour plot
+
+
+def test_compare_and_ablate_notebook_runs(tmp_path):
+    """04 runs a tiny compare (PPO vs KIPPO) and ablation from Python; the tables and the figure
+    are those of kippo compare / kippo ablate, in the folders it was given."""
+    cmp_out, abl_out = tmp_path / "compare", tmp_path / "ablate"
+    t0 = time.perf_counter()
+    nb = execute("04_compare_and_ablate.ipynb", tmp_path, {
+        "KIPPO_NB_STEPS": "128", "KIPPO_NB_SEEDS": "1 2", "KIPPO_NB_COMPARE_OUT": str(cmp_out),
+        "KIPPO_NB_ABLATE_OUT": str(abl_out)})
+    print(f"04_compare_and_ablate.ipynb: {time.perf_counter() - t0:.1f} s")
+    text = outputs_text(nb)
+    assert "KIPPO - PPO:" in text and "Welch's t-test" in text
+    for f in ("compare.csv", "compare.md", "compare_runs.csv", "curves.png"):
+        assert (cmp_out / f).exists(), f
+    import pandas as pd
+    abl = pd.read_csv(abl_out / "ablate.csv")
+    assert list(abl["setting"]) == ["baseline", "L_rec", "L_rec + L_pred-ls", "L_rec + L_pred-ls + L_pred-ss"]
+    assert list(pd.read_csv(cmp_out / "compare.csv")["method"]) == ["PPO", "KIPPO"]
+    assert images(nb) == 3  # curves, per-seed dots, ablation bars
