@@ -93,12 +93,7 @@ def test_importance_finds_an_interacting_pair(tmp_path):
 def test_baseline_from_a_published_results_like_csv(tmp_path):
     envs = {"LunarLanderContinuous-v3": (100.0, 10.0), "Hopper-v4": (1000.0, 100.0)}
     d = synthetic_sweep(tmp_path / "sweep", {"horizon": [1, 3, 5]}, 3, lambda p: 0.0, lambda p: 1.0, envs=envs)
-    csv = tmp_path / "published.csv"
-    csv.write_text("source,table,env,method,setting,final_ewma_mean,final_ewma_std\n"
-                   "kippo_thesis,4.3,LunarLanderContinuous-v2,PPO,baseline,208.38,11.59\n"
-                   "kippo_thesis,4.3,LunarLanderContinuous-v2,KIPPO,latent=48 H=5,280.81,8.27\n"
-                   "kippo_thesis,4.3,Hopper-v4,PPO,baseline,2315.43,226.87\n"
-                   "cleanrl_docs_ppo,benchmark,Hopper-v4,PPO,cleanrl defaults,2382.86,271.74\n")
+    csv = os.path.join(os.path.dirname(os.path.dirname(__file__)), "docs", "results", "published_results.csv")
     df, _ = load_sweep(d)
     base, notes = baseline_table(df, AnalyzeConfig(sweep_dir=d, baseline=str(csv)))
     # Gymnasium 0.29's -v2 stands for 1.x's -v3; of two PPO rows, the "baseline" setting is used
