@@ -208,6 +208,13 @@ class DiesOnStep(gym.Env):
         os._exit(3)  # the process dies outright: no Python exception (as a segfault or the OOM killer)
 
 gym.register("DiesOnStep-v0", entry_point=DiesOnStep, max_episode_steps=10)
+
+
+class RaisesOnStep(DiesOnStep):
+    def step(self, action):
+        raise RuntimeError("simulated env failure")
+
+gym.register("RaisesOnStep-v0", entry_point=RaisesOnStep, max_episode_steps=10)
 """
 
 
@@ -234,6 +241,45 @@ def test_a_ray_worker_that_dies_is_recorded_as_failed_and_the_sweep_goes_on(tmp_
     assert second["todo"] == 2 and second["rows"] == 2
     assert len(pd.read_csv(out / "results.csv")) == 6  # appended; read_results keeps the last per (trial, env)
     assert set(read_results(str(out))["status"]) == {"ok", "failed"}
+
+
+def test_jobs_split_the_seeds_over_processes_with_the_same_numbers(tmp_path):
+    """--jobs 2 trains seeds [1, 2] and [3] of every method in two processes; the runs equal the
+    one-process batch (batched trials == separate runs) and a re-run with --jobs 1 trains nothing."""
+    from kippo.experiments.parallel import split_seeds
+    assert split_seeds([1, 2, 3, 4], 2) == [[1, 2], [3, 4]] and split_seeds([1, 2, 3], 2) == [[1, 2], [3]]
+    assert split_seeds([7], 4) == [[7]]
+    kw = dict(env=(ENV,), seeds=(1, 2, 3), algos=("ppo", "kippo"), steps=128, progress=False, overrides=dict(TINY))
+    one = compare(CompareConfig(out=str(tmp_path / "one"), **kw))
+    two = compare(CompareConfig(out=str(tmp_path / "two"), jobs=2, **kw))
+    a, b = pd.read_csv(one["runs_csv"]), pd.read_csv(two["runs_csv"])
+    assert list(b["seed"]) == [1, 2, 3, 1, 2, 3] and set(b["status"]) == {"trained"}
+    np.testing.assert_allclose(b["final_ewma"], a["final_ewma"], rtol=1e-5)
+    np.testing.assert_allclose(b["cte"], a["cte"], rtol=1e-4, equal_nan=True)
+    for r in b["run_dir"]:
+        assert ckpt_mod.load(r)["config"]["seeds"] is None  # each seed's run is a run of its own
+    again = compare(CompareConfig(out=str(tmp_path / "two"), **kw))
+    assert [r.status for res in again["results"] for r in res.runs] == ["skipped"] * 6
+
+
+@pytest.mark.parametrize("how", ["raises", "dies"])
+def test_jobs_hand_a_worker_failure_to_the_parent(tmp_path, monkeypatch, how):
+    """A job whose env raises hands that exception to the parent; a job that dies outright
+    (os._exit) becomes an error naming its exit code. The batches before it completed."""
+    from kippo.experiments.parallel import run_parallel
+    from kippo.experiments.runner import Reporter
+    mod_dir = tmp_path / "mods"
+    mod_dir.mkdir()
+    (mod_dir / "kippo_dies_env.py").write_text(DIES_ON_STEP)
+    monkeypatch.syspath_prepend(str(mod_dir))  # spawned jobs start with the parent's sys.path
+    good = make_config(ENV, "ppo", [1, 2], 128, dict(TINY))
+    failing = make_config(f"kippo_dies_env:{'RaisesOnStep' if how == 'raises' else 'DiesOnStep'}-v0", "ppo", [1, 2],
+                          128, dict(TINY))
+    match = "simulated env failure" if how == "raises" else "died with exit code 3"
+    with Reporter("t", 2, False) as rep, pytest.raises(RuntimeError, match=match):
+        run_parallel(rep, [(good, str(tmp_path / "good"), "good"), (failing, str(tmp_path / "bad"), "bad")], 2)
+    for s in (1, 2):
+        assert ckpt_mod.load(str(tmp_path / "good" / f"s{s}"))["iteration"] == 2
 
 
 def test_a_crashing_trial_is_recorded_with_its_error(tmp_path, monkeypatch):

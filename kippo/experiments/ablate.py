@@ -58,11 +58,11 @@ def ablate(cfg: AblateConfig) -> dict:
     os.makedirs(cfg.out, exist_ok=True)
     results, rows = [], []
     with Reporter("kippo ablate", len(batches), cfg.progress) as rep:
-        for env_id, label, tc, setting in batches:
-            res = rep.run(tc, os.path.join(env_dir(cfg.out, env_id), label), f"{env_id} {label}")
-            results.append(res)
-            base = next(r for r in results if r.env_id == env_id)
-            rows.append(summary_row(res, setting, base))
+        results = rep.run_all([(tc, os.path.join(env_dir(cfg.out, env_id), label), f"{env_id} {label}")
+                               for env_id, label, tc, _ in batches], cfg.jobs)
+    for (env_id, _, _, setting), res in zip(batches, results):
+        base = next(r for r in results if r.env_id == env_id)  # the env's first batch: its baseline
+        rows.append(summary_row(res, setting, base))
     md = ("# kippo ablate\n\nLoss components of the representation (thesis Table 4.7): ✓ included, – weight 0. "
           f"Final EWMA and CTE, mean and std over seeds {list(cfg.seeds)}; the baseline is the first row.\n\n")
 

@@ -27,6 +27,9 @@ class ExperimentOptions:
     """environment steps per run (default: kippo train's 1,000,000)"""
     out: str = "runs/experiment"
     """output directory (tables, figures, and the runs under runs/); re-run to continue"""
+    jobs: int = 1
+    """worker processes (one core each): every method's seeds are split among them, so N jobs
+    train N groups at once; results do not depend on it"""
     progress: bool = True
     """show progress (rich)"""
     overrides: Annotated[dict, tyro.conf.Suppress] = field(default_factory=dict)
@@ -41,6 +44,8 @@ def validate_options(opts: ExperimentOptions, command: str, controlled=CONTROLLE
         raise ExperimentError("give at least one seed (--seeds)")
     if len(set(opts.seeds)) != len(opts.seeds):
         raise ExperimentError(f"--seeds {list(opts.seeds)}: seeds must be distinct")
+    if opts.jobs < 1:
+        raise ExperimentError(f"--jobs {opts.jobs}: give at least 1 worker process")
     if opts.steps is not None and opts.steps < 1:
         raise ExperimentError(f"--steps {opts.steps}: must be a positive number of steps")
     check_overrides(opts.overrides, command, controlled, hint)

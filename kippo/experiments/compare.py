@@ -49,8 +49,8 @@ def compare(cfg: CompareConfig) -> dict:
                    for env_id, algo, tc in plan]
     else:
         with Reporter("kippo compare", len(plan), cfg.progress) as rep:
-            for env_id, algo, tc in plan:
-                results.append(rep.run(tc, os.path.join(env_dir(cfg.out, env_id), algo), f"{env_id} {algo}"))
+            results = rep.run_all([(tc, os.path.join(env_dir(cfg.out, env_id), algo), f"{env_id} {algo}")
+                                   for env_id, algo, tc in plan], cfg.jobs)
     for env_id in cfg.env:
         batch = [r for r in results if r.env_id == env_id]
         for r in batch:

@@ -66,12 +66,12 @@ def grid(cfg: GridConfig) -> dict:
     os.makedirs(cfg.out, exist_ok=True)
     results, rows, keys = [], [], []
     with Reporter("kippo grid", len(batches), cfg.progress) as rep:
-        for env_id, label, tc, key in batches:
-            res = rep.run(tc, os.path.join(env_dir(cfg.out, env_id), label), f"{env_id} {label}")
-            results.append(res)
-            base = next(r for r in results if r.env_id == env_id)
-            rows.append(summary_row(res, "baseline" if key is None else "", base))
-            keys.append((env_id, key))
+        results = rep.run_all([(tc, os.path.join(env_dir(cfg.out, env_id), label), f"{env_id} {label}")
+                               for env_id, label, tc, _ in batches], cfg.jobs)
+    for (env_id, _, _, key), res in zip(batches, results):
+        base = next(r for r in results if r.env_id == env_id)  # the env's first batch: its baseline
+        rows.append(summary_row(res, "baseline" if key is None else "", base))
+        keys.append((env_id, key))
     md = f"# kippo grid\n\nFinal EWMA and CTE, mean and std over seeds {list(cfg.seeds)}; the baseline first.\n\n"
     if cfg.full:
         md += "## Latent dimension x prediction horizon\n\n"

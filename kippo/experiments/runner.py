@@ -306,10 +306,41 @@ class Reporter:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
             res = run_batch(cfg, base_dir, label, callback=cb)
-        m, s = res.ewma
-        how = "finished before: skipped" if not res.trained else f"trained in {time.time() - t0:.0f} s"
-        self.log(f"{escape(label)}: final EWMA {m:.2f} ± {s:.2f} over {len(res.runs)} seeds ({how})")
         if self.p is not None:
             self.p.update(self.current, completed=n_iter)
-            self.p.advance(self.overall)
+        self.batch_done(res, time.time() - t0)
         return res
+
+    def run_all(self, batches: list[tuple[TrainConfig, str, str]], jobs: int = 1) -> list[BatchResult]:
+        """(cfg, base_dir, label) batches in order, on `jobs` processes (kippo.experiments.parallel)."""
+        if jobs <= 1:
+            return [self.run(cfg, base_dir, label) for cfg, base_dir, label in batches]
+        from kippo.experiments.parallel import run_parallel
+        return run_parallel(self, batches, jobs)
+
+    def batch_done(self, res: BatchResult, seconds: float) -> None:
+        m, s = res.ewma
+        how = "finished before: skipped" if not res.trained else f"trained in {seconds:.0f} s"
+        self.log(f"{escape(res.label)}: final EWMA {m:.2f} ± {s:.2f} over {len(res.runs)} seeds ({how})")
+        if self.p is not None:
+            self.p.advance(self.overall)
+
+    # ---- the progress of parallel jobs (one bar per job, over its current batch's iterations)
+    def jobs_start(self, jobs: list[int]) -> None:
+        self.job_tasks = {}
+        if self.p is not None:
+            self.job_tasks = {j: self.p.add_task(f"  job {j}: starting", total=None, info="") for j in jobs}
+
+    def job_batch(self, job: int, label: str, n_iter: int) -> None:
+        if job in self.job_tasks:
+            self.p.reset(self.job_tasks[job], total=n_iter, completed=0, description=f"  job {job}: {escape(label)}")
+
+    def job_progress(self, job: int, iteration: int, global_step: int, ewma) -> None:
+        if job in self.job_tasks:
+            info = f"step {global_step}" + (f"  EWMA {ewma:.1f}" if ewma is not None else "")
+            self.p.update(self.job_tasks[job], completed=iteration, info=info)
+
+    def jobs_end(self) -> None:
+        for t in getattr(self, "job_tasks", {}).values():
+            self.p.remove_task(t)
+        self.job_tasks = {}

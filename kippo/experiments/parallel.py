@@ -1,0 +1,143 @@
+"""`--jobs N`: the batches of an experiment on N worker processes, one core each.
+
+Every batch's seeds are split into N contiguous groups ([1, 2, 3, 4] on 2 jobs: [1, 2] and
+[3, 4]); job j trains group j of every batch, in the experiment's order, batched as one process
+would. Each seed still has its own run directory, and batched trials equal separate runs, so the
+numbers do not depend on N (to float rounding) and a re-run with another N continues the same
+runs. Splitting the seeds, rather than handing whole batches to jobs, keeps the jobs equally
+long when one method is slower than another (KIPPO's update costs several PPO updates)."""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing as mp
+import os
+import queue as queue_mod
+import signal
+import time
+import traceback
+
+import numpy as np
+
+from kippo.config import TrainConfig
+from kippo.experiments.runner import BatchResult, batch_state, planned_iterations, run_batch
+
+
+def split_seeds(seeds: list[int], jobs: int) -> list[list[int]]:
+    """Contiguous groups, the first ones one longer when the seeds do not divide evenly; no empty groups."""
+    groups = [list(map(int, g)) for g in np.array_split(np.asarray(seeds), min(jobs, len(seeds)))]
+    return [g for g in groups if g]
+
+
+def _worker(job: int, work: list[tuple[int, TrainConfig, str, str]], q) -> None:
+    """One job: its share of every batch, in order. Reports progress, results and errors on q."""
+    import warnings
+
+    import gymnasium  # noqa: F401 - its import resets the DeprecationWarning filter: import it first
+    warnings.simplefilter("ignore", DeprecationWarning)  # gymnasium's -v4 notices, as in the parent
+    idx = None
+    try:
+        for idx, cfg, base_dir, label in work:
+            def cb(iteration: int, rows: list[dict], idx=idx) -> None:
+                ew = [r["ewma_return"] for r in rows if r["ewma_return"] == r["ewma_return"]]
+                q.put(("progress", job, idx, (iteration, rows[0]["global_step"], float(np.mean(ew)) if ew else None)))
+
+            q.put(("start", job, idx, None))
+            q.put(("done", job, idx, run_batch(cfg, base_dir, label, callback=cb)))
+    except KeyboardInterrupt:  # Ctrl-C reaches every process of the group: the trainer saved its checkpoints
+        q.put(("interrupted", job, idx, None))
+    except BaseException as e:  # noqa: BLE001 - handed to the parent, which raises it
+        try:
+            import pickle
+            pickle.dumps(e)
+            payload = (e, traceback.format_exc())
+        except Exception:  # noqa: BLE001 - an exception that does not pickle: its text
+            payload = (RuntimeError(f"{type(e).__name__}: {e}"), traceback.format_exc())
+        q.put(("error", job, idx, payload))
+    finally:
+        q.put(("exit", job, None, None))
+
+
+def run_parallel(rep, batches: list[tuple[TrainConfig, str, str]], jobs: int) -> list[BatchResult]:
+    """Run (cfg, base_dir, label) batches on `jobs` processes; BatchResults in the batches' order,
+    as the sequential loop returns them. `rep` is the Reporter that shows the progress."""
+    for cfg, base_dir, _ in batches:  # a conflicting saved run fails here, before any process starts
+        batch_state(cfg, base_dir)
+    n_jobs = min(jobs, max(len(cfg.trial_seeds) for cfg, _, _ in batches))
+    work: list[list] = [[] for _ in range(n_jobs)]
+    expected = []
+    for idx, (cfg, base_dir, label) in enumerate(batches):
+        groups = split_seeds(cfg.trial_seeds, n_jobs)
+        expected.append(len(groups))
+        for j, group in enumerate(groups):
+            work[j].append((idx, dataclasses.replace(cfg, seeds=group, seed=group[0]), base_dir, label))
+    n_iter = [planned_iterations(cfg) for cfg, _, _ in batches]
+
+    ctx = mp.get_context("spawn")  # a clean interpreter per job (no forked torch / rich state)
+    q = ctx.Queue()
+    procs = {j: ctx.Process(target=_worker, args=(j, w, q), name=f"kippo-job{j}") for j, w in enumerate(work) if w}
+    parts: dict[int, list[BatchResult]] = {i: [] for i in range(len(batches))}
+    results: list[BatchResult | None] = [None] * len(batches)
+    started = {i: None for i in range(len(batches))}
+    exited: set[int] = set()
+    failure = None
+    interrupted = False
+    rep.jobs_start(list(procs))
+    for p in procs.values():
+        p.start()
+    try:
+        while len(exited) < len(procs):
+            try:
+                kind, j, idx, payload = q.get(timeout=1.0)
+            except queue_mod.Empty:
+                for j, p in procs.items():  # a job that died without a word (segfault, OOM killer)
+                    if j not in exited and not p.is_alive() and p.exitcode not in (0, None):
+                        exited.add(j)
+                        failure = failure or (RuntimeError(f"job {j} died with exit code {p.exitcode}"), "")
+                        _stop(procs, exited)
+                continue
+            if kind == "start":
+                started[idx] = started[idx] or time.time()
+                rep.job_batch(j, batches[idx][2], n_iter[idx])
+            elif kind == "progress":
+                rep.job_progress(j, *payload)
+            elif kind == "done":
+                parts[idx].append(payload)
+                if len(parts[idx]) == expected[idx]:
+                    cfg, _, label = batches[idx]
+                    runs = {r.seed: r for part in parts[idx] for r in part.runs}
+                    results[idx] = BatchResult(env_id=cfg.env_id, label=label, cfg=cfg,
+                                               runs=[runs[s] for s in cfg.trial_seeds])
+                    rep.batch_done(results[idx], time.time() - (started[idx] or time.time()))
+            elif kind == "interrupted":
+                interrupted = True
+            elif kind == "error":
+                failure = failure or payload
+                _stop(procs, exited | {j})
+            elif kind == "exit":
+                exited.add(j)
+    except KeyboardInterrupt:
+        interrupted = True
+        for p in procs.values():  # they got the same Ctrl-C: let them finish saving
+            p.join(timeout=120)
+    finally:
+        for p in procs.values():
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+        rep.jobs_end()
+    if failure is not None:
+        raise failure[0]
+    if interrupted:
+        raise KeyboardInterrupt
+    return results
+
+
+def _stop(procs: dict, exited: set[int]) -> None:
+    """Ask the other jobs to stop as Ctrl-C does (they save their checkpoints first)."""
+    for j, p in procs.items():
+        if j not in exited and p.is_alive() and p.pid is not None:
+            try:
+                os.kill(p.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
