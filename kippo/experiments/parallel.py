@@ -40,7 +40,8 @@ def _worker(job: int, work: list[tuple[int, TrainConfig, str, str]], q) -> None:
         for idx, cfg, base_dir, label in work:
             def cb(iteration: int, rows: list[dict], idx=idx) -> None:
                 ew = [r["ewma_return"] for r in rows if r["ewma_return"] == r["ewma_return"]]
-                q.put(("progress", job, idx, (iteration, rows[0]["global_step"], float(np.mean(ew)) if ew else None)))
+                q.put(("progress", job, idx, (iteration, rows[0]["global_step"], rows[0]["sps"],
+                                              float(np.mean(ew)) if ew else None)))
 
             q.put(("start", job, idx, None))
             q.put(("done", job, idx, run_batch(cfg, base_dir, label, callback=cb)))

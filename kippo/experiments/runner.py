@@ -251,6 +251,11 @@ def pct_diff(value: float, baseline: float) -> float:
     return 100.0 * (value - baseline) / abs(baseline)
 
 
+def progress_info(global_step: int, sps: float, ewma) -> str:
+    """The text beside a batch's bar: step, steps/s of the process (all its seeds), running return."""
+    return f"step {global_step}  {sps:.0f} SPS" + (f"  EWMA {ewma:.1f}" if ewma is not None else "")
+
+
 class Reporter:
     """rich progress for a list of batches: one bar over the batches, one over the current
     batch's environment steps (the trainer's own bar is off: rich shows one live display)."""
@@ -300,8 +305,8 @@ class Reporter:
         def cb(iteration: int, rows: list[dict]) -> None:
             if self.p is not None:
                 ew = [r["ewma_return"] for r in rows if r["ewma_return"] == r["ewma_return"]]
-                info = f"step {rows[0]['global_step']}" + (f"  EWMA {np.mean(ew):.1f}" if ew else "")
-                self.p.update(self.current, completed=iteration, info=info)
+                self.p.update(self.current, completed=iteration,
+                              info=progress_info(rows[0]["global_step"], rows[0]["sps"], np.mean(ew) if ew else None))
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
@@ -335,10 +340,9 @@ class Reporter:
         if job in self.job_tasks:
             self.p.reset(self.job_tasks[job], total=n_iter, completed=0, description=f"  job {job}: {escape(label)}")
 
-    def job_progress(self, job: int, iteration: int, global_step: int, ewma) -> None:
+    def job_progress(self, job: int, iteration: int, global_step: int, sps: float, ewma) -> None:
         if job in self.job_tasks:
-            info = f"step {global_step}" + (f"  EWMA {ewma:.1f}" if ewma is not None else "")
-            self.p.update(self.job_tasks[job], completed=iteration, info=info)
+            self.p.update(self.job_tasks[job], completed=iteration, info=progress_info(global_step, sps, ewma))
 
     def jobs_end(self) -> None:
         for t in getattr(self, "job_tasks", {}).values():
