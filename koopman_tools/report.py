@@ -279,6 +279,15 @@ def _write_html(path: str, s: dict, files: dict) -> None:
         parts.append(f"<p>spectral radius {sp['spectral_radius']:.5g}; {sp['n_outside_unit_circle']} of "
                      f"{len(sp['magnitude'])} eigenvalues outside the unit circle "
                      f"({'stable' if sp['stable'] else 'unstable'} latent dynamics).</p>")
+        dmdc = s.get("baseline_spectra", {}).get("dmdc")
+        if not sp["stable"] and dmdc is not None:
+            parts.append(f"<p>DMDc, fitted on the observations themselves, has spectral radius "
+                         f"{dmdc['spectral_radius']:.5g}. "
+                         + ("When it is above 1 too, the system looks unstable without control under this "
+                            "policy's data (an inverted pendulum is), and K's unstable modes are the system's. "
+                            "They are not a defect of the model.</p>" if dmdc["spectral_radius"] > 1 else
+                            "The data look stable to a linear fit, so K's unstable modes are the model's own. "
+                            "Its long-horizon predictions will diverge (see the errors below).</p>"))
         parts.append(_img(files.get("spectrum_png"), "spectrum"))
         top = {f"λ{i + 1}": {"Re λ": sp["eigenvalues_real"][i], "Im λ": sp["eigenvalues_imag"][i],
                              "|λ|": sp["magnitude"][i], "f (Hz)": sp["frequency_hz"][i],
