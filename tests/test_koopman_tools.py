@@ -288,3 +288,23 @@ def test_kippo_inspect_end_to_end_on_inverted_pendulum(ip_run, tmp_path):
     traj = kt.Trajectories.load(str(out / "trajectories.npz"))
     assert traj.qpos.shape == (len(traj), 2) and traj.latents.shape == (len(traj), 8)
     np.testing.assert_allclose(traj.obs_raw, np.concatenate([traj.qpos, traj.qvel], 1))  # state at obs[t]
+
+
+def test_report_reads_an_unstable_K_against_dmdc(linear_ckpts, tmp_path):
+    """The same unstable K (radius ~1.025) is the system's when the env has that A (DMDc finds it
+    too) and the model's own when the env is stable (DMDc's radius < 1)."""
+    import kippo.cli
+
+    ck = ckpt_mod.load(linear_ckpts["identity"])  # env: the stable default A
+    ck["model"]["koopman"]["K"] = torch.tensor(A_UNSTABLE, dtype=torch.float32)
+    model_own = str(tmp_path / "model_own.pt")
+    ckpt_mod.save(ck, model_own)
+    for path, says in ((linear_ckpts["unstable"], "K's unstable modes are the system's"),
+                       (model_own, "K's unstable modes are the model's own")):
+        out = tmp_path / ("inspect_" + os.path.basename(path))
+        assert kippo.cli.main(["inspect", path, "--out", str(out), "--episodes", "4", "--h-max", "3",
+                               "--no-progress"]) == 0
+        s = json.loads((out / "summary.json").read_text())
+        assert not s["spectrum"]["stable"]
+        assert (s["baseline_spectra"]["dmdc"]["spectral_radius"] > 1) == ("system's" in says)
+        assert says in (out / "report.html").read_text()
