@@ -52,7 +52,10 @@ def run(cfg: JobsBenchConfig) -> str:
         "| run | wall s | ratio |", "|---|---:|---|",
         f"| --jobs 1 | {w1:.1f} | 1.00 |",
         f"| --jobs {cfg.jobs} | {wn:.1f} | {w1 / wn:.2f} x faster |", "",
-        f"Final EWMAs of the 8 runs {'equal' if same else 'DIFFER'} between the two (rtol 1e-5).", "",
+        f"Final EWMAs of the 8 runs {'equal' if same else 'DIFFER'} between the two (rtol 1e-5). Two cores "
+        "give less than 2 x because each job batches 2 seeds instead of 4: a batch of 4 takes much less than "
+        "twice a batch of 2 (the batched rows of the training throughput above), so half the seeds per "
+        "process gives back part of the second core.", "",
     ])
     print(report)
     if cfg.out:
