@@ -515,18 +515,21 @@ notebook runs the thesis' two experiments from Python, with the functions behind
 Everything goes into `OUT`; re-running continues (finished runs are skipped, interrupted ones
 resume). The default budget (2 seeds x 20,480 steps on InvertedPendulum-v4) takes a few minutes on
 2 CPU cores and says little; the thesis uses 4 seeds x 1M steps. To read a finished reproduction
-instead of training, point `KIPPO_NB_COMPARE_OUT` at its folder (e.g. `runs/repro`, made by the
-command in `docs/results/README.md`) with `KIPPO_NB_STEPS=1000000` and `KIPPO_NB_SEEDS="1 2 3 4"`."""),
+instead of training, point the notebook at its folders (made by the commands in
+`docs/results/README.md`): `KIPPO_NB_COMPARE_OUT=runs/repro KIPPO_NB_STEPS=1000000
+KIPPO_NB_SEEDS="1 2 3 4" KIPPO_NB_ABLATE_OUT=runs/ablate_ip KIPPO_NB_ABLATE_STEPS=204800`."""),
     ("code", """import os
 ENV = os.environ.get("KIPPO_NB_ENV", "InvertedPendulum-v4")
 SEEDS = tuple(int(s) for s in os.environ.get("KIPPO_NB_SEEDS", "1 2").split())
 STEPS = int(os.environ.get("KIPPO_NB_STEPS", "20480"))  # per run: 10 iterations of 2048 steps
 COMPARE_OUT = os.environ.get("KIPPO_NB_COMPARE_OUT", "runs/notebook_compare")
 ABLATE_OUT = os.environ.get("KIPPO_NB_ABLATE_OUT", "runs/notebook_ablate")
+ABLATE_STEPS = int(os.environ.get("KIPPO_NB_ABLATE_STEPS", STEPS))
 
 # the test suite runs this notebook on a tiny budget: shorter rollouts, smaller networks
 TINY = dict(num_steps=64, num_minibatches=4, update_epochs=2, hidden_size=32) if STEPS < 2048 else {}
-print(f"{ENV}, seeds {list(SEEDS)}, {STEPS} steps per run{' (tiny settings)' if TINY else ''}")"""),
+print(f"{ENV}, seeds {list(SEEDS)}, {STEPS} steps per run (ablation: {ABLATE_STEPS})"
+      f"{' (tiny settings)' if TINY else ''}")"""),
     ("md", """## Compare PPO and KIPPO
 
 `compare` trains each method's seeds batched in one process (`kippo train --seeds`), then writes
@@ -586,7 +589,7 @@ model's multi-step prediction error on the last rollout (thesis Eq. 4.2): with t
 loss alone nothing trains K and B to predict, so its CTE should be the worst."""),
     ("code", """from kippo.experiments.ablate import AblateConfig, ablate
 
-abl = ablate(AblateConfig(env=(ENV,), seeds=SEEDS, steps=STEPS, out=ABLATE_OUT, progress=False,
+abl = ablate(AblateConfig(env=(ENV,), seeds=SEEDS, steps=ABLATE_STEPS, out=ABLATE_OUT, progress=False,
                           overrides=dict(TINY)))
 ab = pd.DataFrame(abl["rows"])[["method", "setting", "final_ewma_mean", "final_ewma_std", "cte_mean", "cte_std"]]
 print(f"wrote {abl['md']}, {abl['csv']}")
