@@ -157,6 +157,14 @@ def _wait_frame(viewer, ep: int, frame: int, timeout: float = 10.0) -> None:
 
 # ---- browser tests ------------------------------------------------------------------------------
 
+def _last_screenshot_and_close(page, v, external: list, name: str) -> None:
+    """The end of a browser test: a screenshot, nothing loaded from outside, no viewer errors."""
+    page.screenshot(path=str(ARTIFACTS / name))
+    assert not external, f"the page tried to load from outside the viewer: {external[:5]}"
+    assert not v.errors, v.errors[0]
+    page.close()
+
+
 def test_mujoco_viewer_in_browser(runs, browser):
     v = _viewer(runs["ip"], episodes=2, baselines=False)
     port = v.port
@@ -189,10 +197,7 @@ def test_mujoco_viewer_in_browser(runs, browser):
         _wait_frame(v, 1, 0)
         assert v.timeline.ep_dropdown.value.startswith("episode 1")
         assert v.ghost.frames[1].visible
-        page.screenshot(path=str(ARTIFACTS / "mujoco_inverted_pendulum_episode1.png"))
-        assert not external, f"the page tried to load from outside the viewer: {external[:5]}"
-        assert not v.errors, v.errors[0]
-        page.close()
+        _last_screenshot_and_close(page, v, external, "mujoco_inverted_pendulum_episode1.png")
     finally:
         v.stop()
     assert _port_is_free(port), "the viewer's port is still taken after stop()"
@@ -218,10 +223,7 @@ def test_box2d_viewer_in_browser(runs, browser):
         _wait_frame(v, 0, last)
         assert v._image_key == (0, last)
         assert np.abs(np.asarray(v.image.image, np.int16) - img0).max() > 0, "the frame image did not change"
-        page.screenshot(path=str(ARTIFACTS / "box2d_lunar_lander_last_frame.png"))
-        assert not external, f"the page tried to load from outside the viewer: {external[:5]}"
-        assert not v.errors, v.errors[0]
-        page.close()
+        _last_screenshot_and_close(page, v, external, "box2d_lunar_lander_last_frame.png")
     finally:
         v.stop()
     assert _port_is_free(port)

@@ -56,7 +56,7 @@ def ablate(cfg: AblateConfig) -> dict:
     validate_options(cfg, "ablate")
     batches = plan(cfg)
     os.makedirs(cfg.out, exist_ok=True)
-    results, rows = [], []
+    rows = []
     with Reporter("kippo ablate", len(batches), cfg.progress) as rep:
         results = rep.run_all([(tc, os.path.join(env_dir(cfg.out, env_id), label), f"{env_id} {label}")
                                for env_id, label, tc, _ in batches], cfg.jobs)

@@ -4,7 +4,6 @@ not a test: only the ratio measured side by side means anything on a shared mach
 
 from __future__ import annotations
 
-import os
 import sys
 import tempfile
 import time

@@ -64,7 +64,7 @@ def grid(cfg: GridConfig) -> dict:
                      {"latent_dim": "use --latent-dims", "horizon": "use --horizons"})
     batches = plan(cfg)
     os.makedirs(cfg.out, exist_ok=True)
-    results, rows, keys = [], [], []
+    rows, keys = [], []
     with Reporter("kippo grid", len(batches), cfg.progress) as rep:
         results = rep.run_all([(tc, os.path.join(env_dir(cfg.out, env_id), label), f"{env_id} {label}")
                                for env_id, label, tc, _ in batches], cfg.jobs)

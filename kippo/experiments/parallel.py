@@ -12,15 +12,15 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing as mp
 import os
+import pickle
 import queue as queue_mod
 import signal
 import time
-import traceback
 
 import numpy as np
 
 from kippo.config import TrainConfig
-from kippo.experiments.runner import BatchResult, batch_state, planned_iterations, run_batch
+from kippo.experiments.runner import BatchResult, batch_state, planned_iterations, rows_progress, run_batch
 
 
 def split_seeds(seeds: list[int], jobs: int) -> list[list[int]]:
@@ -39,9 +39,7 @@ def _worker(job: int, work: list[tuple[int, TrainConfig, str, str]], q) -> None:
     try:
         for idx, cfg, base_dir, label in work:
             def cb(iteration: int, rows: list[dict], idx=idx) -> None:
-                ew = [r["ewma_return"] for r in rows if r["ewma_return"] == r["ewma_return"]]
-                q.put(("progress", job, idx, (iteration, rows[0]["global_step"], rows[0]["sps"],
-                                              float(np.mean(ew)) if ew else None)))
+                q.put(("progress", job, idx, (iteration, *rows_progress(rows))))
 
             q.put(("start", job, idx, None))
             q.put(("done", job, idx, run_batch(cfg, base_dir, label, callback=cb)))
@@ -49,12 +47,10 @@ def _worker(job: int, work: list[tuple[int, TrainConfig, str, str]], q) -> None:
         q.put(("interrupted", job, idx, None))
     except BaseException as e:  # noqa: BLE001 - handed to the parent, which raises it
         try:
-            import pickle
             pickle.dumps(e)
-            payload = (e, traceback.format_exc())
         except Exception:  # noqa: BLE001 - an exception that does not pickle: its text
-            payload = (RuntimeError(f"{type(e).__name__}: {e}"), traceback.format_exc())
-        q.put(("error", job, idx, payload))
+            e = RuntimeError(f"{type(e).__name__}: {e}")
+        q.put(("error", job, idx, e))
     finally:
         q.put(("exit", job, None, None))
 
@@ -94,7 +90,7 @@ def run_parallel(rep, batches: list[tuple[TrainConfig, str, str]], jobs: int) ->
                 for j, p in procs.items():  # a job that died without a word (segfault, OOM killer)
                     if j not in exited and not p.is_alive() and p.exitcode not in (0, None):
                         exited.add(j)
-                        failure = failure or (RuntimeError(f"job {j} died with exit code {p.exitcode}"), "")
+                        failure = failure or RuntimeError(f"job {j} died with exit code {p.exitcode}")
                         _stop(procs, exited)
                 continue
             if kind == "start":
@@ -128,7 +124,7 @@ def run_parallel(rep, batches: list[tuple[TrainConfig, str, str]], jobs: int) ->
                 p.terminate()
         rep.jobs_end()
     if failure is not None:
-        raise failure[0]
+        raise failure
     if interrupted:
         raise KeyboardInterrupt
     return results

@@ -251,6 +251,12 @@ def pct_diff(value: float, baseline: float) -> float:
     return 100.0 * (value - baseline) / abs(baseline)
 
 
+def rows_progress(rows: list[dict]) -> tuple[int, float, Optional[float]]:
+    """A trainer callback's rows (one per seed) -> global step, steps/s, mean running return."""
+    ew = [r["ewma_return"] for r in rows if r["ewma_return"] == r["ewma_return"]]
+    return rows[0]["global_step"], rows[0]["sps"], float(np.mean(ew)) if ew else None
+
+
 def progress_info(global_step: int, sps: float, ewma) -> str:
     """The text beside a batch's bar: step, steps/s of the process (all its seeds), running return."""
     return f"step {global_step}  {sps:.0f} SPS" + (f"  EWMA {ewma:.1f}" if ewma is not None else "")
@@ -267,6 +273,7 @@ class Reporter:
         self.title = title
         self.total = total
         self.p = None
+        self.job_tasks: dict[int, int] = {}  # --jobs: job -> its progress task
 
     def __enter__(self):
         if self.enabled:
@@ -304,9 +311,7 @@ class Reporter:
 
         def cb(iteration: int, rows: list[dict]) -> None:
             if self.p is not None:
-                ew = [r["ewma_return"] for r in rows if r["ewma_return"] == r["ewma_return"]]
-                self.p.update(self.current, completed=iteration,
-                              info=progress_info(rows[0]["global_step"], rows[0]["sps"], np.mean(ew) if ew else None))
+                self.p.update(self.current, completed=iteration, info=progress_info(*rows_progress(rows)))
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
@@ -332,7 +337,6 @@ class Reporter:
 
     # ---- the progress of parallel jobs (one bar per job, over its current batch's iterations)
     def jobs_start(self, jobs: list[int]) -> None:
-        self.job_tasks = {}
         if self.p is not None:
             self.job_tasks = {j: self.p.add_task(f"  job {j}: starting", total=None, info="") for j in jobs}
 
@@ -345,6 +349,6 @@ class Reporter:
             self.p.update(self.job_tasks[job], completed=iteration, info=progress_info(global_step, sps, ewma))
 
     def jobs_end(self) -> None:
-        for t in getattr(self, "job_tasks", {}).values():
+        for t in self.job_tasks.values():
             self.p.remove_task(t)
         self.job_tasks = {}
