@@ -35,9 +35,13 @@ import datetime as _dt
 import os
 import pickle
 import platform
-import tempfile
+from typing import TYPE_CHECKING, Optional
+
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from kippo.state import TrainState
 
 FORMAT = "kippo-checkpoint"
 FORMAT_VERSION = 1
@@ -88,18 +92,9 @@ def checkpoint_path(run_dir: str) -> str:
 
 def save(payload: dict, path: str) -> None:
     """Atomic write: a crash mid-write leaves the previous checkpoint intact."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=os.path.dirname(os.path.abspath(path)))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    from kippo.atomic import atomic_open
+    with atomic_open(path, "wb") as f:
+        torch.save(payload, f)
 
 
 def resolve_path(path: str) -> str:
@@ -139,6 +134,72 @@ def load(path: str, map_location: str = "cpu") -> dict:
         raise CheckpointError(f"{p!r} has checkpoint format version {v}; this kippo reads version "
                               f"{FORMAT_VERSION}. Use the kippo version that wrote it, or retrain.")
     return ckpt
+
+
+# ---- TrainState <-> checkpoints: one pair, the same keys both ways ---------------------------
+
+def snapshot_config(state: "TrainState", s: int) -> dict:
+    """Trial s's config as a single run's (its seed and run directory; written to config.json too)."""
+    import dataclasses
+    return dataclasses.replace(state.cfg, seed=state.seeds[s], seeds=None, run_dir=state.run_dirs[s], resume=None,
+                               workers=None).to_dict()
+
+
+def snapshot(state: "TrainState", s: int) -> dict:
+    """Trial s of a training state as a checkpoint payload (what `save` writes)."""
+    from kippo.networks import slice_state
+
+    cfg, envs, km = state.cfg, state.envs, state.km
+    return to_tensor_tree({
+        "format": FORMAT, "format_version": FORMAT_VERSION, "created": now(), "versions": versions(),
+        "config": snapshot_config(state, s), "algo": cfg.algo,
+        "env": {"id": cfg.env_id, "kwargs": {}, "obs_dim": envs.obs_dim, "act_dim": envs.act_dim,
+                "action_low": envs.action_low.tolist(), "action_high": envs.action_high.tolist(), "dt": state.dt},
+        "iteration": state.iteration, "global_step": state.global_step,
+        **envs.norm_state(s),
+        "spec": {"policy_input_dim": state.policy_input_dim, "latent_dim": cfg.latent_dim if km is not None else None,
+                 "latent_action_dim": cfg.latent_action_dim if km is not None else None,
+                 "hidden_layers": cfg.hidden_layers, "hidden_size": cfg.hidden_size},
+        "model": {"actor_critic": slice_state(state.ac, s), "koopman": slice_state(km, s) if km is not None else None},
+        "optim": {"actor_critic": adam_slice(state.opt_ac, state.ac, s),
+                  "koopman": adam_slice(state.opt_km, km, s) if km is not None else None},
+        "rng": {"torch": state.gens[s].get_state(), "numpy": state.np_rngs[s].bit_generator.state},
+        "env_state": envs.env_state(s),
+        "train_state": {"next_obs": state.next_obs[s].copy(), "next_done": bool(state.next_done[s]),
+                        "ewma": state.ewmas[s].value, "episodes": state.episodes[s],
+                        "elapsed_s": state.elapsed(s)},
+    })
+
+
+def restore(state: "TrainState", ckpts: list[dict]) -> None:
+    """Load one checkpoint per trial (from `snapshot`) into a freshly built state."""
+    from kippo.networks import stack_states
+
+    state.ac.load_state_dict(stack_states([c["model"]["actor_critic"] for c in ckpts]))
+    adam_load(state.opt_ac, state.ac, [c["optim"]["actor_critic"] for c in ckpts])
+    if state.km is not None:
+        state.km.load_state_dict(stack_states([c["model"]["koopman"] for c in ckpts]))
+        adam_load(state.opt_km, state.km, [c["optim"]["koopman"] for c in ckpts])
+    envs = state.envs
+    for s, c in enumerate(ckpts):
+        state.gens[s].set_state(c["rng"]["torch"])
+        state.np_rngs[s].bit_generator.state = c["rng"]["numpy"]
+        envs.load_norm_state(s, c)
+        env_state = c["env_state"]
+        if env_state is not None:
+            env_state = {k: (v.numpy() if torch.is_tensor(v) else v) for k, v in env_state.items()}
+        envs.load_env_state(s, env_state, reseed=state.seeds[s] + 7919 * c["iteration"])
+        ts = c["train_state"]
+        if env_state is not None:
+            state.next_obs[s] = ts["next_obs"].numpy()
+            state.next_done[s] = bool(ts["next_done"])
+        else:  # no simulator snapshot (Box2D): a fresh episode, normalised with the saved statistics
+            state.next_obs[s] = envs.normalize(envs.raw_obs)[s]
+            state.next_done[s] = False
+        state.ewmas[s].value = ts["ewma"]
+        state.episodes[s] = ts["episodes"]
+        state.elapsed0[s] = ts["elapsed_s"]
+    state.iteration = int(ckpts[0]["iteration"])
 
 
 # ---- optimiser state <-> per-trial slices ---------------------------------------------------

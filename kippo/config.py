@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Literal, Optional
+from typing import Optional
+
+from kippo.algorithms import ALGO_NAMES, ALGORITHMS, AlgoName
 
 # Best latent dimension / horizon per environment (thesis Tables 4.5 and 4.6).
 ENV_DEFAULTS: dict[str, dict[str, int]] = {
@@ -19,7 +21,7 @@ ENV_DEFAULTS: dict[str, dict[str, int]] = {
 }
 GENERIC_DEFAULTS = {"latent_dim": 48, "horizon": 3}
 
-ALGOS = ("ppo", "rpo", "kippo", "kirpo")
+ALGOS = ALGO_NAMES  # the table in kippo.algorithms
 
 
 class ConfigError(ValueError):
@@ -32,7 +34,7 @@ class TrainConfig:
 
     env_id: str = "InvertedPendulum-v4"
     """gymnasium environment id (any id with a Box action space)"""
-    algo: Literal["ppo", "rpo", "kippo", "kirpo"] = "kippo"
+    algo: AlgoName = "kippo"
     """ppo / rpo: CleanRL baselines; kippo / kirpo: the same with the Koopman-inspired representation"""
     seed: int = 1
     """seed of a single run (ignored when --seeds is given)"""
@@ -55,7 +57,10 @@ class TrainConfig:
     progress: bool = True
     """show a progress bar"""
     torch_threads: int = 1
-    """intra-op threads for torch (1 measured fastest for these small networks)"""
+    """intra-op threads for torch per process (1 measured fastest for these small networks)"""
+    workers: Optional[int] = None
+    """processes to split --seeds over (default: one per CPU core, at most one per seed); each
+    trains its share batched. The numbers of a seed do not depend on it"""
 
     # ---- PPO (CleanRL ppo_continuous_action.py defaults; thesis Table 4.2) ----
     learning_rate: float = 3e-4
@@ -108,34 +113,32 @@ class TrainConfig:
 
     @property
     def uses_koopman(self) -> bool:
-        return self.algo in ("kippo", "kirpo")
+        return ALGORITHMS[self.algo].koopman
 
     @property
     def uses_rpo(self) -> bool:
-        return self.algo in ("rpo", "kirpo")
+        return ALGORITHMS[self.algo].rpo
 
     @property
     def trial_seeds(self) -> list[int]:
         return list(self.seeds) if self.seeds else [self.seed]
 
     def resolve(self) -> "TrainConfig":
-        """Fill the per-environment defaults and derived sizes, then validate. Returns self."""
+        """A new config with the per-environment defaults and derived sizes filled in, validated
+        (ConfigError otherwise). The caller's config is left as it was."""
         d = ENV_DEFAULTS.get(self.env_id, GENERIC_DEFAULTS)
-        if self.latent_dim is None:
-            self.latent_dim = d["latent_dim"]
-        if self.horizon is None:
-            self.horizon = d["horizon"]
-        if self.latent_action_dim is None:
-            self.latent_action_dim = self.latent_dim
-        if self.koopman_lr is None:
-            self.koopman_lr = self.learning_rate
-        if self.total_timesteps is None:
-            self.total_timesteps = 1_000_000
-        validate(self)
-        self.batch_size = self.num_steps
-        self.minibatch_size = self.batch_size // self.num_minibatches
-        self.num_iterations = self.total_timesteps // self.batch_size
-        return self
+        latent = self.latent_dim if self.latent_dim is not None else d["latent_dim"]
+        new = dataclasses.replace(
+            self, latent_dim=latent,
+            horizon=self.horizon if self.horizon is not None else d["horizon"],
+            latent_action_dim=self.latent_action_dim if self.latent_action_dim is not None else latent,
+            koopman_lr=self.koopman_lr if self.koopman_lr is not None else self.learning_rate,
+            total_timesteps=self.total_timesteps if self.total_timesteps is not None else 1_000_000)
+        validate(new)
+        new.batch_size = new.num_steps
+        new.minibatch_size = new.batch_size // new.num_minibatches
+        new.num_iterations = new.total_timesteps // new.batch_size
+        return new
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -165,8 +168,8 @@ def validate(cfg: TrainConfig) -> None:
             bad(name, v, "must be >= 0 (0 turns the term off)")
     if cfg.hidden_layers < 0:
         bad("hidden_layers", cfg.hidden_layers, "must be >= 0 (0: linear encoders and decoder)")
-    for name in ("latent_dim", "latent_action_dim", "hidden_size", "num_steps",
-                 "num_minibatches", "update_epochs", "total_timesteps", "checkpoint_every", "torch_threads"):
+    for name in ("latent_dim", "latent_action_dim", "hidden_size", "num_steps", "num_minibatches",
+                 "update_epochs", "total_timesteps", "checkpoint_every", "torch_threads", "workers"):
         v = getattr(cfg, name)
         if v is not None and v < 1:
             bad(name, v, "must be a positive integer")

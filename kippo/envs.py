@@ -121,6 +121,7 @@ class StepResult:
     terminated: np.ndarray  # [S] bool
     truncated: np.ndarray  # [S] bool
     final_obs: np.ndarray  # [S, obs_dim] float32: the real next obs of this transition (normalised)
+    applied: np.ndarray  # [S, act_dim] float32: the actions the envs executed (clipped to the bounds)
     raw_final_obs: np.ndarray  # [S, obs_dim]: the same, raw (the env's dtype, at least float32)
     episodes: list  # (trial, raw return, length) for each episode that ended this step
 
@@ -195,10 +196,12 @@ class TrialEnvs:
             self.ret_rms.update_single(self.discounted)
         rew = np.clip(reward / np.sqrt(self.ret_rms.var + NORM_EPS), -REWARD_CLIP, REWARD_CLIP)
         done = term | trunc
-        obs = final.copy()
         episodes = []
-        self.raw_obs = raw_next.copy()
+        self.raw_obs = raw_next
+        obs = final
         if done.any():
+            obs = final.copy()
+            self.raw_obs = raw_next.copy()
             rows = np.flatnonzero(done)
             for s in rows:
                 episodes.append((int(s), float(self.ep_return[s]), int(self.ep_length[s])))
@@ -207,17 +210,29 @@ class TrialEnvs:
             self.ep_return[rows] = 0
             self.ep_length[rows] = 0
             obs[rows] = self._norm(self.raw_obs[rows], rows)
-        return StepResult(obs, rew.astype(np.float32), term, trunc, final, raw_next, episodes)
+        return StepResult(obs, rew.astype(np.float32), term, trunc, final, actions, raw_next, episodes)
 
-    # -- snapshots (resume) ----------------------------------------------------------------
-    def load_stats_state(self, s: int, st: dict) -> None:
-        self.obs_rms.mean[s] = st["obs_mean"]
-        self.obs_rms.var[s] = st["obs_var"]
-        self.obs_rms.count[s] = float(st["obs_count"])
-        self.ret_rms.mean[s] = float(st["ret_mean"])
-        self.ret_rms.var[s] = float(st["ret_var"])
-        self.ret_rms.count[s] = float(st["ret_count"])
-        self.discounted[s] = float(st["discounted_return"])
+    # -- snapshots (checkpoint / resume): one pair, the checkpoint's keys both ways ---------------
+    def norm_state(self, s: int) -> dict:
+        """Trial s's normalisation statistics as the checkpoint stores them (obs_norm, reward_norm)."""
+        return {
+            "obs_norm": {"mean": self.obs_rms.mean[s].copy(), "var": self.obs_rms.var[s].copy(),
+                         "count": float(self.obs_rms.count[s]), "epsilon": NORM_EPS, "clip": OBS_CLIP},
+            "reward_norm": {"mean": float(self.ret_rms.mean[s]), "var": float(self.ret_rms.var[s]),
+                            "count": float(self.ret_rms.count[s]), "discounted_return": float(self.discounted[s]),
+                            "epsilon": NORM_EPS, "clip": REWARD_CLIP, "gamma": self.gamma},
+        }
+
+    def load_norm_state(self, s: int, st: dict) -> None:
+        """The inverse of `norm_state` (arrays may come back as tensors)."""
+        on, rn = st["obs_norm"], st["reward_norm"]
+        self.obs_rms.mean[s] = np.asarray(on["mean"], dtype=self.obs_rms.dtype)
+        self.obs_rms.var[s] = np.asarray(on["var"], dtype=self.obs_rms.dtype)
+        self.obs_rms.count[s] = float(on["count"])
+        self.ret_rms.mean[s] = float(rn["mean"])
+        self.ret_rms.var[s] = float(rn["var"])
+        self.ret_rms.count[s] = float(rn["count"])
+        self.discounted[s] = float(rn["discounted_return"])
 
     def env_state(self, s: int) -> Optional[dict]:
         """An exact snapshot of trial s's env mid-episode, or None where the simulator has none

@@ -18,7 +18,13 @@ LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
 
 class BLinear(nn.Module):
-    """S independent Linear layers: weight [S, out, in], bias [S, out]."""
+    """S independent Linear layers: weight [S, out, in], bias [S, out].
+
+    Every op here computes each trial's slice with the same arithmetic whatever S is, so batched
+    trials equal separate runs bit for bit. bmm keeps that for every shape we use except one
+    output column: with S = 1 torch routes [1, N, in] x [1, in, 1] to a matrix-vector kernel that
+    rounds differently from the batched one, so a one-output layer (the critic's head) is a
+    multiply and a sum over features, which are S-invariant."""
 
     def __init__(self, num: int, fan_in: int, fan_out: int):
         super().__init__()
@@ -26,6 +32,8 @@ class BLinear(nn.Module):
         self.bias = nn.Parameter(torch.zeros(num, fan_out))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # [S, N, in] -> [S, N, out]
+        if self.weight.shape[1] == 1:  # [S, N, in] * [S, 1, in] summed over in -> [S, N, 1]
+            return (x * self.weight).sum(-1, keepdim=True) + self.bias.unsqueeze(1)
         return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight.transpose(1, 2))
 
     @torch.no_grad()

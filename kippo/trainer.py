@@ -1,16 +1,20 @@
 """The training loop: CleanRL's ppo_continuous_action.py, read top to bottom, for S trials at once
 (S = 1 for one seed), with KIPPO's representation learned beside the policy.
 
-Every trial is independent: its own env and seed, initial weights, Adam state (Adam is
-elementwise, so one optimiser over stacked [S, ...] parameters is S optimisers), minibatch
-shuffles, advantage normalisation, gradient-norm clipping, RNG streams, normalisation statistics
-and episode bookkeeping. Batching changes the speed, never the numbers.
+`train()` prepares the run directories, then either trains the seeds here (`train_group`) or
+splits them over worker processes (kippo.workers, one per core by default). `train_group` is the
+loop: collect a rollout, compute advantages, update, write the metrics rows, checkpoint. Each step
+is a plain function of one TrainState (kippo.state).
+
+Every trial is independent (its own env, weights, Adam state, RNG streams, statistics) and every
+op computes a trial's numbers with the same arithmetic whatever S is, so a seed gives the same
+numbers bit for bit alone, batched with others, or in another worker process
+(tests/test_trainer.py::test_batched_and_split_seeds_equal_separate_runs_bit_for_bit).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import time
@@ -21,12 +25,16 @@ import numpy as np
 import torch
 
 from kippo import checkpoint as ckpt_mod
+from kippo.atomic import write_json
 from kippo.config import ConfigError, TrainConfig
-from kippo.envs import NORM_EPS, OBS_CLIP, REWARD_CLIP, TrialEnvs, check_env_id, control_dt
+from kippo.envs import check_env_id, control_dt
+from kippo.inference import NumpyPolicy, draw_action_noise
 from kippo.losses import clip_grad_norm_per_trial_, koopman_losses, ppo_loss
-from kippo.metrics import EWMA, RunWriter, cte, explained_variance, step_errors
-from kippo.networks import ActorCritic, KoopmanModel, slice_state, stack_states, trial_generators
+from kippo.metrics import RunWriter, cte, explained_variance, step_errors
 from kippo.rollout import RolloutStorage, build_windows, compute_gae
+from kippo.state import TrainState, build_state
+
+Callback = Callable[[int, list[dict]], None]
 
 
 class DivergenceError(RuntimeError):
@@ -48,327 +56,259 @@ class TrialResult:
     history: list = field(default_factory=list, repr=False)  # the metrics rows
 
 
+# ---------------------------------------------------------------------------------------------
+# train(): prepare, then here or on worker processes
+# ---------------------------------------------------------------------------------------------
+
+def train(cfg: TrainConfig, callback: Optional[Callback] = None) -> list[TrialResult]:
+    """Train and return one TrialResult per seed. `callback(iteration, rows)` runs after each
+    iteration with one metrics row per seed (a notebook can plot from it; raising
+    KeyboardInterrupt there stops like Ctrl-C)."""
+    cfg, run_dirs, resume = _prepare(cfg)
+    check_env_id(cfg.env_id).close()  # a clear error for unknown ids / discrete actions, before work
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError("--device cuda: no CUDA device is visible to torch; use --device cpu")
+    workers = n_workers(cfg)
+    if workers > 1:
+        from kippo.workers import train_on_workers
+        return train_on_workers(cfg, run_dirs, resume, workers, callback)
+    ckpts = [ckpt_mod.load(p) for p in resume] if resume else None
+    return train_group(cfg, run_dirs, ckpts, callback)
+
+
+def n_workers(cfg: TrainConfig) -> int:
+    """--workers, or one process per core (at most one per seed). target_kl needs one trial per
+    process, so it trains in one."""
+    if cfg.workers is not None:
+        return min(cfg.workers, len(cfg.trial_seeds))
+    return max(1, min(len(cfg.trial_seeds), os.cpu_count() or 1))
+
+
 def _default_run_dir(cfg: TrainConfig, seed: int) -> str:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     return os.path.join(cfg.runs_root, f"{cfg.env_id.replace('/', '_')}__{cfg.algo}__s{seed}__{stamp}")
 
 
-def _prepare(cfg: TrainConfig) -> tuple[TrainConfig, list[str], list[Optional[dict]]]:
-    """Resolve the config, run directories and (on resume) the checkpoints, before any work."""
-    if cfg.resume:
-        ckpts = [ckpt_mod.load(d) for d in cfg.resume]
-        saved = [c["config"] for c in ckpts]
-        base = {k: v for k, v in saved[0].items() if k not in ("seed", "seeds", "run_dir", "resume")}
-        for d, sv in zip(cfg.resume, saved[1:]):
-            other = {k: v for k, v in sv.items() if k not in ("seed", "seeds", "run_dir", "resume")}
-            if other != base:
-                raise ConfigError(f"--resume: {d!r} was trained with another config than {cfg.resume[0]!r}; "
-                                  "resume runs of one batch (same config, different seeds) together")
-        new = TrainConfig.from_dict(saved[0])
-        if cfg.total_timesteps is not None:
-            new.total_timesteps = cfg.total_timesteps
-        new.seeds = [c["config"]["seed"] for c in ckpts] if len(ckpts) > 1 else None
-        new.seed = ckpts[0]["config"]["seed"]
-        new.device, new.progress, new.torch_threads = cfg.device, cfg.progress, cfg.torch_threads
-        new.resume = list(cfg.resume)
-        new.resolve()
-        return new, [os.path.abspath(os.path.dirname(os.path.dirname(ckpt_mod.resolve_path(d))))
-                     for d in cfg.resume], ckpts
-    cfg.resolve()
-    seeds = cfg.trial_seeds
-    if cfg.run_dir is not None:
-        run_dirs = [cfg.run_dir] if len(seeds) == 1 else [f"{cfg.run_dir.rstrip('/')}/s{s}" for s in seeds]
-    else:
-        run_dirs = [_default_run_dir(cfg, s) for s in seeds]
-    for d in run_dirs:
-        if os.path.exists(ckpt_mod.checkpoint_path(d)):
-            raise ConfigError(f"{d!r} already holds a checkpoint; continue it with --resume {d} "
-                              "or choose another --run-dir")
-    return cfg, run_dirs, [None] * len(seeds)
+_NOT_CONFIG = ("seed", "seeds", "run_dir", "resume", "workers")
 
 
-def train(cfg: TrainConfig, callback: Optional[Callable[[int, list[dict]], None]] = None) -> list[TrialResult]:
-    """Train and return one TrialResult per seed. `callback(iteration, rows)` runs after each
-    iteration (a notebook can plot from it; raising KeyboardInterrupt there stops like Ctrl-C)."""
-    cfg, run_dirs, resumed = _prepare(cfg)
-    probe = check_env_id(cfg.env_id)  # clear error for unknown ids / discrete actions, before work
-    dt = control_dt(probe)
-    probe.close()
-    seeds = cfg.trial_seeds
-    S, T, H = len(seeds), cfg.num_steps, cfg.horizon
-    device = torch.device(cfg.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("--device cuda: no CUDA device is visible to torch; use --device cpu")
+def _prepare(cfg: TrainConfig) -> tuple[TrainConfig, list[str], Optional[list[str]]]:
+    """The resolved config, the run directories and (on resume) the checkpoint paths, before any work."""
+    if not cfg.resume:
+        new = cfg.resolve()
+        seeds = new.trial_seeds
+        if new.run_dir is not None:
+            run_dirs = [new.run_dir] if len(seeds) == 1 else [f"{new.run_dir.rstrip('/')}/s{s}" for s in seeds]
+        else:
+            run_dirs = [_default_run_dir(new, s) for s in seeds]
+        for d in run_dirs:
+            if os.path.exists(ckpt_mod.checkpoint_path(d)):
+                raise ConfigError(f"{d!r} already holds a checkpoint; continue it with --resume {d} "
+                                  "or choose another --run-dir")
+        return new, run_dirs, None
+    paths = [ckpt_mod.resolve_path(d) for d in cfg.resume]
+    saved = [ckpt_mod.load(p)["config"] for p in paths]
+    base = {k: v for k, v in saved[0].items() if k not in _NOT_CONFIG}
+    for d, sv in zip(cfg.resume[1:], saved[1:]):
+        if {k: v for k, v in sv.items() if k not in _NOT_CONFIG} != base:
+            raise ConfigError(f"--resume: {d!r} was trained with another config than {cfg.resume[0]!r}; "
+                              "resume runs of one batch (same config, different seeds) together")
+    seeds = [sv["seed"] for sv in saved]
+    new = dataclasses.replace(
+        TrainConfig.from_dict(saved[0]), seed=seeds[0], seeds=seeds if len(seeds) > 1 else None,
+        total_timesteps=cfg.total_timesteps if cfg.total_timesteps is not None else saved[0]["total_timesteps"],
+        device=cfg.device, progress=cfg.progress, torch_threads=cfg.torch_threads, workers=cfg.workers,
+        resume=list(cfg.resume)).resolve()
+    run_dirs = [os.path.abspath(os.path.dirname(os.path.dirname(p))) for p in paths]
+    return new, run_dirs, paths
+
+
+# ---------------------------------------------------------------------------------------------
+# the loop
+# ---------------------------------------------------------------------------------------------
+
+def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict]] = None,
+                callback: Optional[Callback] = None) -> list[TrialResult]:
+    """Train cfg.trial_seeds batched in this process (cfg resolved; ckpts: resume from these)."""
     torch.set_num_threads(cfg.torch_threads)
-
-    # ---- envs, networks, optimisers (per-trial seeding, as CleanRL seeds one run) ----
-    envs = TrialEnvs(cfg.env_id, S, cfg.gamma)
-    obs_dim, act_dim = envs.obs_dim, envs.act_dim
-    gens = trial_generators(seeds)  # init, then action sampling and RPO noise (CPU streams)
-    np_rngs = [np.random.default_rng(s) for s in seeds]  # minibatch shuffles
-    km = None
-    if cfg.uses_koopman:
-        km = KoopmanModel(S, obs_dim, act_dim, cfg.latent_dim, cfg.latent_action_dim, cfg.hidden_layers,
-                          cfg.hidden_size, gens).to(device)
-    policy_in = cfg.latent_dim if km is not None else obs_dim
-    ac = ActorCritic(S, policy_in, act_dim, gens).to(device)
-    # fused Adam: one kernel for all parameters (the same update rule, far fewer ops per step)
-    opt_ac = torch.optim.Adam(ac.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True)
-    opt_km = torch.optim.Adam(km.parameters(), lr=cfg.koopman_lr, eps=1e-5, fused=True) if km is not None else None
-
-    next_obs = envs.reset(seeds)
-    next_done = np.zeros(S, dtype=bool)
-    ewmas = [EWMA() for _ in range(S)]
-    n_episodes = [0] * S
-    start_iteration, elapsed0 = 1, [0.0] * S
-    if resumed[0] is not None:
-        ac.load_state_dict(stack_states([c["model"]["actor_critic"] for c in resumed]))
-        ckpt_mod.adam_load(opt_ac, ac, [c["optim"]["actor_critic"] for c in resumed])
-        if km is not None:
-            km.load_state_dict(stack_states([c["model"]["koopman"] for c in resumed]))
-            ckpt_mod.adam_load(opt_km, km, [c["optim"]["koopman"] for c in resumed])
-        for s, c in enumerate(resumed):
-            gens[s].set_state(c["rng"]["torch"])
-            np_rngs[s].bit_generator.state = c["rng"]["numpy"]
-            on, rn = c["obs_norm"], c["reward_norm"]
-            envs.load_stats_state(s, {"obs_mean": on["mean"].numpy(), "obs_var": on["var"].numpy(),
-                                      "obs_count": on["count"], "ret_mean": rn["mean"], "ret_var": rn["var"],
-                                      "ret_count": rn["count"], "discounted_return": rn["discounted_return"]})
-            env_state = c["env_state"]
-            if env_state is not None:
-                env_state = {k: (v.numpy() if torch.is_tensor(v) else v) for k, v in env_state.items()}
-            envs.load_env_state(s, env_state, reseed=seeds[s] + 7919 * c["iteration"])
-            ts = c["train_state"]
-            if env_state is not None:
-                next_obs[s] = ts["next_obs"].numpy()
-                next_done[s] = bool(ts["next_done"])
-            else:  # fresh episode: normalise its reset obs with the saved statistics
-                next_obs[s] = envs.normalize(envs.raw_obs)[s]
-                next_done[s] = False
-            ewmas[s].value = ts["ewma"]
-            n_episodes[s] = ts["episodes"]
-            elapsed0[s] = ts["elapsed_s"]
-        start_iteration = resumed[0]["iteration"] + 1
-
-    for d, s in zip(run_dirs, seeds):
+    probe = check_env_id(cfg.env_id)
+    state = build_state(cfg, run_dirs, control_dt(probe))
+    probe.close()
+    if ckpts:
+        ckpt_mod.restore(state, ckpts)
+    for s, d in enumerate(run_dirs):
         os.makedirs(os.path.join(d, "checkpoints"), exist_ok=True)
-        trial_cfg = dataclasses.replace(cfg, seed=s, seeds=None, run_dir=d, resume=None)
-        _write_json(os.path.join(d, "config.json"), trial_cfg.to_dict())
-    writers = [RunWriter(d, cfg.track_tensorboard, resume_iteration=start_iteration - 1) for d in run_dirs]
-
-    storage = RolloutStorage(S, T, obs_dim, act_dim)
-    ac_params, km_params = list(ac.parameters()), list(km.parameters()) if km is not None else []
-    ar = torch.arange(S, device=device)[:, None]
-    history: list[list[dict]] = [[] for _ in range(S)]
-    weights = (cfg.w_rec, cfg.w_pred_latent, cfg.w_pred_state)
-    last_cte: list[Optional[float]] = [None] * S
-    global_step = (start_iteration - 1) * T
-
-    def payload(s: int, iteration: int) -> dict:
-        env_state = envs.env_state(s)
-        trial_cfg = dataclasses.replace(cfg, seed=seeds[s], seeds=None, run_dir=run_dirs[s], resume=None)
-        return ckpt_mod.to_tensor_tree({
-            "format": ckpt_mod.FORMAT, "format_version": ckpt_mod.FORMAT_VERSION, "created": ckpt_mod.now(),
-            "versions": ckpt_mod.versions(), "config": trial_cfg.to_dict(), "algo": cfg.algo,
-            "env": {"id": cfg.env_id, "kwargs": {}, "obs_dim": obs_dim, "act_dim": act_dim,
-                    "action_low": envs.action_low.tolist(), "action_high": envs.action_high.tolist(), "dt": dt},
-            "iteration": iteration, "global_step": iteration * T,
-            "obs_norm": {"mean": envs.obs_rms.mean[s], "var": envs.obs_rms.var[s],
-                         "count": float(envs.obs_rms.count[s]), "epsilon": NORM_EPS, "clip": OBS_CLIP},
-            "reward_norm": {"mean": float(envs.ret_rms.mean[s]), "var": float(envs.ret_rms.var[s]),
-                            "count": float(envs.ret_rms.count[s]), "discounted_return": float(envs.discounted[s]),
-                            "epsilon": NORM_EPS, "clip": REWARD_CLIP, "gamma": cfg.gamma},
-            "spec": {"policy_input_dim": policy_in, "latent_dim": cfg.latent_dim if km is not None else None,
-                     "latent_action_dim": cfg.latent_action_dim if km is not None else None,
-                     "hidden_layers": cfg.hidden_layers, "hidden_size": cfg.hidden_size},
-            "model": {"actor_critic": slice_state(ac, s), "koopman": slice_state(km, s) if km is not None else None},
-            "optim": {"actor_critic": ckpt_mod.adam_slice(opt_ac, ac, s),
-                      "koopman": ckpt_mod.adam_slice(opt_km, km, s) if km is not None else None},
-            "rng": {"torch": gens[s].get_state(), "numpy": np_rngs[s].bit_generator.state},
-            "env_state": env_state,
-            "train_state": {"next_obs": next_obs[s].copy(), "next_done": bool(next_done[s]),
-                            "ewma": ewmas[s].value, "episodes": n_episodes[s],
-                            "elapsed_s": elapsed0[s] + (time.time() - t_start)},
-        })
-
-    def save_all(snapshots: list[dict]) -> None:
-        for s in range(S):
-            ckpt_mod.save(snapshots[s], ckpt_mod.checkpoint_path(run_dirs[s]))
-
-    t_start = time.time()
-    snapshots = [payload(s, start_iteration - 1) for s in range(S)] if start_iteration > 1 else None
-    progress = _Progress(cfg, S, start_iteration) if cfg.progress else None
-    interrupted = False
-    completed = 0
+        write_json(os.path.join(d, "config.json"), ckpt_mod.snapshot_config(state, s))
+    writers = [RunWriter(d, cfg.track_tensorboard, resume_iteration=state.iteration) for d in run_dirs]
+    storage = RolloutStorage(state.S, cfg.num_steps, state.envs.obs_dim, state.envs.act_dim)
+    policy = NumpyPolicy(state.ac, state.km)
+    history: list[list[dict]] = [[] for _ in run_dirs]
+    snapshots = [ckpt_mod.snapshot(state, s) for s in range(state.S)] if state.iteration > 0 else None
+    progress = Progress(cfg, state.S, state.iteration) if cfg.progress else None
+    interrupted, completed = False, 0
     try:
-        for iteration in range(start_iteration, cfg.num_iterations + 1):
-            it_start = time.time()
-            if cfg.anneal_lr:
-                frac = 1.0 - (iteration - 1.0) / cfg.num_iterations
-                for g in opt_ac.param_groups:
-                    g["lr"] = frac * cfg.learning_rate
-                if opt_km is not None:
-                    for g in opt_km.param_groups:
-                        g["lr"] = frac * cfg.koopman_lr
-            lr_now = opt_ac.param_groups[0]["lr"]
-
-            # ---------------- rollout ----------------
-            it_episodes: list[list[tuple[int, float, int]]] = [[] for _ in range(S)]
-            with torch.inference_mode():
-                for step in range(T):
-                    global_step += 1
-                    storage.obs[:, step] = next_obs
-                    storage.dones[:, step] = next_done
-                    x = torch.from_numpy(next_obs).to(device).unsqueeze(1)  # [S, 1, obs]
-                    y = km.encode(x) if km is not None else x
-                    mean, logstd = ac.dist_params(y)
-                    noise = torch.stack([torch.randn(1, act_dim, generator=g) for g in gens]).to(device)
-                    action = mean + logstd.exp() * noise
-                    storage.logprobs[:, step] = ac.log_prob(action, mean, logstd)[:, 0].cpu().numpy()
-                    storage.values[:, step] = ac.get_value(y)[:, 0].cpu().numpy()
-                    a = action[:, 0].cpu().numpy()
-                    storage.actions[:, step] = a
-                    storage.applied[:, step] = np.clip(a, envs.action_low, envs.action_high)
-                    res = envs.step(a)
-                    storage.rewards[:, step] = res.reward
-                    storage.next_obs[:, step] = res.final_obs
-                    storage.ended[:, step] = res.done
-                    next_obs, next_done = res.obs, res.done
-                    for s, ret, length in res.episodes:
-                        ewmas[s].update(ret)
-                        n_episodes[s] += 1
-                        it_episodes[s].append((global_step, ret, length))
-                x = torch.from_numpy(next_obs).to(device).unsqueeze(1)
-                next_value = ac.get_value(km.encode(x) if km is not None else x)[:, 0].cpu().numpy()
-            t_rollout = time.time() - it_start
-            advantages, returns = compute_gae(storage.rewards, storage.values, storage.dones, next_value,
-                                              next_done, cfg.gamma, cfg.gae_lambda)
-
-            # ---------------- update ----------------
-            t = lambda a: torch.from_numpy(a).to(device)
-            b_obs, b_actions, b_logprobs = t(storage.obs), t(storage.actions), t(storage.logprobs)
-            b_adv, b_returns, b_values = t(advantages), t(returns), t(storage.values)
-            if km is not None:
-                # the representation learns the dynamics of the actions the env executed (clipped)
-                w_states, w_acts, w_mask = build_windows(b_obs, t(storage.next_obs), t(storage.applied),
-                                                         t(storage.ended), H)
-            sums = {k: torch.zeros(S, device=device) for k in ("cf", "rec", "pls", "pss")}
-            n_mb = 0
-            for epoch in range(cfg.update_epochs):
-                perms = torch.from_numpy(np.stack([r.permutation(T) for r in np_rngs])).to(device)  # [S, T]
-                for start in range(0, T, cfg.minibatch_size):
-                    mb = perms[:, start:start + cfg.minibatch_size]  # [S, M]
-                    if km is not None:
-                        kt = koopman_losses(km, w_states[ar, mb], w_acts[ar, mb], w_mask[ar, mb],
-                                            need_latent=cfg.w_pred_latent > 0, need_state=cfg.w_pred_state > 0)
-                        x_mb = kt.y0.detach()  # stop-gradient: PPO never updates the representation
-                    else:
-                        x_mb = b_obs[ar, mb]
-                    rpo_noise = None
-                    if cfg.uses_rpo:
-                        rpo_noise = torch.stack([torch.empty(mb.shape[1], act_dim).uniform_(
-                            -cfg.rpo_alpha, cfg.rpo_alpha, generator=g) for g in gens]).to(device)
-                    pt = ppo_loss(ac, x_mb, b_actions[ar, mb], b_logprobs[ar, mb], b_adv[ar, mb], b_returns[ar, mb],
-                                  b_values[ar, mb], clip_coef=cfg.clip_coef, norm_adv=cfg.norm_adv,
-                                  clip_vloss=cfg.clip_vloss, rpo_noise=rpo_noise)
-                    loss_ppo = pt.total(cfg.ent_coef, cfg.vf_coef)  # [S]
-                    parts = [pt.pg_loss, pt.v_loss]
-                    if km is not None:
-                        loss_ki = kt.total(*weights)
-                        parts += [kt.rec, kt.pred_latent, kt.pred_state]
-                        loss = (loss_ppo + loss_ki).sum()
-                    else:
-                        loss = loss_ppo.sum()
-                    stacked = torch.stack(parts)
-                    if not bool(torch.isfinite(stacked).all()):
-                        _diverged(stacked, km is not None, seeds, global_step, snapshots, save_all)
-                    opt_ac.zero_grad()
-                    if opt_km is not None:
-                        opt_km.zero_grad()
-                    loss.backward()
-                    clip_grad_norm_per_trial_(ac_params, cfg.max_grad_norm)
-                    opt_ac.step()
-                    if opt_km is not None:
-                        if cfg.koopman_max_grad_norm > 0:
-                            clip_grad_norm_per_trial_(km_params, cfg.koopman_max_grad_norm)
-                        opt_km.step()
-                    with torch.no_grad():
-                        sums["cf"] += pt.clipfrac
-                        if km is not None:
-                            sums["rec"] += kt.rec; sums["pls"] += kt.pred_latent; sums["pss"] += kt.pred_state
-                    n_mb += 1
-                if cfg.target_kl is not None and float(pt.approx_kl[0]) > cfg.target_kl:
-                    break  # as CleanRL: the policy moved far enough this iteration (one trial, S == 1)
-
-            t_update = time.time() - it_start - t_rollout
-            # ---------------- metrics ----------------
-            last = {k: v.detach().cpu().numpy() for k, v in (("pg", pt.pg_loss), ("v", pt.v_loss),
-                    ("ent", pt.entropy), ("okl", pt.old_approx_kl), ("kl", pt.approx_kl))}
-            if km is not None:
-                with torch.inference_mode():
-                    ctes = _rollout_cte(km, w_states, w_acts, w_mask)
-                last_cte = ctes
-            mean_cf = (sums["cf"] / n_mb).cpu().numpy()
-            it_time = time.time() - it_start
-            rows = []
-            for s in range(S):
-                eps = it_episodes[s]
-                row = {
-                    "iteration": iteration, "global_step": global_step, "time_s": elapsed0[s] + time.time() - t_start,
-                    "sps": T * S / it_time, "rollout_s": t_rollout, "update_s": t_update, "learning_rate": lr_now, "episodes": len(eps),
-                    "episodic_return": float(np.mean([e[1] for e in eps])) if eps else float("nan"),
-                    "episodic_length": float(np.mean([e[2] for e in eps])) if eps else float("nan"),
-                    "ewma_return": ewmas[s].value if ewmas[s].value is not None else float("nan"),
-                    # as CleanRL, the losses logged are those of the last minibatch
-                    "pg_loss": float(last["pg"][s]), "value_loss": float(last["v"][s]),
-                    "entropy": float(last["ent"][s]), "old_approx_kl": float(last["okl"][s]),
-                    "approx_kl": float(last["kl"][s]), "clipfrac": float(mean_cf[s]),
-                    "explained_variance": explained_variance(storage.values[s], returns[s]),
-                    # the representation's losses: mean over the iteration's minibatches (less noisy)
-                    "rec_loss": float(sums["rec"][s] / n_mb) if km is not None else float("nan"),
-                    "pred_latent_loss": float(sums["pls"][s] / n_mb) if km is not None else float("nan"),
-                    "pred_state_loss": float(sums["pss"][s] / n_mb) if km is not None else float("nan"),
-                    "cte": last_cte[s] if km is not None else float("nan"),
-                }
-                rows.append(row)
+        while state.iteration < cfg.num_iterations:
+            t0 = time.time()
+            lr = anneal_lr(state)
+            policy.refresh()
+            episodes = collect_rollout(state, storage, policy)
+            t_rollout = time.time() - t0
+            advantages, returns = compute_gae(storage.rewards, storage.values, storage.dones,
+                                              policy.value(state.next_obs), state.next_done, cfg.gamma,
+                                              cfg.gae_lambda)
+            stats = update(state, storage, advantages, returns)
+            state.iteration += 1
+            timing = {"sps": cfg.num_steps * state.S / (time.time() - t0), "rollout_s": t_rollout,
+                      "update_s": time.time() - t0 - t_rollout, "learning_rate": lr}
+            rows = metric_rows(state, storage, returns, episodes, stats, timing)
+            for s, row in enumerate(rows):
                 history[s].append(row)
-                writers[s].write(row, eps)
-            snapshots = [payload(s, iteration) for s in range(S)]
-            if iteration % cfg.checkpoint_every == 0 or iteration == cfg.num_iterations:
-                save_all(snapshots)
-            if progress is not None:
-                progress.update(iteration, global_step, rows)
+                writers[s].write(row, episodes[s])
+            snapshots = [ckpt_mod.snapshot(state, s) for s in range(state.S)]
+            if state.iteration % cfg.checkpoint_every == 0 or state.iteration == cfg.num_iterations:
+                save_checkpoints(state, snapshots)
             completed += 1
+            if progress is not None:
+                progress.update(state.global_step, rows)
             if callback is not None:
-                callback(iteration, rows)
+                callback(state.iteration, rows)
     except KeyboardInterrupt:
         interrupted = True
         if snapshots is not None:
-            save_all(snapshots)  # the state at the last completed iteration: resumes exactly
+            save_checkpoints(state, snapshots)  # the last completed iteration: resumes exactly
+    except DivergenceError as e:
+        if snapshots is not None:
+            save_checkpoints(state, snapshots)
+        kept = ("the checkpoint of the last completed iteration is kept" if snapshots is not None
+                else "no iteration had completed, so there is no checkpoint")
+        raise DivergenceError(f"{e}; {kept}. Lower --learning-rate or the loss weights and retry.") from None
     finally:
         if progress is not None:
             progress.close()
         for w in writers:
             w.close()
-        envs.close()
-
-    wall = time.time() - t_start
-    results = []
-    for s in range(S):
-        results.append(TrialResult(
-            seed=seeds[s], run_dir=run_dirs[s], checkpoint=ckpt_mod.checkpoint_path(run_dirs[s]),
-            global_step=snapshots[s]["global_step"] if snapshots else 0, final_ewma=ewmas[s].value,
-            cte=last_cte[s], episodes=n_episodes[s], wall_s=wall,
-            sps=completed * T * S / wall if wall > 0 else float("nan"), interrupted=interrupted,
-            history=history[s]))
-    return results
+        state.envs.close()
+    return results(state, snapshots, history, completed, interrupted)
 
 
-def _rollout_cte(km: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor) -> list[float]:
+def anneal_lr(state: TrainState) -> float:
+    """CleanRL's linear annealing, for both optimisers; returns the actor-critic's rate."""
+    cfg = state.cfg
+    frac = 1.0 - state.iteration / cfg.num_iterations if cfg.anneal_lr else 1.0
+    for opt, lr in ((state.opt_ac, cfg.learning_rate), (state.opt_km, cfg.koopman_lr)):
+        if opt is not None:
+            opt.param_groups[0]["lr"] = frac * lr
+    return state.opt_ac.param_groups[0]["lr"]
+
+
+def collect_rollout(state: TrainState, storage: RolloutStorage, policy: NumpyPolicy) -> list[list[tuple]]:
+    """num_steps env steps per trial with the current policy into `storage`. Returns the episodes
+    that ended, per trial: (global step, raw return, length)."""
+    envs, T = state.envs, state.cfg.num_steps
+    noise = draw_action_noise(state.gens, T, envs.act_dim)  # [S, T, A]: one draw per trial per iteration
+    episodes: list[list[tuple]] = [[] for _ in range(state.S)]
+    step0 = state.global_step
+    for t in range(T):
+        storage.obs[:, t] = state.next_obs
+        storage.dones[:, t] = state.next_done
+        action, logprob, value = policy.step(state.next_obs, noise[:, t])
+        storage.actions[:, t] = action
+        storage.logprobs[:, t] = logprob
+        storage.values[:, t] = value
+        res = envs.step(action)
+        storage.applied[:, t] = res.applied
+        storage.rewards[:, t] = res.reward
+        storage.next_obs[:, t] = res.final_obs
+        storage.ended[:, t] = res.done
+        state.next_obs, state.next_done = res.obs, res.done
+        for s, ret, length in res.episodes:
+            state.ewmas[s].update(ret)
+            state.episodes[s] += 1
+            episodes[s].append((step0 + t + 1, ret, length))
+    return episodes
+
+
+@dataclass
+class UpdateStats:
+    last: dict  # the last minibatch's PPO terms, [S] numpy each (logged as CleanRL does)
+    means: dict  # clipfrac and the representation losses, mean over the minibatches, [S] numpy
+
+
+# the per-minibatch terms summed over an iteration (one op per minibatch; a NaN anywhere stays NaN)
+_SUMMED = ("clipfrac", "pg_loss", "value_loss", "rec_loss", "pred_latent_loss", "pred_state_loss")
+
+
+def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, returns: np.ndarray) -> UpdateStats:
+    """CleanRL's update epochs over shuffled minibatches, per trial, with the representation's
+    losses (thesis Eq. 3.3-3.7) and its own optimiser beside the policy's."""
+    cfg, km, S, T = state.cfg, state.km, state.S, state.cfg.num_steps
+    dev = state.device
+    t = lambda a: torch.from_numpy(a).to(dev)
+    obs, actions, logprobs = t(storage.obs), t(storage.actions), t(storage.logprobs)
+    adv, rets, values = t(advantages), t(returns), t(storage.values)
+    if km is not None:  # the representation learns the dynamics of the actions the env executed (clipped)
+        windows = build_windows(obs, t(storage.next_obs), t(storage.applied), t(storage.ended), cfg.horizon)
+    rpo = None
+    if cfg.uses_rpo:  # [S, epochs, T, A]: one draw per trial per iteration
+        rpo = torch.stack([torch.empty(cfg.update_epochs, T, state.envs.act_dim).uniform_(
+            -cfg.rpo_alpha, cfg.rpo_alpha, generator=g) for g in state.gens]).to(dev)
+    ar = torch.arange(S, device=dev)[:, None]
+    ac_params = list(state.ac.parameters())
+    km_params = list(km.parameters()) if km is not None else []
+    sums = torch.zeros(len(_SUMMED), S, device=dev)
+    zero = torch.zeros(S, device=dev)
+    n_mb = 0
+    M = cfg.minibatch_size
+    for epoch in range(cfg.update_epochs):
+        perms = torch.from_numpy(np.stack([r.permutation(T) for r in state.np_rngs])).to(dev)  # [S, T]
+        for start in range(0, T, M):
+            mb = perms[:, start:start + M]  # [S, M]
+            if km is not None:
+                w_states, w_acts, w_mask = windows
+                kt = koopman_losses(km, w_states[ar, mb], w_acts[ar, mb], w_mask[ar, mb],
+                                    need_latent=cfg.w_pred_latent > 0, need_state=cfg.w_pred_state > 0)
+                x_mb = kt.y0.detach()  # stop-gradient: PPO never updates the representation
+            else:
+                x_mb = obs[ar, mb]
+            pt = ppo_loss(state.ac, x_mb, actions[ar, mb], logprobs[ar, mb], adv[ar, mb], rets[ar, mb],
+                          values[ar, mb], clip_coef=cfg.clip_coef, norm_adv=cfg.norm_adv, clip_vloss=cfg.clip_vloss,
+                          rpo_noise=rpo[:, epoch, start:start + M] if rpo is not None else None)
+            loss = pt.total(cfg.ent_coef, cfg.vf_coef)  # [S]
+            if km is not None:
+                loss = loss + kt.total(cfg.w_rec, cfg.w_pred_latent, cfg.w_pred_state)
+            state.opt_ac.zero_grad()
+            if state.opt_km is not None:
+                state.opt_km.zero_grad()
+            loss.sum().backward()
+            clip_grad_norm_per_trial_(ac_params, cfg.max_grad_norm)
+            state.opt_ac.step()
+            if state.opt_km is not None:
+                if cfg.koopman_max_grad_norm > 0:
+                    clip_grad_norm_per_trial_(km_params, cfg.koopman_max_grad_norm)
+                state.opt_km.step()
+            with torch.no_grad():
+                kterms = (kt.rec, kt.pred_latent, kt.pred_state) if km is not None else (zero, zero, zero)
+                sums += torch.stack([pt.clipfrac, pt.pg_loss.detach(), pt.v_loss.detach(), *(k.detach() for k in kterms)])
+            n_mb += 1
+        if cfg.target_kl is not None and float(pt.approx_kl[0]) > cfg.target_kl:
+            break  # as CleanRL: the policy moved far enough this iteration (one trial, S == 1)
+    sums = sums.cpu().numpy()
+    if not np.isfinite(sums[1:]).all():
+        _diverged(state, sums)
+    last = {k: v.detach().cpu().numpy() for k, v in (("pg_loss", pt.pg_loss), ("value_loss", pt.v_loss),
+            ("entropy", pt.entropy), ("old_approx_kl", pt.old_approx_kl), ("approx_kl", pt.approx_kl))}
+    means = {k: sums[i] / n_mb for i, k in enumerate(_SUMMED)}
+    if km is not None:
+        with torch.inference_mode():
+            state.last_cte = rollout_cte(km, *windows)
+    return UpdateStats(last, means)
+
+
+def rollout_cte(km, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor) -> list[float]:
     """CTE (Eq. 4.2) on the normalised observations over this rollout's windows, per trial."""
     S, T, H1, d = states.shape
     y_hat = km.predict_latent(km.encode(states[:, :, 0]), acts)
-    x_hat = km.decode(y_hat.reshape(S, T * (H1 - 1), -1)).reshape(S, T, H1 - 1, d)
+    x_hat = km.decode(y_hat.reshape(S, T * (H1 - 1), -1)).reshape(S, T, H1 - 1, d)  # [S, T, H, d]
     out = []
     for s in range(S):
         e = step_errors(x_hat[s].cpu().numpy(), states[s, :, 1:].cpu().numpy(), mask[s].cpu().numpy())
@@ -376,43 +316,78 @@ def _rollout_cte(km: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mas
     return out
 
 
-def _diverged(stacked: torch.Tensor, koopman: bool, seeds, global_step: int, snapshots, save_all) -> None:
-    names = ["policy loss (pg)", "value loss"] + (["reconstruction loss", "latent prediction loss",
-                                                   "state prediction loss"] if koopman else [])
-    bad = (~torch.isfinite(stacked)).nonzero().tolist()
-    which = ", ".join(f"{names[i]} of seed {seeds[s]}" for i, s in bad)
-    kept = "the checkpoint of the last completed iteration is kept" if snapshots else \
-        "no iteration had completed, so there is no checkpoint"
-    if snapshots:
-        save_all(snapshots)
-    raise DivergenceError(f"non-finite loss at global step {global_step}: {which}; {kept}. "
-                          "Lower --learning-rate or the loss weights and retry.")
+def metric_rows(state: TrainState, storage: RolloutStorage, returns: np.ndarray, episodes: list[list[tuple]],
+                stats: UpdateStats, timing: dict) -> list[dict]:
+    """One metrics.csv row per trial for the iteration just completed."""
+    koop = state.km is not None
+    nan = float("nan")
+    rows = []
+    for s in range(state.S):
+        eps = episodes[s]
+        ewma = state.ewmas[s].value
+        rows.append({
+            "iteration": state.iteration, "global_step": state.global_step, "time_s": state.elapsed(s), **timing,
+            "episodes": len(eps),
+            "episodic_return": float(np.mean([e[1] for e in eps])) if eps else nan,
+            "episodic_length": float(np.mean([e[2] for e in eps])) if eps else nan,
+            "ewma_return": ewma if ewma is not None else nan,
+            # as CleanRL, the PPO losses logged are those of the last minibatch
+            **{k: float(v[s]) for k, v in stats.last.items()},
+            "clipfrac": float(stats.means["clipfrac"][s]),
+            "explained_variance": explained_variance(storage.values[s], returns[s]),
+            # the representation's losses: mean over the iteration's minibatches (less noisy)
+            **{k: float(stats.means[k][s]) if koop else nan
+               for k in ("rec_loss", "pred_latent_loss", "pred_state_loss")},
+            "cte": state.last_cte[s] if koop else nan,
+        })
+    return rows
 
 
-def _write_json(path: str, obj) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True)
-    os.replace(tmp, path)
+def save_checkpoints(state: TrainState, snapshots: list[dict]) -> None:
+    for s, d in enumerate(state.run_dirs):
+        ckpt_mod.save(snapshots[s], ckpt_mod.checkpoint_path(d))
 
 
-class _Progress:
-    """rich progress bar: step, SPS, running EWMA (mean over trials)."""
+def results(state: TrainState, snapshots: Optional[list[dict]], history: list[list[dict]], completed: int,
+            interrupted: bool) -> list[TrialResult]:
+    wall = time.time() - state.t_start
+    sps = completed * state.cfg.num_steps * state.S / wall if wall > 0 else float("nan")
+    return [TrialResult(seed=state.seeds[s], run_dir=d, checkpoint=ckpt_mod.checkpoint_path(d),
+                        global_step=snapshots[s]["global_step"] if snapshots else 0,
+                        final_ewma=snapshots[s]["train_state"]["ewma"] if snapshots else None,
+                        cte=state.last_cte[s], episodes=snapshots[s]["train_state"]["episodes"] if snapshots else 0,
+                        wall_s=wall, sps=sps, interrupted=interrupted, history=history[s])
+            for s, d in enumerate(state.run_dirs)]
+
+
+def _diverged(state: TrainState, sums: np.ndarray) -> None:
+    """A loss was NaN or Inf in this iteration (train_group saves the last completed one)."""
+    names = {"pg_loss": "policy loss (pg)", "value_loss": "value loss", "rec_loss": "reconstruction loss",
+             "pred_latent_loss": "latent prediction loss", "pred_state_loss": "state prediction loss"}
+    bad = [(i, s) for i in range(1, len(_SUMMED)) for s in range(state.S) if not np.isfinite(sums[i, s])]
+    which = ", ".join(f"{names[_SUMMED[i]]} of seed {state.seeds[s]}" for i, s in bad)
+    raise DivergenceError(f"non-finite loss in iteration {state.iteration + 1}: {which}")
+
+
+class Progress:
+    """rich progress bar: step, SPS, running EWMA (mean over trials), CTE."""
 
     def __init__(self, cfg: TrainConfig, S: int, start_iteration: int):
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-        self.p = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                          TextColumn("{task.fields[info]}"), TimeRemainingColumn(), transient=False)
+        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
+        from rich.progress import Progress as RichProgress
+        self.p = RichProgress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                              TextColumn("{task.fields[info]}"), TimeRemainingColumn(), transient=False)
         self.p.start()
-        total = cfg.num_iterations * cfg.num_steps
-        self.task = self.p.add_task(f"{cfg.algo} {cfg.env_id} x{S}", total=total,
-                                    completed=(start_iteration - 1) * cfg.num_steps, info="")
+        self.task = self.p.add_task(f"{cfg.algo} {cfg.env_id} x{S}", total=cfg.num_iterations * cfg.num_steps,
+                                    completed=start_iteration * cfg.num_steps, info="")
 
-    def update(self, iteration: int, global_step: int, rows: list[dict]) -> None:
+    def update(self, global_step: int, rows: list[dict], sps: Optional[float] = None) -> None:
         ew = [r["ewma_return"] for r in rows if not math.isnan(r["ewma_return"])]
-        info = f"SPS {rows[0]['sps']:.0f}  EWMA {np.mean(ew):.1f}" if ew else f"SPS {rows[0]['sps']:.0f}"
-        if not math.isnan(rows[0]["cte"]):
-            info += f"  CTE {np.mean([r['cte'] for r in rows]):.4f}"
+        sps = rows[0]["sps"] if sps is None else sps
+        info = f"SPS {sps:.0f}  EWMA {np.mean(ew):.1f}" if ew else f"SPS {sps:.0f}"
+        ctes = [r["cte"] for r in rows if not math.isnan(r["cte"])]
+        if ctes:
+            info += f"  CTE {np.mean(ctes):.4f}"
         self.p.update(self.task, completed=global_step, info=info)
 
     def close(self) -> None:

@@ -124,7 +124,7 @@ def test_ppo_does_not_touch_the_representation_when_its_losses_are_off(tiny):
                 update_epochs=1)
     # the same seed's initial weights: an untrained model built the way the trainer builds it
     from kippo.networks import KoopmanModel, trial_generators
-    cfg0.resolve()
+    cfg0 = cfg0.resolve()
     gens = trial_generators([1])
     km0 = KoopmanModel(1, 4, 1, cfg0.latent_dim, cfg0.latent_action_dim, cfg0.hidden_layers, cfg0.hidden_size, gens)
     for name, t in ck["model"]["koopman"].items():

@@ -77,7 +77,7 @@ def make_config(env_id: str, algo: str, seeds, steps: Optional[int], overrides: 
     kw.update(env_id=env_id, algo=algo, seeds=list(seeds), seed=int(list(seeds)[0]), total_timesteps=steps,
               progress=False)
     cfg = TrainConfig(**kw)
-    dataclasses.replace(cfg).resolve()  # raises ConfigError on a bad value
+    cfg.resolve()  # raises ConfigError on a bad value
     return cfg
 
 
@@ -176,7 +176,7 @@ def batch_state(cfg: TrainConfig, base_dir: str) -> dict[int, int]:
 
 
 def planned_iterations(cfg: TrainConfig) -> int:
-    return dataclasses.replace(cfg).resolve().num_iterations
+    return cfg.resolve().num_iterations
 
 
 def read_batch(cfg: TrainConfig, base_dir: str, label: str = "", at_step: Optional[int] = None) -> BatchResult:
@@ -210,7 +210,7 @@ def run_batch(cfg: TrainConfig, base_dir: str, label: str = "",
     for s, it in state.items():
         if 0 < it < n_iter:
             by_iteration.setdefault(it, []).append(s)
-    resolved_total = dataclasses.replace(cfg).resolve().total_timesteps
+    resolved_total = cfg.resolve().total_timesteps
     for _, group in sorted(by_iteration.items()):  # one resume per iteration reached
         jobs.append(TrainConfig(resume=[seed_dir(base_dir, s) for s in group], total_timesteps=resolved_total,
                                 device=cfg.device, torch_threads=cfg.torch_threads, progress=False))

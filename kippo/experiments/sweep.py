@@ -232,7 +232,7 @@ def run_trial_env(spec: dict, trial: dict, env_id: str) -> tuple[dict, bool]:
         res = run_batch(tc, os.path.join(spec["sweep_dir"], "runs", trial["trial_id"], env_id.replace("/", "_")))
         (m, s), (cm, cs) = res.ewma, res.cte
         row.update(status="ok", error="", final_ewma_mean=m, final_ewma_std=s, cte_mean=cm, cte_std=cs,
-                   wall_s=res.wall_s, steps=dataclasses.replace(res.cfg).resolve().total_timesteps)
+                   wall_s=res.wall_s, steps=res.cfg.resolve().total_timesteps)
         trained = res.trained
     except Exception as e:  # noqa: BLE001 - a crashing trial is recorded and the sweep goes on
         row.update(status="error", error=f"{type(e).__name__}: {e}"[:1000], wall_s=time.time() - t0)

@@ -21,7 +21,7 @@ RUN_FIELDS = ["env", "label", "algo", "seed", "final_ewma", "cte", "wall_s", "st
 
 
 def summary_row(res: BatchResult, setting: str, baseline: Optional[BatchResult]) -> dict:
-    cfg = dataclasses.replace(res.cfg).resolve()
+    cfg = res.cfg.resolve()
     m, s = res.ewma
     cm, cs = res.cte
     koop = cfg.uses_koopman
