@@ -29,6 +29,11 @@ class InspectConfig:
     """sample actions instead of taking the policy mean"""
     train_frac: float = 0.7
     """fraction of the episodes (the first ones) the baselines are fitted on"""
+    baselines: tuple[str, ...] = ("persistence", "dmdc")
+    """baselines to fit and score: persistence, dmdc (affine least squares, numpy), edmdc_rbf, edmdc_poly2
+    (pykoopman observables, ridge chosen on validation episodes; importing pykoopman adds 20-35 s), or all"""
+    residual_tol: float = 0.1
+    """largest relative residual of a mode the held-out data still support"""
     control_episodes: Optional[int] = None
     """episodes for the latent LQR controller and the policy next to it (default: --episodes)"""
     design: Literal["action", "latent"] = "action"
@@ -65,12 +70,20 @@ def inspect_main(argv: list[str]) -> int:
             raise ConfigError(f"--{name.replace('_', '-')} {getattr(cfg, name)}: must be a positive integer")
     if not 0 < cfg.train_frac < 1:
         raise ConfigError(f"--train-frac {cfg.train_frac}: must be in (0, 1)")
+    from koopman_tools.predictors import BASELINES
+    baselines = BASELINES if "all" in cfg.baselines else tuple(dict.fromkeys(cfg.baselines))
+    unknown = [b for b in baselines if b not in BASELINES]
+    if unknown:
+        raise ConfigError(f"--baselines {' '.join(unknown)}: unknown; choose from {', '.join(BASELINES)} or all")
+    if not cfg.residual_tol > 0:
+        raise ConfigError(f"--residual-tol {cfg.residual_tol}: must be > 0")
     if cfg.q <= 0 or cfg.r <= 0:
         raise ConfigError(f"--q {cfg.q} --r {cfg.r}: LQR weights must be > 0")
     torch.set_num_threads(cfg.torch_threads)
     out = cfg.out or default_out_dir(cfg.checkpoint)
     res = inspect(cfg.checkpoint, out, episodes=cfg.episodes, h_max=cfg.h_max, seed=cfg.seed,
-                  deterministic=not cfg.stochastic, train_frac=cfg.train_frac, control_episodes=cfg.control_episodes,
+                  deterministic=not cfg.stochastic, train_frac=cfg.train_frac, baselines=baselines,
+                  residual_tol=cfg.residual_tol, control_episodes=cfg.control_episodes,
                   design=cfg.design, Q=cfg.q, R=cfg.r, device=cfg.device, progress=cfg.progress)
     print(f"wrote {res.files['html']} and {res.files['summary']}")
     return 0

@@ -174,37 +174,44 @@ class LatentLQRController:
         self.low, self.high = model.action_low, model.action_high
 
     def action(self, raw_obs: np.ndarray) -> np.ndarray:
-        """Clipped action for one raw observation [d]."""
-        y = self.model.encode(self.model.normalize(np.asarray(raw_obs))[None])[0]
+        """Clipped action for one raw observation [d] -> [A], or a batch [N, d] -> [N, A]."""
+        raw = np.asarray(raw_obs)
+        y = self.model.encode(self.model.normalize(np.atleast_2d(raw)))
         e = y - self.y_target
         if self.design == "action":
-            u = self.u_ff - self.lqr.gain @ e
+            u = self.u_ff - e @ self.lqr.gain.T
         else:
-            v = self.v_ff - self.lqr.gain @ e
-            u = np.linalg.lstsq(self.J, v - self.c, rcond=None)[0]
-        return np.clip(u, self.low, self.high).astype(np.float32)
+            v = self.v_ff - e @ self.lqr.gain.T
+            u = np.linalg.lstsq(self.J, (v - self.c).T, rcond=None)[0].T
+        u = np.clip(u, self.low, self.high).astype(np.float32)
+        return u[0] if raw.ndim == 1 else u
 
     __call__ = action
 
 
 class BaselineLQRController:
-    """The same regulation with a fitted baseline model instead of the latent one: z = lift(x_n)
-    (for EDMDc with Identity observables z = x_n, the normalised observation), LQR on the
-    baseline's (A, B), feed-forward as above, u clipped. A reference: if this balances and the
-    latent LQR does not, the learned (K, B) is not yet control-grade."""
+    """The same regulation with a fitted affine baseline z' = A z + B u + c (koopman_tools.
+    predictors; for DMDc z = x_n, the normalised observation) instead of the latent model: LQR
+    on (A, B), a least-squares feed-forward that makes z* as close to an equilibrium as the model
+    allows ((I - A) z* - c = B u_ff), u clipped. A reference: if this balances and the latent LQR
+    does not, the learned (K, B) is not yet control-grade."""
 
     def __init__(self, model: LoadedModel, baseline, Q=None, R=None, x_target: Optional[np.ndarray] = None):
         self.model, self.baseline = model, baseline
         self.x_target_raw = np.zeros(model.obs_dim) if x_target is None else np.asarray(x_target, dtype=np.float64)
         self.z_target = baseline.lift(model.normalize(self.x_target_raw)[None].astype(np.float64))[0]
         A, B = baseline.A, baseline.B
+        c = np.asarray(getattr(baseline, "c", np.zeros(len(A))), dtype=np.float64)
         self.lqr = lqr(A, B, Q, R)
-        self.u_ff = np.linalg.lstsq(B, (np.eye(len(A)) - A) @ self.z_target, rcond=None)[0]
+        self.u_ff = np.linalg.lstsq(B, (np.eye(len(A)) - A) @ self.z_target - c, rcond=None)[0]
         self.low, self.high = model.action_low, model.action_high
 
     def action(self, raw_obs: np.ndarray) -> np.ndarray:
-        z = self.baseline.lift(self.model.normalize(np.asarray(raw_obs))[None].astype(np.float64))[0]
-        return np.clip(self.u_ff - self.lqr.gain @ (z - self.z_target), self.low, self.high).astype(np.float32)
+        """Clipped action for one raw observation [d] -> [A], or a batch [N, d] -> [N, A]."""
+        raw = np.asarray(raw_obs)
+        z = self.baseline.lift(self.model.normalize(np.atleast_2d(raw)).astype(np.float64))
+        u = np.clip(self.u_ff - (z - self.z_target) @ self.lqr.gain.T, self.low, self.high).astype(np.float32)
+        return u[0] if raw.ndim == 1 else u
 
     __call__ = action
 
@@ -220,6 +227,9 @@ class ControllerReport:
     lqr: Optional[LQRResult] = None
     design: str = "action"
     seed: int = 0
+    controller_states: list = field(default_factory=list, repr=False)  # per episode: raw states [T + 1, d]
+    policy_states: list = field(default_factory=list, repr=False)
+    target: Optional[np.ndarray] = None  # the raw target state x*
 
     def to_dict(self) -> dict:
         def stats(a):
@@ -231,40 +241,47 @@ class ControllerReport:
 
 
 def _run_episodes(model: LoadedModel, act, episodes: int, seed: int, target: np.ndarray, max_steps: Optional[int]):
-    env = model.make_env()
-    rets, lens, norms = [], [], []
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
-        total, n, done, nrm = 0.0, 0, False, [float(np.linalg.norm(obs - target))]
-        while not done:
-            obs, r, term, trunc, _ = env.step(act(obs))
-            total, n = total + float(r), n + 1
-            nrm.append(float(np.linalg.norm(obs - target)))
-            done = term or trunc or (max_steps is not None and n >= max_steps)
-        rets.append(total)
-        lens.append(n)
-        norms.append(np.asarray(nrm))
-    env.close()
-    return np.asarray(rets), np.asarray(lens), norms
+    """Returns, lengths and |x_raw - target| per step (initial state included) of `episodes`
+    episodes run side by side (koopman_tools.trajectories.run_lockstep)."""
+    from koopman_tools.trajectories import run_lockstep
+
+    recs = run_lockstep(model, act, episodes, seed, max_steps)
+    rets = np.asarray([float(np.sum(r["rewards"])) for r in recs])
+    lens = np.asarray([len(r["rewards"]) for r in recs])
+    states = [np.concatenate([np.asarray(r["obs_raw"][:1]), np.asarray(r["next_obs_raw"])]) for r in recs]
+    return rets, lens, [np.linalg.norm(x - target, axis=1) for x in states], states
+
+
+def policy_runs(traj, target: np.ndarray) -> tuple[np.ndarray, np.ndarray, list]:
+    """The same three figures from a deterministic Trajectories (koopman_tools.collect) of the
+    policy, so a controller is compared with the policy's episodes without running them again."""
+    states = [np.concatenate([traj.obs_raw[traj.episode == e][:1], traj.next_obs_raw[traj.episode == e]])
+              for e in range(traj.n_episodes)]
+    return (traj.episode_returns.astype(np.float64), traj.episode_lengths,
+            [np.linalg.norm(x - target, axis=1) for x in states], states)
 
 
 def run_controller(model: LoadedModel, episodes: int = 10, seed: int = 0, Q=None, R=None,
                    x_target: Optional[np.ndarray] = None, design: Literal["action", "latent"] = "action",
                    max_steps: Optional[int] = None, controller=None,
-                   policy_report: Optional["ControllerReport"] = None) -> ControllerReport:
+                   policy_report: Optional["ControllerReport"] = None, policy_trajectories=None) -> ControllerReport:
     """Run the latent LQR controller (or `controller`, e.g. a BaselineLQRController) and the
     trained (deterministic) policy on the same episode seeds (episode i resets with seed + i)
-    in the real environment; returns both. `policy_report`: reuse the policy's episodes of an
-    earlier report with the same seeds instead of running them again."""
+    in the real environment; returns both. The policy's episodes are reused instead of run again
+    from `policy_report` (an earlier report with the same seeds) or `policy_trajectories` (a
+    deterministic koopman_tools.collect with the same seed and episode count, no max_steps)."""
     ctrl = controller if controller is not None else LatentLQRController(model, Q, R, x_target, design)
     if controller is not None:
         design = type(controller).__name__
     target = ctrl.x_target_raw
-    c_ret, c_len, c_nrm = _run_episodes(model, ctrl, episodes, seed, target, max_steps)
+    c_ret, c_len, c_nrm, c_x = _run_episodes(model, ctrl, episodes, seed, target, max_steps)
+    pt = policy_trajectories
     if policy_report is not None and policy_report.seed == seed and len(policy_report.policy_returns) == episodes:
         p = policy_report
-        p_ret, p_len, p_nrm = p.policy_returns, p.policy_lengths, p.policy_obs_norms
+        p_ret, p_len, p_nrm, p_x = p.policy_returns, p.policy_lengths, p.policy_obs_norms, p.policy_states
+    elif (pt is not None and max_steps is None and pt.n_episodes == episodes and pt.meta.get("seed") == seed
+          and pt.meta.get("deterministic", False)):
+        p_ret, p_len, p_nrm, p_x = policy_runs(pt, target)
     else:
-        policy = model.policy(deterministic=True, seed=seed)
-        p_ret, p_len, p_nrm = _run_episodes(model, lambda o: policy.clip(policy(o)), episodes, seed, target, max_steps)
-    return ControllerReport(c_ret, c_len, p_ret, p_len, c_nrm, p_nrm, ctrl.lqr, design, seed)
+        p_ret, p_len, p_nrm, p_x = _run_episodes(model, model.act, episodes, seed, target, max_steps)
+    return ControllerReport(c_ret, c_len, p_ret, p_len, c_nrm, p_nrm, ctrl.lqr, design, seed, c_x, p_x, target)

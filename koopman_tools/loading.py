@@ -124,6 +124,20 @@ class LoadedModel:
         from kippo.evaluate import Policy
         return Policy(self.ckpt, self.device, stochastic=not deterministic, seed=seed)
 
+    def act(self, raw_obs: np.ndarray, generator: Optional[torch.Generator] = None) -> np.ndarray:
+        """The saved policy on a batch of raw observations [N, d] -> unclipped actions [N, A]:
+        kippo.evaluate.Policy's computation (normalise with the frozen statistics, phi_x for
+        KIPPO, the actor's mean; plus exp(logstd) * N(0, 1) drawn from `generator` when one is
+        given), batched so a rollout of N episodes in lockstep costs one network call per step."""
+        x = torch.as_tensor(self.normalize(np.asarray(raw_obs)), device=self.device).unsqueeze(0)
+        with torch.no_grad():
+            y = self.koopman.encode(x) if self.koopman is not None else x
+            mean, logstd = self.actor_critic.dist_params(y)
+            a = mean
+            if generator is not None:
+                a = mean + logstd.exp() * torch.randn(mean.shape, generator=generator).to(self.device)
+        return a[0].cpu().numpy()
+
     def clip_action(self, u: np.ndarray) -> np.ndarray:
         return np.clip(np.asarray(u, dtype=np.float32), self.action_low, self.action_high)
 

@@ -16,15 +16,18 @@ from typing import Literal, Optional, Sequence
 
 import numpy as np
 
-from koopman_tools.baselines import BASELINES
 from koopman_tools.control import BaselineLQRController, NotStabilisableError, lqr, run_controller
+from koopman_tools.figures import plot_control, plot_pca
 from koopman_tools.loading import NoLatentModelError, load
-from koopman_tools.prediction import LEARNED, evaluate_predictions, plot_errors
+from koopman_tools.modes import RESIDUAL_TOL, latent_modes, linear_modes, match_modes
+from koopman_tools.prediction import evaluate_predictions, plot_errors
+from koopman_tools.predictors import BASELINES, DEFAULT_BASELINES, LEARNED, NEEDS_PYKOOPMAN, _pykoopman
 from koopman_tools.spectrum import plot_spectrum, spectrum
-from koopman_tools.trajectories import collect, latent_pca
+from koopman_tools.trajectories import collect
+from koopman_tools.verdicts import (FIG_CONTROL, FIG_ERRORS, FIG_SPECTRUM, TAB_CONTROL, TAB_DMDC_MODES, TAB_MODES,
+                                    TAB_PREDICTION, control_verdicts, prediction_verdicts, stability_verdicts)
 
-
-REFERENCE_CONTROL_BASELINE = "edmdc_identity"
+REFERENCE_CONTROL_BASELINE = "dmdc"
 
 
 def jsonable(x):
@@ -68,53 +71,27 @@ class _Timer:
         return _Stage()
 
 
-def _plot_pca(traj, path: str) -> Optional[str]:
-    if traj.latents is None or len(traj) < 3:
-        return None
-    from matplotlib.figure import Figure  # object API: never switches a notebook's pyplot backend
-
-    p = latent_pca(traj.latents, n=3)
-    fig = Figure(figsize=(10, 4))
-    axes = fig.subplots(1, 2)
-    for e in range(traj.n_episodes):
-        r = traj.episode == e
-        axes[0].plot(p.coords[r, 0], p.coords[r, 1] if p.coords.shape[1] > 1 else 0 * p.coords[r, 0], lw=0.8, alpha=0.8)
-    axes[0].set(xlabel="PC1", ylabel="PC2", title="latent trajectories y_t = φx(x_t), first two principal axes")
-    axes[1].bar(np.arange(1, len(p.explained_variance_ratio) + 1), p.explained_variance_ratio)
-    axes[1].set(xlabel="principal axis", ylabel="explained variance ratio", title="latent variance")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    return path
-
-
-def _plot_control(reps: dict, path: str) -> str:
-    from matplotlib.figure import Figure  # object API: never switches a notebook's pyplot backend
-
-    fig = Figure(figsize=(7, 3.5))
-    ax = fig.subplots()
-    first = next(iter(reps.values()))
-    for j, (label, rep) in enumerate([*reps.items(), ("trained policy", None)]):
-        norms = first.policy_obs_norms if rep is None else rep.controller_obs_norms
-        for i, n in enumerate(norms[:3]):
-            ax.plot(n, color=f"C{j}", alpha=0.8, label=label if i == 0 else None)
-    ax.set(xlabel="step", ylabel="|x_raw − x_target|", title="distance to the target state (first episodes)")
-    ax.set_yscale("log")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    return path
+def _esc_console(text: str) -> str:
+    from rich.markup import escape
+    return escape(str(text))
 
 
 def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: int = 0,
-            deterministic: bool = True, train_frac: float = 0.7, baselines: Sequence[str] = BASELINES,
+            deterministic: bool = True, train_frac: float = 0.7, baselines: Sequence[str] = DEFAULT_BASELINES,
             control_episodes: Optional[int] = None, design: Literal["action", "latent"] = "action",
-            Q=None, R=None, device: str = "cpu", progress: bool = True, console=None) -> InspectResult:
-    """Load -> roll out -> spectrum -> prediction errors (learned vs baselines) -> latent LQR ->
-    report. A PPO checkpoint gets "no latent model" for the spectrum and LQR sections while the
-    baselines still run. `control_episodes` defaults to `episodes`."""
+            Q=None, R=None, device: str = "cpu", progress: bool = True, console=None,
+            residual_tol: float = RESIDUAL_TOL) -> InspectResult:
+    """Load -> roll out -> prediction errors (learned vs baselines, one predictor interface) ->
+    spectrum and per-mode evidence (K and the affine DMDc) -> latent LQR -> verdicts -> report.
+    A PPO checkpoint gets "no latent model" for the spectrum and LQR sections while the
+    baselines still run. `baselines`: names of koopman_tools.predictors.BASELINES (default
+    persistence and DMDc; the EDMDc ones import pykoopman). `control_episodes` defaults to
+    `episodes`."""
     from rich.console import Console
 
+    unknown = [b for b in baselines if b not in BASELINES]
+    if unknown:
+        raise ValueError(f"unknown baseline(s) {unknown}; choose from {', '.join(BASELINES)}")
     console = console or Console(stderr=True)
     os.makedirs(out_dir, exist_ok=True)
     timer, files = _Timer(), {}
@@ -122,7 +99,7 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
 
     with timer("load"):
         model = load(path, device)
-    console.print(f"[bold]kippo inspect[/bold] {model.path}: {model.name}")
+    console.print(f"[bold]kippo inspect[/bold] {_esc_console(model.path)}: {_esc_console(model.name)}")
     summary: dict = {
         "checkpoint": {"path": model.path, "env_id": model.env_id, "env_kwargs": model.env_kwargs, "algo": model.algo,
                        "global_step": model.ckpt.get("global_step"), "iteration": model.ckpt.get("iteration"),
@@ -133,7 +110,7 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
                        "config": model.config},
         "settings": {"episodes": episodes, "h_max": h_max, "seed": seed, "deterministic": deterministic,
                      "train_frac": train_frac, "baselines": list(baselines), "design": design,
-                     "control_episodes": control_episodes or episodes},
+                     "control_episodes": control_episodes or episodes, "residual_tol": residual_tol},
     }
 
     with timer("rollout"):
@@ -144,35 +121,43 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
                           "return_mean": float(traj.episode_returns.mean()), "return_std": float(traj.episode_returns.std()),
                           "lengths": traj.episode_lengths, "clipped_action_fraction": clipped}
 
-    with timer("spectrum"):
+    if any(b in NEEDS_PYKOOPMAN for b in baselines):
+        with timer("import pykoopman"):  # 20-35 s: pykoopman imports lightning and pydmd
+            _pykoopman()
+    names = ((LEARNED,) if model.has_latent_model else ()) + tuple(baselines)
+    if "dmdc" not in names:  # the spectrum's reference and the reference controller need it
+        names = names + ("dmdc",)
+    with timer("prediction"):
+        pred, fitted = evaluate_predictions(model, traj, h_max, train_frac, names, seed=seed)
+        summary["prediction"] = pred.to_dict()
+        summary["baseline_spectra"] = {n: {"spectral_radius": float(np.abs(p.eigenvalues).max()),
+                                           "eigenvalues": p.eigenvalues.astype(complex)}
+                                       for n, p in fitted.items() if n != LEARNED and hasattr(p, "eigenvalues")}
+
+    test = pred.test_episodes
+    verdicts = []
+    with timer("spectrum and modes"):
+        dmdc_modes = linear_modes(fitted["dmdc"], traj, test, model.dt, residual_tol=residual_tol)
+        summary["dmdc_modes"] = dmdc_modes.to_dict()
         try:
             spec = spectrum(model)
             summary["spectrum"] = spec.to_dict()
         except NoLatentModelError as e:
             spec, summary["spectrum"] = None, {"no_latent_model": str(e)}
-
-    if any(b != "persistence" for b in baselines):
-        with timer("import pykoopman"):  # ~10 s: pykoopman imports lightning (and torch._dynamo)
-            import pykoopman  # noqa: F401
-    with timer("prediction"):
-        pred, fitted = evaluate_predictions(model, traj, h_max, train_frac, baselines, seed=seed)
-        summary["prediction"] = pred.to_dict()
-        files["errors_png"] = plot_errors(pred, f("prediction_errors.png"), model.name)
-        summary["baseline_spectra"] = {n: {"spectral_radius": float(np.abs(b.eigenvalues).max()),
-                                           "eigenvalues": b.eigenvalues.astype(complex)}
-                                       for n, b in fitted.items() if hasattr(b, "eigenvalues")}
-    with timer("spectrum"):
+        modes = match = None
         if spec is not None:
-            others = {"DMDc": fitted["dmdc"].eigenvalues} if "dmdc" in fitted else None
-            files["spectrum_png"] = plot_spectrum(spec, f("spectrum.png"), f"eigenvalues of K ({model.env_id})", others)
-        if traj.latents is not None:
-            files["pca_png"] = _plot_pca(traj, f("latent_pca.png"))
+            modes = latent_modes(model, traj, test, residual_tol=residual_tol)
+            match = match_modes(modes, dmdc_modes)
+            summary["modes"] = modes.to_dict()
+            summary["mode_match"] = match.to_dict()
+            verdicts += stability_verdicts(spec, modes, dmdc_modes, summary["baseline_spectra"]["dmdc"]["spectral_radius"])
+    verdicts += prediction_verdicts(pred)
 
     with timer("control"):
         n_ctrl = control_episodes or episodes
         reps = {}  # label -> ControllerReport, for the plot
         try:
-            reps["latent LQR"] = run_controller(model, n_ctrl, seed, Q, R, design=design)
+            reps["latent LQR"] = run_controller(model, n_ctrl, seed, Q, R, design=design, policy_trajectories=traj)
             summary["control"] = reps["latent LQR"].to_dict()
         except NoLatentModelError as e:
             summary["control"] = {"no_latent_model": str(e)}
@@ -188,14 +173,26 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
             label = f"LQR on {REFERENCE_CONTROL_BASELINE}"
             try:
                 reps[label] = run_controller(model, n_ctrl, seed, controller=BaselineLQRController(model, ref, Q, R),
-                                             policy_report=reps.get("latent LQR"))
+                                             policy_report=reps.get("latent LQR"), policy_trajectories=traj)
                 summary["control_baseline"] = {"baseline": REFERENCE_CONTROL_BASELINE, **reps[label].to_dict()}
             except NotStabilisableError as e:
                 summary["control_baseline"] = {"baseline": REFERENCE_CONTROL_BASELINE, "not_stabilisable": str(e)}
-        if reps:
-            files["control_png"] = _plot_control(reps, f("control.png"))
+    verdicts += control_verdicts(summary["control"], summary.get("control_baseline"))
+    summary["verdicts"] = [v.to_dict() for v in verdicts]
 
-    summary["headline"] = _headline(summary)
+    with timer("plots"):
+        files["errors_png"] = plot_errors(pred, f("prediction_errors.png"), model.name)
+        if spec is not None:
+            sup = np.array([modes.supported[_nearest(modes.eigenvalues, lam)] for lam in spec.eigenvalues])
+            files["spectrum_png"] = plot_spectrum(
+                spec, f("spectrum.png"), f"eigenvalues of K ({model.env_id})", {"affine DMDc": dmdc_modes.eigenvalues},
+                supported=sup, others_supported={"affine DMDc": dmdc_modes.supported})
+        if traj.latents is not None:
+            files["pca_png"] = plot_pca(traj, f("latent_pca.png"))
+        if reps:
+            files["control_png"] = plot_control(reps, model.normalize, f("control.png"))
+
+    summary["headline"] = _headline(summary, pred)
     with timer("report"):
         files["summary"] = f("summary.json")
         summary["timings_s"] = dict(timer.t)
@@ -209,19 +206,28 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
     return InspectResult(summary=summary, out_dir=out_dir, files=files, timings=dict(timer.t))
 
 
-def _headline(s: dict) -> dict:
+def _nearest(values: np.ndarray, v: complex) -> int:
+    return int(np.argmin(np.abs(values - v)))
+
+
+def _headline(s: dict, pred) -> dict:
     h = {"policy_return_mean": s["rollout"]["return_mean"]}
     sp = s["spectrum"]
     if "spectral_radius" in sp:
         h["spectral_radius"] = sp["spectral_radius"]
         h["n_outside_unit_circle"] = sp["n_outside_unit_circle"]
+        m = s["modes"]
+        h["n_modes_supported"] = m["n_supported"]
+        h["n_unstable_modes_supported"] = m["n_unstable_supported"]
+    h["dmdc_spectral_radius"] = s["baseline_spectra"]["dmdc"]["spectral_radius"]
     p = s["prediction"]
     H = len(p["horizons"])
-    ctes = {k: float(v[-1]) for k, v in p["cte"].items()}
-    h[f"cte_{H}"] = ctes
-    finite = {k: v for k, v in ctes.items() if k != LEARNED and math.isfinite(v)}
-    if finite:
-        h["best_baseline"] = min(finite, key=finite.get)
+    h[f"cte_{H}"] = {k: float(v[-1]) for k, v in p["cte"].items()}
+    baselines = [n for n in pred.step_error if n != LEARNED]
+    groups = pred.ranking(baselines)
+    if groups:
+        best = groups[0]
+        h["best_baseline"] = best[0] if len(best) == 1 else "tie at float32 resolution: " + ", ".join(best)
     c = s["control"]
     if "controller_return" in c:
         h["lqr_return_mean"] = c["controller_return"]["mean"]
@@ -235,10 +241,20 @@ def _headline(s: dict) -> dict:
 
 
 def _fmt(v) -> str:
+    """Any value -> HTML-safe text: numbers formatted, everything else escaped (values come from a
+    checkpoint or config and may hold anything)."""
     if v is None:
         return "–"
+    if isinstance(v, (bool, np.bool_)):
+        return str(bool(v))
     if isinstance(v, (float, np.floating)):
-        return "NaN" if not math.isfinite(v) else f"{v:.4g}"
+        return "NaN" if math.isnan(v) else ("inf" if math.isinf(v) else f"{v:.4g}")
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, dict):
+        return ", ".join(f"{_fmt(a)}: {_fmt(b)}" for a, b in v.items())
+    if isinstance(v, (list, tuple)):
+        return ", ".join(_fmt(x) for x in v)
     return html.escape(str(v))
 
 
@@ -250,83 +266,158 @@ def _img(path: Optional[str], alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
 
 
-def _table(rows: dict, first: str = "") -> str:
+def _table(rows: dict, first: str = "", row_class=None, cell=None) -> str:
+    """rows: {row name: {column: value}}; every name and value escaped by _fmt."""
     if not rows:
         return ""
-    cols = list(next(iter(rows.values())).keys())
-    head = "".join(f"<th>{html.escape(c)}</th>" for c in [first] + cols)
-    body = "".join("<tr><th>" + html.escape(str(k)) + "</th>" + "".join(f"<td>{_fmt(r.get(c))}</td>" for c in cols)
-                   + "</tr>" for k, r in rows.items())
+    cols = list(dict.fromkeys(c for r in rows.values() for c in r))
+    cell = cell or (lambda k, c, v: _fmt(v))
+    head = "".join(f"<th>{_fmt(c)}</th>" for c in [first] + cols)
+    body = "".join(f"<tr{' class=' + row_class(k) if row_class and row_class(k) else ''}><th>{_fmt(k)}</th>"
+                   + "".join(f"<td>{cell(k, c, r.get(c))}</td>" for c in cols) + "</tr>" for k, r in rows.items())
     return f"<table><tr>{head}</tr>{body}</table>"
+
+
+_ANCHORS = {FIG_SPECTRUM: "spectrum", TAB_MODES: "modes", TAB_DMDC_MODES: "dmdc-modes", FIG_ERRORS: "prediction",
+            TAB_PREDICTION: "prediction-table", TAB_CONTROL: "control", FIG_CONTROL: "control-figure"}
+
+
+def _cite(names) -> str:
+    return " <span class=cite>[" + "; ".join(f'<a href="#{_ANCHORS.get(n, "")}">{_fmt(n)}</a>' for n in names) + "]</span>"
+
+
+def _mode_rows(m: dict, top: int = 10) -> tuple[dict, dict]:
+    """Rows of the modes table: the `top` most excited modes, then every unstable mode not
+    among them (so no unstable mode is hidden); plus their row classes."""
+    n = len(m["magnitude"])
+    idx = list(range(min(top, n))) + [i for i in range(top, n) if m["unstable"][i]]
+    rows, cls = {}, {}
+    for i in idx:
+        lam = complex(*m["eigenvalues"][i]) if isinstance(m["eigenvalues"][i], (list, tuple)) else complex(m["eigenvalues"][i])
+        why = ("supported" if m["supported"][i] else
+               ("not excited" if m["excitation"][i] < m["min_excitation"] else "NOT SUPPORTED: residual too large"))
+        if m["unstable"][i]:
+            why += "; instability supported" if m["unstable_supported"][i] else "; instability not supported"
+        rows[f"mode {i + 1}"] = {"Re λ": lam.real, "Im λ": lam.imag, "|λ|": m["magnitude"][i],
+                                 "f (Hz)": m["frequency_hz"][i], "ζ": m["damping_ratio"][i],
+                                 "excitation": m["excitation"][i], "residual ρ": m["residual"][i], "evidence": why}
+        cls[f"mode {i + 1}"] = "ok" if m["supported"][i] else "unsupported"
+    return rows, cls
 
 
 def _write_html(path: str, s: dict, files: dict) -> None:
     ck, ro, sp, pr, co, h = s["checkpoint"], s["rollout"], s["spectrum"], s["prediction"], s["control"], s["headline"]
-    parts = [f"<h1>kippo inspect: {html.escape(ck['env_id'])} / {html.escape(ck['algo'])}</h1>",
-             f"<p class=meta>{html.escape(ck['path'])} · step {ck['global_step']} · created {_fmt(ck['created'])} · "
-             f"dt {ck['dt']:.4g} s · obs {ck['obs_dim']} · act {ck['act_dim']} · latent {_fmt(ck['latent_dim'])}</p>",
-             "<h2>Headline</h2>", _table({k: {"value": v if not isinstance(v, dict) else
-                                                 ", ".join(f"{a}: {_fmt(b)}" for a, b in v.items())}
-                                             for k, v in h.items()}),
+    st = s["settings"]
+    parts = [f"<h1>kippo inspect: {_fmt(ck['env_id'])} / {_fmt(ck['algo'])}</h1>",
+             f"<p class=meta>{_fmt(ck['path'])} · step {_fmt(ck['global_step'])} · created {_fmt(ck['created'])} · "
+             f"dt {_fmt(ck['dt'])} s · obs {_fmt(ck['obs_dim'])} · act {_fmt(ck['act_dim'])} · "
+             f"latent {_fmt(ck['latent_dim'])}</p>",
+             "<h2>Verdicts</h2><ul>"
+             + "".join(f"<li>{_fmt(v['text'])}{_cite(v['cites'])}</li>" for v in s.get("verdicts", []))
+             + "</ul>",
+             "<h2>Headline</h2>", _table({k: {"value": v} for k, v in h.items()}, "figure"),
              "<h2>Trained policy</h2>",
-             f"<p>{ro['episodes']} episodes ({'deterministic' if s['settings']['deterministic'] else 'sampled'}, "
-             f"seeds {s['settings']['seed']}…): return {ro['return_mean']:.4g} ± {ro['return_std']:.3g}, "
-             f"{ro['transitions']} transitions, clipped actions {100 * ro['clipped_action_fraction']:.1f}%.</p>",
-             "<h2>Spectrum of K</h2>"]
+             f"<p>{_fmt(ro['episodes'])} episodes ({'deterministic' if st['deterministic'] else 'sampled'}, "
+             f"seeds {_fmt(st['seed'])}…): return {_fmt(ro['return_mean'])} ± {_fmt(ro['return_std'])}, "
+             f"{_fmt(ro['transitions'])} transitions, clipped actions {_fmt(100 * ro['clipped_action_fraction'])}%.</p>",
+             "<h2 id=spectrum>Spectrum of K and evidence for each mode</h2>"]
+    dm = s["dmdc_modes"]
     if "no_latent_model" in sp:
-        parts.append(f"<p class=warn>No latent model: {html.escape(sp['no_latent_model'])}</p>")
+        parts.append(f"<p class=warn>No latent model: {_fmt(sp['no_latent_model'])}</p>")
     else:
-        parts.append(f"<p>spectral radius {sp['spectral_radius']:.5g}; {sp['n_outside_unit_circle']} of "
-                     f"{len(sp['magnitude'])} eigenvalues outside the unit circle "
-                     f"({'stable' if sp['stable'] else 'unstable'} latent dynamics).</p>")
-        dmdc = s.get("baseline_spectra", {}).get("dmdc")
-        if not sp["stable"] and dmdc is not None:
-            parts.append(f"<p>DMDc, fitted on the observations themselves, has spectral radius "
-                         f"{dmdc['spectral_radius']:.5g}. "
-                         + ("When it is above 1 too, the system looks unstable without control under this "
-                            "policy's data (an inverted pendulum is), and K's unstable modes are the system's. "
-                            "They are not a defect of the model.</p>" if dmdc["spectral_radius"] > 1 else
-                            "The data look stable to a linear fit, so K's unstable modes are the model's own. "
-                            "Its long-horizon predictions will diverge (see the errors below).</p>"))
+        m = s["modes"]
+        parts.append(f"<p>Spectral radius {_fmt(sp['spectral_radius'])}; {_fmt(sp['n_outside_unit_circle'])} of "
+                     f"{_fmt(len(sp['magnitude']))} eigenvalues outside the unit circle. Each mode's eigenfunction "
+                     "ψᵢ(x) = wᵢᴴ φx(x) (wᵢ a left eigenvector of K) is evaluated on the "
+                     f"{_fmt(m['n_transitions'])} held-out transitions (test episodes {_fmt(pr['test_episodes'])}): "
+                     "<b>excitation</b> is the share of the latent motion the mode carries, <b>residual ρ</b> = "
+                     "‖ψᵢ(x<sub>t+1</sub>) − λᵢ ψᵢ(x<sub>t</sub>) − wᵢᴴ B φu(u<sub>t</sub>)‖ / ‖ψᵢ(x<sub>t</sub>)‖ "
+                     "(ResDMD's residual, Colbrook &amp; Townsend 2023). A mode is supported when its excitation is ≥ "
+                     f"{_fmt(m['min_excitation'])} and ρ ≤ {_fmt(m['residual_tol'])}; an unstable mode's instability is "
+                     "supported only when |λ| − ρ &gt; 1. In the plot, supported modes are filled, unsupported ones "
+                     "hollow; the affine DMDc's eigenvalues are squares.</p>")
         parts.append(_img(files.get("spectrum_png"), "spectrum"))
-        top = {f"λ{i + 1}": {"Re λ": sp["eigenvalues_real"][i], "Im λ": sp["eigenvalues_imag"][i],
-                             "|λ|": sp["magnitude"][i], "f (Hz)": sp["frequency_hz"][i],
-                             "ζ": sp["damping_ratio"][i]} for i in range(min(10, len(sp["magnitude"])))}
-        parts.append(_table(top, "largest |λ|"))
+        rows, cls = _mode_rows(m)
+        parts.append("<h3 id=modes>Modes of K, ranked by excitation</h3>")
+        parts.append(_table(rows, "mode", row_class=lambda k: cls.get(k)))
         parts.append(_img(files.get("pca_png"), "latent PCA"))
-    parts += ["<h2>Multi-step prediction</h2>",
-              f"<p>Baselines fitted on episodes {pr['train_episodes']}, everything scored on the windows of episodes "
-              f"{pr['test_episodes']} (normalised observations; windows never cross an episode end). "
-              "e(k) = mean |x̂_k − x_k|; CTE(H) from kippo.metrics (thesis Eq. 4.2).</p>",
-              "".join(f"<p class=warn>{html.escape(n)}</p>" for n in pr["notes"]),
-              _img(files.get("errors_png"), "prediction errors"), _table(pr["table"], "model")]
-    parts.append("<h2>Latent LQR</h2>")
+    parts.append("<h3 id=dmdc-modes>Affine DMDc modes" + (" vs K" if "modes" in s else "") + "</h3>")
+    parts.append("<p>DMDc fitted on the training episodes as x′ = A x + B u + c (normalised observations); the "
+                 "same evidence on the same held-out transitions, with forcing B u + c."
+                 + (" For each DMDc mode, the nearest eigenvalue of K and whether the two agree within their "
+                    "residuals (|λ − μ| ≤ ρ_K + ρ_DMDc + 0.001)." if "modes" in s else "") + "</p>")
+    drows = {}
+    mm = s.get("mode_match")
+    for j in range(len(dm["magnitude"])):
+        mu = complex(*dm["eigenvalues"][j]) if isinstance(dm["eigenvalues"][j], (list, tuple)) else complex(dm["eigenvalues"][j])
+        row = {"Re μ": mu.real, "Im μ": mu.imag, "|μ|": dm["magnitude"][j], "excitation": dm["excitation"][j],
+               "residual ρ": dm["residual"][j], "supported": bool(dm["supported"][j])}
+        if mm:
+            i = int(mm["nearest"][j])
+            row.update({"nearest K mode": f"mode {i + 1}", "|λ − μ|": mm["distance"][j], "tolerance": mm["tolerance"][j],
+                        "match": bool(mm["match"][j]), "K mode supported": bool(s["modes"]["supported"][i])})
+        drows[f"DMDc mode {j + 1}"] = row
+    parts.append(_table(drows, "mode", row_class=lambda k: None if drows[k]["supported"] else "unsupported"))
+    floor = pr["float32_floor"]
+    parts += ["<h2 id=prediction>Multi-step prediction</h2>",
+              f"<p>Baselines fitted on episodes {_fmt(pr['train_episodes'])} (EDMDc's ridge chosen on a validation "
+              f"split of them), everything scored on the windows of episodes {_fmt(pr['test_episodes'])} (normalised "
+              "observations, applied actions; windows never cross an episode end). e(k) = mean |x̂_k − x_k|; CTE(H) "
+              "from kippo.metrics (thesis Eq. 4.2). The float32 floor row is the error of a prediction one float32 "
+              "spacing off at every true value: numbers at or below it are round-off and are marked ≤ floor; "
+              "rankings clip at it.</p>",
+              "".join(f"<p class=warn>{_fmt(n)}</p>" for n in pr["notes"]),
+              _img(files.get("errors_png"), "prediction errors")]
+    H = len(pr["horizons"])
+
+    def pcell(k, c, v):
+        txt = _fmt(v)
+        if k == "float32 floor" or not isinstance(v, float) or not c.startswith(("e(", "CTE(")):
+            return txt
+        hh = int(c[c.index("(") + 1:-1])
+        f_ = floor[hh - 1] if c.startswith("e(") else s["prediction"]["float32_floor_cte"][hh - 1]
+        return txt + " (≤ floor)" if f_ is not None and math.isfinite(v) and v <= 1.05 * f_ else txt
+    table = {k: v for k, v in pr["table"].items() if not k.endswith("(latent space)")}
+    parts.append("<div id=prediction-table></div>" + _table(table, "model", cell=pcell))
+    lat = {k: v for k, v in pr["table"].items() if k.endswith("(latent space)")}
+    if lat:
+        parts.append("<p>The learned model in its own latent space (against φx(x_k)):</p>" + _table(lat, "model"))
+    fits = {n: {"lifted dim": d.get("lifted_dim"), "rank": d.get("rank"), "of": d.get("n_regressors"),
+                "condition number": d.get("condition_number"), "relative ridge": d.get("relative_ridge"),
+                "samples": d.get("n_samples")} for n, d in pr["fits"].items() if "rank" in d}
+    if fits:
+        parts.append("<p>Each affine fit's regressor matrix [z, u] (centred): numerical rank, condition number and "
+                     "the ridge penalty (relative to its mean squared singular value; chosen on validation episodes "
+                     "for EDMDc, none for DMDc).</p>" + _table(fits, "fit"))
+    parts.append(f"<p class=meta>{_fmt(H)} horizons; test windows valid at k = 1: {_fmt(pr['n_windows'][0])}.</p>")
+    parts.append("<h2 id=control>Latent LQR</h2>")
     rows = {}
     if "no_latent_model" in co:
-        parts.append(f"<p class=warn>No latent model: {html.escape(co['no_latent_model'])}</p>")
+        parts.append(f"<p class=warn>No latent model: {_fmt(co['no_latent_model'])}</p>")
     elif "not_stabilisable" in co:
-        parts.append(f"<p class=warn>Not stabilisable: {html.escape(co['not_stabilisable'])}</p>")
+        parts.append(f"<p class=warn>Not stabilisable: {_fmt(co['not_stabilisable'])}</p>")
     else:
         lq = co["lqr"]
         what = ("LQR on (K, B·∂φu/∂u at u = 0) over the action" if co["design"] == "action" else
                 "LQR on (K, B) over φu(u), action by least squares through ∂φu/∂u")
         parts.append(f"<p>{what}, regulating y to φx(x*) with x* the zero raw state; Q diagonal "
                      f"{_fmt(float(np.mean(lq['Q_diag'])))}, R diagonal {_fmt(float(np.mean(lq['R_diag'])))} (means); "
-                     f"controllability rank {lq['controllability_rank']} of {lq['n']}, stabilisable {lq['stabilisable']}; "
-                     f"closed-loop spectral radius {lq['closed_loop_spectral_radius']:.4g} "
-                     f"(open loop {lq['open_loop_spectral_radius']:.4g}).</p>")
+                     f"controllability rank {_fmt(lq['controllability_rank'])} of {_fmt(lq['n'])}, stabilisable "
+                     f"{_fmt(lq['stabilisable'])}; closed-loop spectral radius {_fmt(lq['closed_loop_spectral_radius'])} "
+                     f"(open loop {_fmt(lq['open_loop_spectral_radius'])}).</p>")
         rows["latent LQR"] = co
     kb = co.get("lqr_K_B", {})
     if "closed_loop_spectral_radius" in kb:
-        parts.append(f"<p>dlqr on (K, B) itself: controllability rank {kb['controllability_rank']} of {kb['n']}, "
-                     f"closed-loop spectral radius {kb['closed_loop_spectral_radius']:.4g}, |G| {kb['gain_norm']:.4g}.</p>")
+        parts.append(f"<p>dlqr on (K, B) itself: controllability rank {_fmt(kb['controllability_rank'])} of "
+                     f"{_fmt(kb['n'])}, closed-loop spectral radius {_fmt(kb['closed_loop_spectral_radius'])}, "
+                     f"|G| {_fmt(kb['gain_norm'])}.</p>")
     elif "not_stabilisable" in kb:
-        parts.append(f"<p class=warn>dlqr on (K, B): {html.escape(kb['not_stabilisable'])}</p>")
+        parts.append(f"<p class=warn>dlqr on (K, B): {_fmt(kb['not_stabilisable'])}</p>")
     cb = s.get("control_baseline")
     if cb:
-        parts.append(f"<p>Reference: the same regulation with an LQR on the {html.escape(cb['baseline'])} fit "
-                     "(a linear model of the normalised observation, fitted on the training episodes)"
-                     + (f" — not stabilisable: {html.escape(cb['not_stabilisable'])}" if "not_stabilisable" in cb else "")
+        parts.append(f"<p>Reference: the same regulation with an LQR on the {_fmt(cb['baseline'])} fit "
+                     "(the affine linear model of the normalised observation, fitted on the training episodes)"
+                     + (f" — not stabilisable: {_fmt(cb['not_stabilisable'])}" if "not_stabilisable" in cb else "")
                      + ".</p>")
         if "controller_return" in cb:
             rows[f"LQR on {cb['baseline']}"] = cb
@@ -337,13 +428,14 @@ def _write_html(path: str, s: dict, files: dict) -> None:
         table["trained policy"] = {"return mean": any_rep["policy_return"]["mean"],
                                    "return std": any_rep["policy_return"]["std"],
                                    "length mean": any_rep["policy_length"]["mean"]}
-        parts.append(_table(table, f"{any_rep['episodes']} episodes, seeds {any_rep['seed']}…"))
-        parts.append(_img(files.get("control_png"), "control"))
+        parts.append(_table(table, f"{_fmt(any_rep['episodes'])} episodes, seeds {_fmt(any_rep['seed'])}…"))
+        parts.append("<div id=control-figure></div>" + _img(files.get("control_png"), "control"))
     parts += ["<h2>Timings</h2>", _table({k: {"seconds": v} for k, v in s["timings_s"].items()}, "stage"),
               "<p class=meta>Every number is in summary.json; the rollout is in trajectories.npz.</p>"]
     css = ("body{font-family:system-ui,sans-serif;max-width:1150px;margin:2em auto;color:#222}"
            "table{border-collapse:collapse;margin:1em 0;font-size:0.9em}td,th{border:1px solid #ccc;padding:3px 8px;"
-           "text-align:right}th{background:#f3f3f3}.warn{color:#a40}.meta{color:#666;font-size:0.9em}img{max-width:100%}")
+           "text-align:right}th{background:#f3f3f3}.warn{color:#a40}.meta{color:#666;font-size:0.9em}img{max-width:100%}"
+           "tr.unsupported td{color:#999;font-style:italic}.cite{color:#666;font-size:0.85em}")
     with open(path, "w") as fh:
         fh.write(f"<!doctype html><html><head><meta charset='utf-8'><title>kippo inspect</title><style>{css}</style>"
                  f"</head><body>{''.join(parts)}</body></html>")
@@ -356,7 +448,9 @@ def _print_headline(console, s: dict) -> None:
     t.add_column("figure")
     t.add_column("value")
     for k, v in s["headline"].items():
-        t.add_row(k, ", ".join(f"{a}: {_fmt(b)}" for a, b in v.items()) if isinstance(v, dict) else _fmt(v))
+        t.add_row(_esc_console(k), _esc_console(html.unescape(_fmt(v))))
     for k, v in s["timings_s"].items():
         t.add_row(f"time: {k}", f"{v:.2f} s")
     console.print(t)
+    for v in s.get("verdicts", []):
+        console.print("• " + _esc_console(v["text"]) + " [dim]\\[" + _esc_console("; ".join(v["cites"])) + "][/dim]")

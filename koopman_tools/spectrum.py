@@ -61,39 +61,64 @@ def spectrum(source: Union[LoadedModel, np.ndarray], dt: Optional[float] = None,
     order = np.lexsort((-lam.imag, -np.abs(lam)))
     lam, vec = lam[order].astype(complex), vec[:, order].astype(complex)
     mag = np.abs(lam)
+    s, freq, zeta = continuous_time(lam, dt)
+    return Spectrum(eigenvalues=lam, eigenvectors=vec, magnitude=mag, spectral_radius=float(mag.max(initial=0.0)),
+                    n_outside_unit_circle=int((mag > 1 + tol).sum()), continuous=s,
+                    frequency_hz=freq, damping_ratio=zeta, dt=float(dt))
+
+
+def continuous_time(lam: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(s = log(lambda)/dt, frequency |Im s|/2 pi in Hz, damping ratio -Re s/|s|) of discrete-time
+    eigenvalues; NaN damping at s = 0."""
+    lam = np.asarray(lam, dtype=complex)
     with np.errstate(divide="ignore", invalid="ignore"):
         s = np.log(lam) / dt
         zeta = np.where(np.abs(s) > 0, -s.real / np.abs(s), np.nan)
-    return Spectrum(eigenvalues=lam, eigenvectors=vec, magnitude=mag, spectral_radius=float(mag.max(initial=0.0)),
-                    n_outside_unit_circle=int((mag > 1 + tol).sum()), continuous=s,
-                    frequency_hz=np.abs(s.imag) / (2 * np.pi), damping_ratio=zeta, dt=float(dt))
+    return s, np.abs(s.imag) / (2 * np.pi), zeta
 
 
 def plot_spectrum(spec: Spectrum, path: str, title: str = "eigenvalues of K",
-                  others: Optional[dict[str, np.ndarray]] = None) -> str:
-    """PNG of the eigenvalues in the complex plane with the unit circle; `others` overlays e.g.
-    the eigenvalues of a DMDc fit ({label: eigenvalues})."""
+                  others: Optional[dict[str, np.ndarray]] = None, supported: Optional[np.ndarray] = None,
+                  others_supported: Optional[dict[str, np.ndarray]] = None) -> str:
+    """PNG of the eigenvalues in the complex plane with the unit circle. `supported` [L] (bool, in
+    spec's order; see koopman_tools.modes) draws modes the held-out data support as filled dots
+    and the others as hollow ones; colour tells inside (blue) from outside (red) the circle.
+    `others` overlays e.g. the affine DMDc's eigenvalues ({label: eigenvalues}), each with its
+    own marker; `others_supported` ({label: bool [m]}) draws their unsupported ones hollow."""
     from matplotlib.figure import Figure  # object API: never switches a notebook's pyplot backend
 
-    fig = Figure(figsize=(5, 5))
+    fig = Figure(figsize=(5.6, 5.6))
     ax = fig.subplots()
     th = np.linspace(0, 2 * np.pi, 400)
     ax.plot(np.cos(th), np.sin(th), color="0.6", lw=1, label="unit circle")
+    lam = spec.eigenvalues
+    inside = spec.magnitude <= 1 + UNIT_CIRCLE_TOL
+    sup = np.ones(len(lam), dtype=bool) if supported is None else np.asarray(supported, dtype=bool)
+    for ok, where, color, what in ((sup, inside, "C0", "|λ| ≤ 1"), (sup, ~inside, "C3", "|λ| > 1")):
+        for filled in (True, False):
+            m = where & (ok if filled else ~ok)
+            if not m.any():
+                continue
+            tag = "" if supported is None else (", supported" if filled else ", not supported")
+            ax.scatter(lam.real[m], lam.imag[m], s=30, marker="o", zorder=3, linewidths=1.2,
+                       facecolors=color if filled else "none", edgecolors=color, label=f"K ({what}{tag})")
     for i, (label, ev) in enumerate((others or {}).items()):
         ev = np.asarray(ev)
-        ax.scatter(ev.real, ev.imag, marker="+x^v"[i % 4], s=40, alpha=0.8, label=label)
-    inside = spec.magnitude <= 1 + UNIT_CIRCLE_TOL
-    ax.scatter(spec.eigenvalues.real[inside], spec.eigenvalues.imag[inside], s=25, color="C0",
-               label="K (|λ| ≤ 1)", zorder=3)
-    if (~inside).any():
-        ax.scatter(spec.eigenvalues.real[~inside], spec.eigenvalues.imag[~inside], s=30, color="C3",
-                   label="K (|λ| > 1)", zorder=3)
+        ok = np.ones(len(ev), dtype=bool) if not others_supported or label not in others_supported \
+            else np.asarray(others_supported[label], dtype=bool)
+        marker = "sD^v"[i % 4]
+        for filled in (True, False):
+            m = ok if filled else ~ok
+            if m.any():
+                tag = "" if not others_supported else (", supported" if filled else ", not supported")
+                ax.scatter(ev.real[m], ev.imag[m], marker=marker, s=60, zorder=2, linewidths=1.3, alpha=0.7,
+                           facecolors=f"C{2 + i}" if filled else "none", edgecolors=f"C{2 + i}", label=f"{label}{tag}")
     lim = max(1.1, 1.05 * float(spec.magnitude.max(initial=0.0)))
-    ax.set(xlim=(-lim, lim), ylim=(-lim, lim), aspect="equal", xlabel="Re λ", ylabel="Im λ",
+    ax.set(xlim=(-lim, lim), ylim=(-lim, lim), aspect="equal", xlabel="Re λ (per step)", ylabel="Im λ (per step)",
            title=f"{title}\nspectral radius {spec.spectral_radius:.4f}, {spec.n_outside_unit_circle} outside")
     ax.axhline(0, color="0.85", lw=0.5)
     ax.axvline(0, color="0.85", lw=0.5)
-    ax.legend(loc="upper right", fontsize=7)
+    ax.legend(loc="upper right", fontsize=6.5)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     return path

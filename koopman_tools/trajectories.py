@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 
@@ -89,53 +89,81 @@ def _mujoco_data(env):
     return d if d is not None and hasattr(d, "qpos") and hasattr(d, "qvel") else None
 
 
-def collect(model: LoadedModel, episodes: int = 10, seed: int = 0, deterministic: bool = True,
-            max_steps: Optional[int] = None, progress: bool = True) -> Trajectories:
-    """Run the saved policy for `episodes` episodes; episode i resets with seed + i, and sampled
-    actions (deterministic=False) draw from a generator seeded with `seed`, so a rollout is
-    reproducible. `max_steps` caps an episode (it is then marked truncated)."""
+_COLS = ("obs_raw", "next_obs_raw", "actions", "policy_actions", "rewards", "terminated", "truncated", "qpos", "qvel")
+
+
+def run_lockstep(model: LoadedModel, act: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int = 0,
+                 max_steps: Optional[int] = None, record_state: bool = False, progress: bool = False) -> list[dict]:
+    """Run `episodes` episodes side by side, one env each (episode i resets with seed + i), so the
+    policy or controller is called once per step on all running episodes: act(raw_obs [n, d]) ->
+    actions [n, A] (clipped to the action box here before the env sees them). An episode that ends
+    stops while the others go on; `max_steps` caps an episode (it is then marked truncated).
+    Returns one dict of per-step lists per episode (keys: _COLS; qpos/qvel when record_state and
+    the env is MuJoCo)."""
     if episodes < 1:
-        raise ValueError(f"episodes={episodes}: collect at least one episode")
-    policy = model.policy(deterministic=deterministic, seed=seed)
-    env = model.make_env()
-    mj = _mujoco_data(env)
-    cols: dict[str, list] = {k: [] for k in ("obs_raw", "next_obs_raw", "actions", "policy_actions", "rewards",
-                                            "terminated", "truncated", "episode", "step", "qpos", "qvel")}
+        raise ValueError(f"episodes={episodes}: run at least one episode")
     from rich.progress import Progress
 
+    envs = [model.make_env() for _ in range(episodes)]
+    mj = [_mujoco_data(e) if record_state else None for e in envs]
+    obs = [e.reset(seed=seed + i)[0] for i, e in enumerate(envs)]
+    recs = [{k: [] for k in _COLS} for _ in range(episodes)]
+    steps = [0] * episodes
+    active = list(range(episodes))
     with Progress(disable=not progress, transient=True) as bar:
         task = bar.add_task(f"rollout {model.env_id}", total=episodes)
-        for i in range(episodes):
-            obs, _ = env.reset(seed=seed + i)
-            t, done = 0, False
-            while not done:
-                if mj is not None:
-                    cols["qpos"].append(np.array(mj.qpos, dtype=np.float64))
-                    cols["qvel"].append(np.array(mj.qvel, dtype=np.float64))
-                a_pol = policy(obs)
-                a = policy.clip(a_pol)
-                nxt, r, term, trunc, _ = env.step(a)
-                t += 1
-                if max_steps is not None and t >= max_steps and not term:
+        while active:
+            a_pol = np.asarray(act(np.stack([obs[i] for i in active])), dtype=np.float32).reshape(len(active), -1)
+            a = model.clip_action(a_pol)
+            still = []
+            for j, i in enumerate(active):
+                r = recs[i]
+                if mj[i] is not None:
+                    r["qpos"].append(np.array(mj[i].qpos, dtype=np.float64))
+                    r["qvel"].append(np.array(mj[i].qvel, dtype=np.float64))
+                nxt, rew, term, trunc, _ = envs[i].step(a[j])
+                steps[i] += 1
+                if max_steps is not None and steps[i] >= max_steps and not term:
                     trunc = True
-                for k, v in (("obs_raw", obs), ("next_obs_raw", nxt), ("actions", a), ("policy_actions", a_pol),
-                             ("rewards", float(r)), ("terminated", bool(term)), ("truncated", bool(trunc)),
-                             ("episode", i), ("step", t - 1)):
-                    cols[k].append(v)
-                obs, done = nxt, bool(term or trunc)
-            bar.advance(task)
-    env.close()
-    obs_raw = np.asarray(cols["obs_raw"], dtype=np.float64)
-    next_raw = np.asarray(cols["next_obs_raw"], dtype=np.float64)
-    term, trunc = np.asarray(cols["terminated"]), np.asarray(cols["truncated"])
+                for k, v in (("obs_raw", obs[i]), ("next_obs_raw", nxt), ("actions", a[j]), ("policy_actions", a_pol[j]),
+                             ("rewards", float(rew)), ("terminated", bool(term)), ("truncated", bool(trunc))):
+                    r[k].append(v)
+                obs[i] = nxt
+                if term or trunc:
+                    bar.advance(task)
+                else:
+                    still.append(i)
+            active = still
+    for e in envs:
+        e.close()
+    return recs
+
+
+def collect(model: LoadedModel, episodes: int = 10, seed: int = 0, deterministic: bool = True,
+            max_steps: Optional[int] = None, progress: bool = True) -> Trajectories:
+    """Run the saved policy for `episodes` episodes (side by side, see run_lockstep); episode i
+    resets with seed + i, and sampled actions (deterministic=False) draw from a generator seeded
+    with `seed`, so a rollout is reproducible. `max_steps` caps an episode (it is then marked
+    truncated)."""
+    if episodes < 1:
+        raise ValueError(f"episodes={episodes}: collect at least one episode")
+    import torch
+
+    gen = None if deterministic else torch.Generator().manual_seed(seed)
+    recs = run_lockstep(model, lambda o: model.act(o, gen), episodes, seed, max_steps, record_state=True,
+                        progress=progress)
+    cat = lambda k, dtype=None: np.concatenate([np.asarray(r[k], dtype=dtype) for r in recs])  # noqa: E731
+    obs_raw, next_raw = cat("obs_raw", np.float64), cat("next_obs_raw", np.float64)
+    term, trunc = cat("terminated", bool), cat("truncated", bool)
+    lengths = [len(r["rewards"]) for r in recs]
+    has_mj = all(len(r["qpos"]) == n for r, n in zip(recs, lengths)) and any(lengths) and len(recs[0]["qpos"]) > 0
     traj = Trajectories(
         obs_raw=obs_raw, obs=model.normalize(obs_raw), next_obs_raw=next_raw, next_obs=model.normalize(next_raw),
-        actions=np.asarray(cols["actions"], dtype=np.float32),
-        policy_actions=np.asarray(cols["policy_actions"], dtype=np.float32),
-        rewards=np.asarray(cols["rewards"], dtype=np.float64), terminated=term, truncated=trunc, done=term | trunc,
-        episode=np.asarray(cols["episode"], dtype=np.int64), step=np.asarray(cols["step"], dtype=np.int64),
-        qpos=np.asarray(cols["qpos"]) if mj is not None else None,
-        qvel=np.asarray(cols["qvel"]) if mj is not None else None,
+        actions=cat("actions", np.float32), policy_actions=cat("policy_actions", np.float32),
+        rewards=cat("rewards", np.float64), terminated=term, truncated=trunc, done=term | trunc,
+        episode=np.repeat(np.arange(episodes, dtype=np.int64), lengths),
+        step=np.concatenate([np.arange(n, dtype=np.int64) for n in lengths]),
+        qpos=cat("qpos", np.float64) if has_mj else None, qvel=cat("qvel", np.float64) if has_mj else None,
         meta={"env_id": model.env_id, "env_kwargs": model.env_kwargs, "algo": model.algo, "dt": model.dt,
               "seed": seed, "deterministic": deterministic, "checkpoint": model.path},
     )

@@ -130,7 +130,7 @@ def test_spectrum_equals_eig_A(identity_model):
 
 def test_cte_is_zero_on_exact_data_and_windows_respect_episodes(identity_model, tmp_path):
     traj = kt.collect(identity_model, episodes=4, seed=0, progress=False)
-    rep, _ = kt.evaluate_predictions(identity_model, traj, h_max=20, baselines=("persistence",))
+    rep, _ = kt.evaluate_predictions(identity_model, traj, h_max=20, predictors=("learned", "persistence"))
     assert rep.train_episodes == [0, 1, 2] and rep.test_episodes == [3]
     assert np.nanmax(rep.cte["learned"]) < 1e-5
     assert np.nanmax(rep.latent_cte) < 1e-5
@@ -139,22 +139,6 @@ def test_cte_is_zero_on_exact_data_and_windows_respect_episodes(identity_model, 
     np.testing.assert_array_equal(rep.n_windows, 200 - np.arange(1, 21) + 1)
     kt.plot_errors(rep, str(tmp_path / "e.png"))
     assert os.path.getsize(tmp_path / "e.png") > 1000
-
-
-def test_edmdc_identity_recovers_A_and_B(identity_model):
-    traj = kt.collect(identity_model, episodes=3, seed=1, deterministic=False, progress=False)  # excited inputs
-    b = kt.fit_baseline("edmdc_identity", traj.obs_raw, traj.next_obs_raw, traj.actions)
-    np.testing.assert_allclose(b.A, A, atol=1e-8)
-    np.testing.assert_allclose(b.B, B, atol=1e-8)
-    # DMDc works in the coordinates z = U^T x of the SVD of X'; back in x: U A_z U^T, U B_z
-    d = kt.fit_baseline("dmdc", traj.obs_raw, traj.next_obs_raw, traj.actions)
-    np.testing.assert_allclose(d.C @ d.A @ d.C.T, A, atol=1e-8)
-    np.testing.assert_allclose(d.C @ d.B, B, atol=1e-8)
-    # polynomial observables (pykoopman's Polynomial, patched for current scikit-learn) contain x itself
-    poly = kt.fit_baseline("edmdc_poly2", traj.obs_raw, traj.next_obs_raw, traj.actions)
-    x0, u = traj.obs_raw[:5], traj.actions[:5, None].repeat(3, 1)
-    ref = x0 @ A.T + u[:, 0] @ B.T
-    np.testing.assert_allclose(poly.rollout(x0, u)[:, 0], ref, atol=1e-8)
 
 
 def test_dlqr_gain_equals_scipy_riccati(identity_model):
@@ -187,9 +171,9 @@ def test_latent_lqr_stabilises_an_unstable_system(linear_ckpts):
     a = ctrl(np.array([50.0, -50.0, 50.0]))
     assert a.shape == (1,) and np.all(np.abs(a) <= 1.0)  # clipped to the action box
     assert rep.controller_returns.mean() > rep.policy_returns.mean()
-    # the reference controller: LQR on an EDMDc fit of the (unstable) data stabilises it too
+    # the reference controller: LQR on the affine DMDc fit of the (unstable) data stabilises it too
     traj = kt.collect(m, episodes=2, seed=5, deterministic=False, max_steps=30, progress=False)
-    ref = kt.fit_baseline("edmdc_identity", traj.obs, traj.next_obs, traj.actions)
+    ref = kt.make_predictor("dmdc").fit(traj, [0, 1])
     brep = kt.run_controller(m, episodes=1, seed=0, controller=kt.BaselineLQRController(m, ref))
     assert brep.controller_obs_norms[0][-1] < 1e-2 * brep.controller_obs_norms[0][0]
 
@@ -244,7 +228,7 @@ def test_ppo_checkpoint_has_no_latent_model_but_baselines_run(ppo_run, tmp_path)
     res = kt.inspect(ppo_run, str(tmp_path / "out"), episodes=3, h_max=5, progress=False)
     s = json.load(open(res.files["summary"]))
     assert msg in s["spectrum"]["no_latent_model"] and msg in s["control"]["no_latent_model"]
-    assert set(s["prediction"]["cte"]) == set(kt.BASELINES)
+    assert set(s["prediction"]["cte"]) == set(kt.DEFAULT_BASELINES)
     assert all(np.isfinite(v[-1]) for v in s["prediction"]["cte"].values())
     assert "No latent model" in open(res.files["html"]).read()
 
@@ -282,29 +266,241 @@ def test_kippo_inspect_end_to_end_on_inverted_pendulum(ip_run, tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["checkpoint"]["env_id"] == "InvertedPendulum-v4" and s["rollout"]["episodes"] == 3
     assert len(s["spectrum"]["magnitude"]) == 8
-    assert set(s["prediction"]["cte"]) == {"learned", *kt.BASELINES} and len(s["prediction"]["horizons"]) == 5
+    assert set(s["prediction"]["cte"]) == {"learned", *kt.DEFAULT_BASELINES} and len(s["prediction"]["horizons"]) == 5
     assert "controller_return" in s["control"] or "not_stabilisable" in s["control"]
-    assert set(s["timings_s"]) >= {"load", "rollout", "spectrum", "prediction", "control", "report"}
+    assert set(s["timings_s"]) >= {"load", "rollout", "spectrum and modes", "prediction", "control", "plots", "report"}
     traj = kt.Trajectories.load(str(out / "trajectories.npz"))
     assert traj.qpos.shape == (len(traj), 2) and traj.latents.shape == (len(traj), 8)
     np.testing.assert_allclose(traj.obs_raw, np.concatenate([traj.qpos, traj.qvel], 1))  # state at obs[t]
 
 
-def test_report_reads_an_unstable_K_against_dmdc(linear_ckpts, tmp_path):
-    """The same unstable K (radius ~1.025) is the system's when the env has that A (DMDc finds it
-    too) and the model's own when the env is stable (DMDc's radius < 1)."""
-    import kippo.cli
+# ---- affine baselines, per-mode evidence and verdicts on known linear systems ------------------
 
-    ck = ckpt_mod.load(linear_ckpts["identity"])  # env: the stable default A
-    ck["model"]["koopman"]["K"] = torch.tensor(A_UNSTABLE, dtype=torch.float32)
-    model_own = str(tmp_path / "model_own.pt")
-    ckpt_mod.save(ck, model_own)
-    for path, says in ((linear_ckpts["unstable"], "K's unstable modes are the system's"),
-                       (model_own, "K's unstable modes are the model's own")):
-        out = tmp_path / ("inspect_" + os.path.basename(path))
-        assert kippo.cli.main(["inspect", path, "--out", str(out), "--episodes", "4", "--h-max", "3",
-                               "--no-progress"]) == 0
-        s = json.loads((out / "summary.json").read_text())
-        assert not s["spectrum"]["stable"]
-        assert (s["baseline_spectra"]["dmdc"]["spectral_radius"] > 1) == ("system's" in says)
-        assert says in (out / "report.html").read_text()
+MU = np.array([1.0, -2.0, 0.5])  # a non-zero normalisation mean
+SIGMA = np.array([2.0, 1.5, 3.0])
+SHORT = {"max_episode_steps": 60}  # gym.make's cap: an unstable system stays far from the +-10 clip
+
+
+def _affine_identity_payload(path: str, K, Bm, env_kwargs, mean=MU, std=SIGMA) -> dict:
+    """Like _identity_payload, with normalisation statistics (mean, std) and an encoder that
+    undoes them exactly: phi_x(x_n) = std * x_n + mean = the raw state, phi_x^-1 its inverse. So
+    the latent model y' = K y + B u is exact for K = A, while the normalised dynamics the
+    baselines see are affine: x_n' = S^-1 A S x_n + S^-1 B u + S^-1 (A - I) mean."""
+    ck = _identity_payload(path, K, Bm, env_kwargs)
+    ck["obs_norm"]["mean"] = torch.tensor(mean, dtype=torch.float64)
+    ck["obs_norm"]["var"] = torch.tensor(np.asarray(std) ** 2 - 1e-8, dtype=torch.float64)
+    km = ck["model"]["koopman"]
+    km["encoder.layers.0.weight"] = torch.diag(torch.tensor(std, dtype=torch.float32))
+    km["encoder.layers.0.bias"] = torch.tensor(mean, dtype=torch.float32)
+    km["decoder.layers.0.weight"] = torch.diag(torch.tensor(1 / np.asarray(std), dtype=torch.float32))
+    km["decoder.layers.0.bias"] = torch.tensor(-np.asarray(mean) / np.asarray(std), dtype=torch.float32)
+    return ck
+
+
+@pytest.fixture(scope="session")
+def affine_ckpts(linear_ckpts, tmp_path_factory):
+    """Exact checkpoints with a non-zero normalisation mean: `stable` (env A, K = A), `unstable`
+    (env and K = A_UNSTABLE: the instability is the system's) and `spurious` (stable env A, K =
+    A_UNSTABLE: the instability is the model's)."""
+    root = tmp_path_factory.mktemp("kt_affine")
+    out = {}
+    for name, K, env in (("stable", A, {**SHORT}), ("unstable", A_UNSTABLE, {"A": A_UNSTABLE, **SHORT}),
+                         ("spurious", A_UNSTABLE, {**SHORT})):
+        out[name] = str(root / f"{name}.pt")
+        ckpt_mod.save(_affine_identity_payload(linear_ckpts["identity"], K, B, env), out[name])
+    return out
+
+
+def test_affine_dmdc_recovers_the_normalised_dynamics_with_a_nonzero_mean(affine_ckpts):
+    m = kt.load(affine_ckpts["stable"])
+    traj = kt.collect(m, episodes=6, seed=3, deterministic=False, progress=False)  # sampled: u excites B
+    assert np.abs(traj.obs.mean(0)).max() > 0.5  # the data really are off-centre
+    d = kt.make_predictor("dmdc").fit(traj, range(6))
+    S, Si = np.diag(SIGMA), np.diag(1 / SIGMA)
+    # by hand: x_n' = S^-1 A S x_n + S^-1 B u + S^-1 (A - I) mu
+    np.testing.assert_allclose(d.A, Si @ A @ S, atol=1e-5)
+    np.testing.assert_allclose(d.B, Si @ B, atol=1e-5)
+    np.testing.assert_allclose(d.c, Si @ (A - np.eye(3)) @ MU, atol=1e-5)
+    ev = np.sort_complex(np.linalg.eigvals(A))
+    np.testing.assert_allclose(np.sort_complex(d.eigenvalues), ev, atol=1e-5)
+    assert d.describe()["rank"] == 4 and np.isfinite(d.describe()["condition_number"])
+    # the same least squares without the constant cannot fit affine dynamics: biased eigenvalues
+    V = np.hstack([traj.obs, traj.actions]).astype(np.float64)
+    M = np.linalg.lstsq(V, traj.next_obs.astype(np.float64), rcond=None)[0].T
+    assert np.abs(np.sort_complex(np.linalg.eigvals(M[:, :3])) - ev).max() > 1e-3
+    # the learned (exact) model and DMDc both predict to float32 resolution: a tie, not a ranking
+    rep, _ = kt.evaluate_predictions(m, traj, h_max=10, predictors=("learned", "persistence", "dmdc"))
+    assert rep.at_floor("dmdc") and rep.at_floor("learned") and not rep.at_floor("persistence")
+    assert rep.ranking()[0] == ["learned", "dmdc"] and rep.ranking()[1] == ["persistence"]
+    assert 1e-9 < rep.floor[0] < 1e-6
+
+
+def test_dmdc_agrees_with_pykoopman_edmdc_on_a_constant_observable(affine_ckpts):
+    """Where both apply (EDMDc with observables [1, x], no regularisation), pykoopman's EDMDc and
+    koopman_tools' affine least squares are the same model."""
+    import pykoopman as pk
+
+    from koopman_tools.predictors import _polynomial
+
+    m = kt.load(affine_ckpts["stable"])
+    traj = kt.collect(m, episodes=3, seed=4, deterministic=False, progress=False)
+    d = kt.make_predictor("dmdc").fit(traj, range(3))
+    x, xn, u = (np.asarray(a, dtype=np.float64) for a in (traj.obs, traj.next_obs, traj.actions))
+    obs = _polynomial(pk, 1)
+    obs.include_bias = True  # features [1, x]
+    km = pk.Koopman(observables=obs, regressor=pk.regression.EDMDc(), quiet=True).fit(x, y=xn, u=u)
+    A_pk, B_pk = np.asarray(km.A), np.asarray(km.B)  # lifted: row 0 is the constant's
+    np.testing.assert_allclose(A_pk[1:, 1:], d.A, atol=1e-7)
+    np.testing.assert_allclose(A_pk[1:, 0], d.c, atol=1e-7)
+    np.testing.assert_allclose(B_pk[1:], d.B, atol=1e-7)
+
+
+def test_edmdc_observables_are_ridge_regularised_on_validation_episodes(affine_ckpts):
+    m = kt.load(affine_ckpts["stable"])
+    traj = kt.collect(m, episodes=5, seed=6, deterministic=False, progress=False)
+    fitted = kt.fit_predictors(["edmdc_rbf", "edmdc_poly2"], m, traj, range(4))
+    for name, p in fitted.items():
+        d = p.describe()
+        assert d["validation_cte"] and d["relative_ridge"] in [float(k) for k in d["validation_cte"]]
+        assert min(d["validation_cte"].values()) == d["validation_cte"][str(d["relative_ridge"])]
+        assert d["rank"] <= d["n_regressors"] and d["condition_number"] > 1
+    assert fitted["edmdc_rbf"].describe()["n_centers"] == 20 and fitted["edmdc_rbf"].kernel_width > 0
+    # the affine dynamics lie in both dictionaries (they contain x): held-out one-step error ~0
+    rep, _ = kt.evaluate_predictions(m, traj, h_max=20, predictors=("edmdc_rbf", "edmdc_poly2", "persistence"),
+                                     fitted=fitted)
+    for name in fitted:
+        assert rep.step_error[name][0] < 1e-3 * rep.step_error["persistence"][0]
+        assert np.isfinite(rep.cte[name]).all() and rep.cte[name][-1] < 1e-2 * rep.cte["persistence"][-1]
+
+
+def test_pykoopman_warnings_are_collected_not_hidden(affine_ckpts):
+    import warnings
+
+    from koopman_tools.predictors import EDMDcPoly2
+
+    class Noisy(EDMDcPoly2):
+        def make_observables(self, pk, x):
+            obs = super().make_observables(pk, x)
+            fit = obs.fit
+
+            def noisy_fit(x, y=None):
+                warnings.warn("ill-conditioned matrix (test)", RuntimeWarning)
+                return fit(x, y)
+            obs.fit = noisy_fit
+            return obs
+
+    m = kt.load(affine_ckpts["stable"])
+    traj = kt.collect(m, episodes=3, seed=0, deterministic=False, progress=False)
+    p = Noisy().fit(traj, range(3))
+    assert any("RuntimeWarning: ill-conditioned matrix (test)" in n for n in p.describe()["notes"])
+
+
+def test_default_predictors_never_import_pykoopman(affine_ckpts):
+    import subprocess
+    import sys
+
+    code = ("import sys, koopman_tools as kt\n"
+            f"m = kt.load({affine_ckpts['stable']!r})\n"
+            "t = kt.collect(m, episodes=2, progress=False)\n"
+            "r, f = kt.evaluate_predictions(m, t, h_max=3)\n"
+            "assert set(f) == {'learned', 'persistence', 'dmdc'}, f\n"
+            "assert 'pykoopman' not in sys.modules\n"
+            "print('ok')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-2000:]
+
+
+def test_mode_evidence_by_hand():
+    """z' = diag(0.9, 0.5, 0) z on random samples; the model M = diag(0.8, 0.5, 1.3): mode 1's
+    residual is |0.9 - 0.8| = 0.1, mode 2's is 0, mode 3 (|lambda| 1.3) is never excited."""
+    rng = np.random.default_rng(0)
+    z = np.c_[rng.normal(0, 2.0, 500), rng.normal(0, 1.0, 500), np.zeros(500)]
+    zn = z * [0.9, 0.5, 0.0]
+    ev = kt.mode_evidence(np.diag([0.8, 0.5, 1.3]), z, zn, dt=0.1)
+    np.testing.assert_allclose(ev.eigenvalues, [0.8, 0.5, 1.3])  # ranked by excitation, not |lambda|
+    np.testing.assert_allclose(ev.residual[:2], [0.1, 0.0], atol=1e-12)
+    v1, v2 = np.var(z[:, 0]), np.var(z[:, 1])
+    np.testing.assert_allclose(ev.excitation, [v1 / (v1 + v2), v2 / (v1 + v2), 0.0])
+    assert ev.supported.tolist() == [True, True, False] and ev.reason(2) == "not excited"
+    assert ev.unstable.tolist() == [False, False, True] and not ev.unstable_supported.any()
+    by_mag = kt.mode_evidence(np.diag([0.8, 0.5, 1.3]), z, zn, order="magnitude")
+    np.testing.assert_allclose(by_mag.eigenvalues, [1.3, 0.8, 0.5])
+    # a known forcing enters the residual: z' = M z + f is exact again
+    f = rng.normal(size=z.shape)
+    exact = kt.mode_evidence(np.diag([0.9, 0.5, 0.2]), z, zn + f, forcing=f)
+    assert exact.residual[:2].max() < 1e-12
+    with pytest.raises(ValueError, match="forcing must be"):
+        kt.mode_evidence(np.eye(3), z, zn, forcing=f[:, :2])
+
+
+def _inspect(path, tmp_path, name, **kw):
+    import io
+
+    from rich.console import Console
+
+    res = kt.inspect(path, str(tmp_path / name), episodes=6, h_max=5, deterministic=False, progress=False,
+                     console=Console(file=io.StringIO()), **kw)
+    return res, json.load(open(res.files["summary"])), open(res.files["html"]).read()
+
+
+def test_the_systems_instability_on_a_truly_unstable_system(affine_ckpts, tmp_path):
+    """env and K = A_UNSTABLE (radius ~1.025), normalisation mean != 0: K's unstable pair has
+    residual ~0 on held-out data, the affine DMDc finds the same pair, so it is the system's."""
+    m = kt.load(affine_ckpts["unstable"])
+    traj = kt.collect(m, episodes=6, seed=0, deterministic=False, progress=False)
+    modes = kt.latent_modes(m, traj, [4, 5])
+    assert modes.n_unstable == 2 and modes.n_unstable_supported == 2
+    assert modes.residual.max() < 1e-4
+    np.testing.assert_allclose(np.sort_complex(modes.eigenvalues), np.sort_complex(np.linalg.eigvals(A_UNSTABLE)), atol=1e-6)
+    res, s, html = _inspect(affine_ckpts["unstable"], tmp_path, "unstable")
+    assert s["modes"]["n_unstable_supported"] == 2 and s["baseline_spectra"]["dmdc"]["spectral_radius"] > 1.02
+    stab = [v for v in s["verdicts"] if v["topic"] == "stability"]
+    assert any("2 of K's 2 unstable modes are the system's instability" in v["text"] for v in stab), stab
+    assert not any("the model's instability" in v["text"] for v in stab)
+    assert all(v["cites"] for v in s["verdicts"])  # every interpretive sentence names its evidence
+    assert "the system&#x27;s instability" in html or "the system's instability" in html
+
+
+def test_a_spurious_unstable_mode_is_the_models(affine_ckpts, tmp_path):
+    """Stable env A, K = A_UNSTABLE: K's pair is the right eigenfunction with the wrong
+    eigenvalue (residual |1.02 - 0.98| = 0.04 by hand), its disc reaches inside the unit circle
+    (|lambda| - rho = 0.985 < 1) and the affine DMDc finds a stable system: the model's."""
+    m = kt.load(affine_ckpts["spurious"])
+    traj = kt.collect(m, episodes=6, seed=0, deterministic=False, progress=False)
+    modes = kt.latent_modes(m, traj, [4, 5])
+    pair = modes.unstable
+    assert pair.sum() == 2
+    np.testing.assert_allclose(modes.residual[pair], 0.04, atol=2e-3)
+    assert not modes.unstable_supported.any()
+    res, s, html = _inspect(affine_ckpts["spurious"], tmp_path, "spurious")
+    assert s["baseline_spectra"]["dmdc"]["spectral_radius"] < 1
+    stab = " ".join(v["text"] for v in s["verdicts"] if v["topic"] == "stability")
+    assert "2 of K's 2 unstable modes are the model's instability, not the system's" in stab, stab
+    assert "system's instability under" not in stab
+    assert "NOT SUPPORTED" not in html or "instability not supported" in html
+    assert "instability not supported" in html
+
+
+def test_report_escapes_hostile_checkpoint_values(linear_ckpts, tmp_path):
+    hostile = "<script>alert(1)</script>"
+    ck = ckpt_mod.load(linear_ckpts["identity"])
+    ck["global_step"] = hostile
+    ck["created"] = hostile
+    ck["config"]["seed"] = hostile
+    ck["env"]["kwargs"] = {"max_episode_steps": 30}
+    path = str(tmp_path / "hostile.pt")
+    ckpt_mod.save(ck, path)
+    res, s, html = _inspect(path, tmp_path, "hostile")
+    assert s["checkpoint"]["global_step"] == hostile  # the value is kept (summary.json is data) ...
+    assert "<script" not in html and "&lt;script&gt;alert(1)&lt;/script&gt;" in html  # ... and escaped in HTML
+
+
+def test_plots_give_every_model_its_own_style_and_label_their_axes(affine_ckpts, tmp_path):
+    from koopman_tools.prediction import STYLES, style
+
+    styles = [tuple(map(str, (style(n)["color"], style(n)["ls"], style(n)["marker"]))) for n in kt.PREDICTORS]
+    for k in range(3):  # colour, line style and marker each distinct per model
+        assert len({st[k] for st in styles}) == len(styles), styles
+    assert set(STYLES) >= set(kt.PREDICTORS)
+    res, s, html = _inspect(affine_ckpts["stable"], tmp_path, "plots")
+    assert all(os.path.getsize(res.files[k]) > 1000 for k in ("errors_png", "spectrum_png", "control_png"))

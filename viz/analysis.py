@@ -1,5 +1,6 @@
 """The latent-dynamics panels' numbers, all from koopman_tools: K's spectrum (with its plot) and
-the prediction error vs horizon of the learned model and the EDMDc baseline."""
+the prediction error vs horizon of the learned model and the baselines, through koopman_tools'
+predictor registry and evaluate_predictions (the numbers `kippo inspect` reports)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ from typing import Optional
 
 import numpy as np
 
-BASELINES = ("persistence", "edmdc_rbf")
+PREDICTORS = ("learned", "persistence", "dmdc")
+"""Always shown (no pykoopman import); baseline=True adds EDMDc (RBF)."""
 
 
 @dataclass
@@ -40,7 +42,7 @@ def compute(model, traj, h_max: int, baseline: bool = True) -> Analysis:
                f"{spec.n_outside_unit_circle} outside the unit circle "
                f"({'stable' if spec.stable else 'unstable'} latent model)")
     out = Analysis(summary=summary, spectrum_png=img)
-    report, _ = evaluate_predictions(model, traj, h_max=h_max, baselines=BASELINES if baseline else ())
+    report, _ = evaluate_predictions(model, traj, h_max=h_max, predictors=PREDICTORS + (("edmdc_rbf",) if baseline else ()))
     h = np.asarray(report.horizons)
     finite = np.all([np.isfinite(v) for v in report.step_error.values()], axis=0)
     n = int(np.argmin(finite)) if not finite.all() else len(h)

@@ -38,6 +38,8 @@ class Viewer:
         if not self.episodes:
             raise vdata.ViewError("the trajectories hold no complete step to show")
         self.has_latent = bool(model.has_latent_model) and self.episodes[0].latents is not None
+        # the ghost, the prediction chart and the latent branch: the learned predictor `kippo inspect` scores
+        self.predictor = vdata.make_predictor(model) if self.has_latent else None
         train_h = int((model.config or {}).get("horizon") or 3)
         self.horizon = int(horizon) if horizon else max(10, 4 * train_h)
         self.rendered_frames = 0
@@ -302,7 +304,7 @@ class Viewer:
             T = ep.length
             pred = None
             if self.has_latent and t < T:
-                pred = vdata.predict_from(self.model, ep, t, int(self.horizon_slider.value))
+                pred = vdata.predict_from(self.predictor, self.model, ep, t, int(self.horizon_slider.value))
             frame_img = None
             if self.frames is not None:
                 frame_img = self.frames.frame(e, t)  # None until replayed: on_ready redraws

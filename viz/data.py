@@ -67,8 +67,7 @@ class Episode:
     obs_raw: np.ndarray  # [T, d]
     states_raw: np.ndarray  # [T + 1, d]
     states: np.ndarray  # [T + 1, d] normalised
-    actions: np.ndarray  # [T, A] applied (clipped)
-    model_actions: np.ndarray  # [T, A] what the latent model is fed (the policy's unclipped output)
+    actions: np.ndarray  # [T, A] applied (clipped): what the env executed, what every predictor is fed
     rewards: np.ndarray  # [T]
     latents: Optional[np.ndarray]  # [T + 1, L]
     qpos: Optional[np.ndarray]  # [T, nq]
@@ -90,47 +89,66 @@ def split_episodes(traj) -> list[Episode]:
         if traj.latents is not None:
             nl = traj.next_latents if traj.next_latents is not None else traj.latents
             lat = np.concatenate([traj.latents[r], nl[last]])
-        acts = traj.policy_actions if getattr(traj, "policy_actions", None) is not None else traj.actions
         out.append(Episode(
             index=e, seed=None if seed0 is None else int(seed0) + e,
             obs_raw=traj.obs_raw[r],
             states_raw=np.concatenate([traj.obs_raw[r], traj.next_obs_raw[last]]),
             states=np.concatenate([traj.obs[r], traj.next_obs[last]]).astype(np.float64),
-            actions=traj.actions[r], model_actions=acts[r], rewards=traj.rewards[r], latents=lat,
+            actions=traj.actions[r], rewards=traj.rewards[r], latents=lat,
             qpos=None if traj.qpos is None else traj.qpos[r], qvel=None if traj.qvel is None else traj.qvel[r]))
     return [ep for ep in out if ep.length > 0]
 
 
 @dataclass
 class Prediction:
-    """The model's open-loop prediction from step t of an episode, with what really happened."""
+    """A predictor's open-loop prediction from step t of an episode, with what really happened."""
 
     t: int
     steps: np.ndarray  # [H + 1] t .. t + H
-    pred_raw: np.ndarray  # [H + 1, d]: decode(encode(x_t)), then x_hat_1..H
+    pred_raw: np.ndarray  # [H + 1, d]: the start (decode(encode(x_t)) for the learned model), then x_hat_1..H
     true_raw: np.ndarray  # [H + 1, d]
     pred_norm: np.ndarray  # [H + 1, d]
     true_norm: np.ndarray
-    latents: np.ndarray  # [H + 1, L]: y_t, y_hat_1..H
+    latents: Optional[np.ndarray]  # [H + 1, L]: y_t, y_hat_1..H (learned model only)
+
+    @property
+    def step_errors(self) -> np.ndarray:
+        """e(k) of this one window, k = 1..H: mean over dimensions of |x_hat_k - x_k| in normalised
+        units, the per-window error koopman_tools.prediction averages into e(k)."""
+        return np.abs(self.pred_norm[1:] - self.true_norm[1:]).mean(-1)
 
 
-def predict_from(model, ep: Episode, t: int, horizon: int) -> Optional[Prediction]:
-    """koopman_tools' LoadedModel.predict from step t with the recorded actions, clipped to the
-    episode's end; None without a latent model or at the last state."""
-    if not model.has_latent_model:
+def make_predictor(model, name: str = "learned"):
+    """koopman_tools' predictor by name (the registry `kippo inspect` scores); the learned one
+    needs no fit, baselines are fitted by the caller (koopman_tools.fit_predictors)."""
+    from koopman_tools.predictors import make_predictor as kt_make
+    return kt_make(name, model)
+
+
+def predict_from(predictor, model, ep: Episode, t: int, horizon: int) -> Optional[Prediction]:
+    """`predictor` (koopman_tools' protocol) from step t with the episode's applied actions, the
+    same input `kippo inspect` scores it with, clipped to the episode's end; None at the last
+    state or without a predictor."""
+    if predictor is None:
         return None
     H = min(int(horizon), ep.length - t)
     if H < 1:
         return None
     x0 = ep.states[t:t + 1]
-    y_hat, x_hat = model.predict(x0, ep.model_actions[None, t:t + H])
-    y0 = model.encode(x0)
-    x0_rec = model.decode(y0)
-    pred_norm = np.concatenate([x0_rec, x_hat[0]])
+    acts = ep.actions[None, t:t + H]
+    latents = None
+    if hasattr(predictor, "predict_both"):  # the learned model: its latents too, and the decoded start
+        y_hat, x_hat = predictor.predict_both(x0, acts)
+        y0 = model.encode(x0)
+        start = model.decode(y0)
+        latents = np.concatenate([y0, y_hat[0]])
+    else:
+        x_hat = predictor.predict(x0, acts)  # [1, H, d]
+        start = x0
+    pred_norm = np.concatenate([start, x_hat[0]])
     true_norm = ep.states[t:t + H + 1]
     return Prediction(t=t, steps=np.arange(t, t + H + 1), pred_raw=model.denormalize(pred_norm),
-                      true_raw=ep.states_raw[t:t + H + 1], pred_norm=pred_norm, true_norm=true_norm,
-                      latents=np.concatenate([y0, y_hat[0]]))
+                      true_raw=ep.states_raw[t:t + H + 1], pred_norm=pred_norm, true_norm=true_norm, latents=latents)
 
 
 def latent_pca(latents: np.ndarray, n: int = 3):

@@ -79,7 +79,7 @@ class PredictionChart:
     """One observation dimension over t .. t + H: actual vs the model's open-loop prediction, or
     the normalised prediction error over all dimensions."""
 
-    ALL = "error, all dims (normalised RMS)"
+    ALL = "error e(k), all dims (mean |x̂ − x|, normalised)"
 
     def __init__(self, gui: viser.GuiApi, dim_names: Sequence[str]):
         self.dim_names = list(dim_names)
@@ -106,11 +106,11 @@ class PredictionChart:
         if d != self._mode:  # the series change only with the dimension (resending them redraws the chart)
             self._mode = d
             self.handle.series = (
-                (_series("step", GREY), _series("zero", BLUE), _series("RMS error", PREDICTED, points=True))
+                (_series("step", GREY), _series("zero", BLUE), _series("mean |x̂ − x|", PREDICTED, points=True))
                 if d is None else
                 (_series("step", GREY), _series("actual", BLUE), _series("predicted", PREDICTED, dash=(6, 4), points=True)))
         if d is None:
-            err = np.sqrt(np.mean((pred.pred_norm - pred.true_norm) ** 2, axis=1))
+            err = np.concatenate([[np.abs(pred.pred_norm[0] - pred.true_norm[0]).mean()], pred.step_errors])
             self.handle.data = (x, np.zeros_like(err), err)
         else:
             self.handle.data = (x, pred.true_raw[:, d], pred.pred_raw[:, d])
