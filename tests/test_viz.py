@@ -436,3 +436,55 @@ def test_error_chart_caps_a_diverging_baseline():
         assert chart.data[3].max() == pytest.approx(30.0) and chart.scales["y"]["distr"] == 3
     finally:
         s.stop()
+
+
+def test_viewer_errors_equal_evaluate_predictions_on_the_same_window(runs, tmp_path):
+    """The viewer's prediction (ghost, curves, error chart) is koopman_tools' learned predictor fed
+    the applied actions: its per-step errors on a window are exactly the ones evaluate_predictions
+    averages for `kippo inspect`. The saved policy_actions are overwritten with other values, so a
+    viewer that still fed them to the model would fail here."""
+    import koopman_tools
+
+    model = koopman_tools.load(runs["ip"])
+    traj = koopman_tools.collect(model, episodes=4, seed=3, progress=False)
+    traj.policy_actions = traj.actions + 5.0  # not what the env executed
+    path = traj.save(str(tmp_path / "traj.npz"))
+    H = 6
+    report, fitted = koopman_tools.evaluate_predictions(model, traj, h_max=H, predictors=("learned",))
+    w = report.windows
+    v = _viewer(runs["ip"], trajectories=path, baselines=False, horizon=H)
+    try:
+        v.horizon_slider.value = H
+        v.pred_chart.dropdown.value = v.pred_chart.ALL
+        e = report.test_episodes[0]
+        n_checked = 0
+        v.timeline.set_episode(e)
+        for t in (0, 5, v.episodes[e].length - 3):  # the last one is cut by the episode's end
+            row = int(np.flatnonzero((w.episode == e) & (w.start_step == t))[0])
+            v.timeline.set_frame(t)
+            _wait_frame(v, e, t)
+            with v._render_lock:
+                shown = np.asarray(v.pred_chart.handle.data[2])[1:]  # the chart: e(k) of this window, k = 1..
+            expected = report.window_errors["learned"][row]
+            expected = expected[np.isfinite(expected)]
+            assert len(shown) == len(expected) == min(H, v.episodes[e].length - t)
+            # the same numbers up to float32 rounding: the network runs in float32, and a batch of
+            # one window rounds its matmuls differently from the report's batch of all windows
+            np.testing.assert_allclose(shown, expected, rtol=2e-6, atol=1e-9)
+            n_checked += 1
+        # and the same window through the viewer's data layer, against e(k) of a one-window report
+        pred = vdata_predict(v, e, 5, H)
+        row = int(np.flatnonzero((w.episode == e) & (w.start_step == 5))[0])
+        np.testing.assert_allclose(pred.step_errors, report.window_errors["learned"][row], rtol=2e-6, atol=1e-9)
+        # fed the unclipped policy output instead, the numbers would differ far beyond that
+        wrong = koopman_tools.make_predictor("learned", model).predict(
+            v.episodes[e].states[5:6], traj.policy_actions[traj.episode == e][None, 5:5 + H])
+        assert np.abs(np.abs(wrong[0] - v.episodes[e].states[6:6 + H]).mean(-1) - pred.step_errors).max() > 1e-4
+        assert n_checked == 3 and not v.errors, v.errors[:1]
+    finally:
+        v.stop()
+
+
+def vdata_predict(v, e, t, H):
+    from viz import data as vdata
+    return vdata.predict_from(v.predictor, v.model, v.episodes[e], t, H)
