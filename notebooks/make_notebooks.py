@@ -207,18 +207,25 @@ else:  # matplotlib's object API: koopman_tools' plots switch pyplot to the Agg 
     display(fig)"""),
     ("md", """## 3 · Multi-step prediction vs DMDc / EDMDc
 
-From real states $x_t$ of held-out episodes and the actions actually applied, each model predicts
-$k = 1 \\dots H_{max}$ steps ahead open loop; $e(k)$ is the mean absolute error of $\\hat x_{t+k}$ in
-normalised-observation space and CTE$(H)$ the thesis' cumulative error (Eq. 4.2). The first 70% of
-the episodes fit the baselines, the rest score every model; windows never cross an episode end.
+From real states $x_t$ of held-out episodes and the actions actually applied (clipped to the action
+box), each model predicts $k = 1 \\dots H_{max}$ steps ahead open loop; $e(k)$ is the mean absolute
+error of $\\hat x_{t+k}$ in normalised-observation space and CTE$(H)$ the thesis' cumulative error
+(Eq. 4.2). The first 70% of the episodes fit the baselines, the rest score every model; windows
+never cross an episode end. Every model is one predictor of `kt.PREDICTORS` (fit on training
+episodes, predict $k$ steps from a start state and the applied actions): `kippo inspect` and
+`kippo view` use the same ones.
 
 * **persistence** ($\\hat x_k = x_0$) is the floor: a model that does not beat it has learned nothing.
-* **EDMDc (Identity)** is the natural linear baseline: it is the same structure as the learned
-  model — $z_{k+1} = A z_k + B u_k$ — with the encoder replaced by the identity, fitted by least
-  squares on the same data. Beating it is what the nonlinear encoder/decoder has to earn. (DMDc at
-  full rank is the same model; the dashes keep the coinciding curves visible.)
-* **EDMDc (RBF, poly2)** lift the state with fixed nonlinear dictionaries: a learned encoder should
-  do at least as well as a hand-picked one.
+* **DMDc (affine)** is the natural linear baseline: $x_{k+1} = A x_k + B u_k + c$, fitted by least
+  squares on the same data. The constant $c$ matters: the observations are normalised (an affine
+  map), so even a linear system has affine dynamics in them. Beating it is what the nonlinear
+  encoder/decoder has to earn.
+* **EDMDc (RBF, poly2)** lift the state with fixed nonlinear dictionaries (pykoopman's observables;
+  importing pykoopman takes 20-35 s) and fit the same affine model with a ridge penalty chosen on a
+  validation split of the training episodes.
+
+Errors at or below the **float32 floor** (the error of a prediction one float32 spacing off) are
+round-off: such models tie, they are not ranked.
 
 An error that grows with the horizon is expected — errors compound — but how it grows matters:
 linear-ish growth that flattens is a usable model; exponential growth (a straight line rising on
@@ -232,19 +239,38 @@ beat and a linear fit of near-equilibrium data is almost exact (tiny baseline er
 actions (`kt.collect(model, deterministic=False)`) excite more of the dynamics."""),
     ("code", """import time
 t0 = time.perf_counter()
-import pykoopman  # noqa: F401  (the baselines' library; the first import takes ~10 s)
-print(f"pykoopman imported in {time.perf_counter() - t0:.1f} s")
-report, fitted = kt.evaluate_predictions(model, traj, h_max=H_MAX, seed=0)
+report, fitted = kt.evaluate_predictions(model, traj, h_max=H_MAX, seed=0,
+                                         predictors=("learned", "persistence", "dmdc", "edmdc_rbf", "edmdc_poly2"))
+print(f"fitted and scored {len(fitted)} predictors in {time.perf_counter() - t0:.1f} s (pykoopman's import included)")
 for note in report.notes:
     print("note:", note)
+print("ranking at H_max (ties at float32 resolution grouped):", report.ranking())
 display(Image(kt.plot_errors(report, os.path.join(FIG_DIR, "errors.png"), model.name)))
 pd.DataFrame(report.table()).T"""),
-    ("md", """The baselines' own spectra, next to $K$'s: a linear model of the observation with eigenvalues
-outside the unit circle says the *data* (under this policy, with this `dt`) look unstable; if only
-$K$ has them, the learned model added the growth."""),
-    ("code", """radii = {"learned K": spec.spectral_radius}
-radii.update({name: float(np.abs(b.eigenvalues).max()) for name, b in fitted.items() if hasattr(b, "eigenvalues")})
-pd.Series(radii, name="spectral radius").to_frame()"""),
+    ("md", """Each affine fit's conditioning: the numerical rank of the regressors $[z, u]$, their condition
+number, and the ridge penalty chosen on validation episodes (relative to the regressors' scale)."""),
+    ("code", """pd.DataFrame({n: {k: d.get(k) for k in ("lifted_dim", "rank", "n_regressors", "condition_number", "relative_ridge")}
+              for n, d in report.fits.items() if "rank" in d}).T"""),
+    ("md", """### Evidence for each mode
+
+An eigenvalue of $K$ is a claim about the data: along the held-out trajectories, the eigenfunction
+$\\psi_i(x) = w_i^H \\phi_x(x)$ ($w_i$ a left eigenvector) must satisfy
+$\\psi_i(x_{t+1}) = \\lambda_i \\psi_i(x_t) + w_i^H B \\phi_u(u_t)$. `kt.latent_modes` measures, per mode,
+its **excitation** (share of the latent motion it carries) and its **residual** $\\rho_i$ (how badly
+that equation fails, relative to $|\\psi_i|$; the residual of ResDMD). Modes are ranked by excitation.
+A mode is supported when it is excited and $\\rho_i \\le 0.1$; an unstable mode's *instability* is
+supported only when $|\\lambda_i| - \\rho_i > 1$. The same analysis of the affine DMDc's $A$
+(`kt.linear_modes`) lets the two spectra be compared mode by mode: an instability of $K$ is the
+system's only when it is supported and DMDc has a matching unstable eigenvalue."""),
+    ("code", """test = report.test_episodes
+modes = kt.latent_modes(model, traj, test)
+dmdc_modes = kt.linear_modes(fitted["dmdc"], traj, test, model.dt)
+match = kt.match_modes(modes, dmdc_modes)
+print(f"{modes.n_supported} of {len(modes)} modes of K supported; {modes.n_unstable} unstable, "
+      f"{modes.n_unstable_supported} with a supported instability")
+display(pd.DataFrame(modes.rows(top=10)).T)
+pd.DataFrame({"μ (DMDc)": dmdc_modes.eigenvalues, "excitation": dmdc_modes.excitation, "residual": dmdc_modes.residual,
+              "nearest λ (K)": modes.eigenvalues[match.nearest], "|λ − μ|": match.distance, "match": match.match})"""),
     ("md", """## 4 · Controllability and LQR on (K, B)
 
 If $(K, B)$ is a faithful model, a controller designed on it should work on the real system.
@@ -313,8 +339,9 @@ pd.DataFrame(rows).T"""),
     display(fig)"""),
     ("md", """## Next
 
-* `kippo inspect CHECKPOINT --out DIR` runs all of this (plus an LQR on the EDMDc-Identity fit as a
-  reference controller) and writes `report.html`, `summary.json` and `trajectories.npz`.
+* `kippo inspect CHECKPOINT --out DIR` runs all of this (plus an LQR on the affine DMDc fit as a
+  reference controller) and writes `report.html`, `summary.json` and `trajectories.npz`; add
+  `--baselines all` for the EDMDc fits.
 * Compare checkpoints of one run over training, or KIPPO settings (latent dimension, horizon,
   loss weights) with `kippo grid` / `kippo sweep` — notebook 03 analyses a sweep."""),
 ])
