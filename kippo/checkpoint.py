@@ -204,29 +204,15 @@ def restore(state: "TrainState", ckpts: list[dict]) -> None:
 
 # ---- optimiser state <-> per-trial slices ---------------------------------------------------
 
-def adam_slice(opt: torch.optim.Optimizer, module: torch.nn.Module, s: int) -> dict:
-    names = {id(p): n for n, p in module.named_parameters()}
-    out = {"step": 0.0, "exp_avg": {}, "exp_avg_sq": {}}
-    for p in module.parameters():
-        st = opt.state.get(p)
-        if not st:
-            continue
-        out["step"] = float(st["step"])
-        out["exp_avg"][names[id(p)]] = st["exp_avg"][s].detach().cpu().clone()
-        out["exp_avg_sq"][names[id(p)]] = st["exp_avg_sq"][s].detach().cpu().clone()
-    return out
+def adam_slice(opt, module: torch.nn.Module, s: int) -> dict:
+    """Trial s's Adam state {"step", "exp_avg": {name: t}, "exp_avg_sq": {name: t}} (torch.nn names
+    and shapes), from the trainer's kippo.optim.FlatAdam."""
+    return opt.state_slice(s)
 
 
-def adam_load(opt: torch.optim.Optimizer, module: torch.nn.Module, slices: list[dict]) -> None:
-    """Stack per-trial Adam states back into the optimiser of the stacked module."""
-    if not slices[0]["exp_avg"]:
-        return
-    for n, p in module.named_parameters():
-        opt.state[p] = {
-            "step": torch.tensor(float(slices[0]["step"]), dtype=torch.float32, device=p.device),
-            "exp_avg": torch.stack([sl["exp_avg"][n] for sl in slices]).to(p.device),
-            "exp_avg_sq": torch.stack([sl["exp_avg_sq"][n] for sl in slices]).to(p.device),
-        }
+def adam_load(opt, module: torch.nn.Module, slices: list[dict]) -> None:
+    """The inverse of `adam_slice`: one slice per trial into the stacked optimiser."""
+    opt.load_slices(slices)
 
 
 # ---- building networks from a checkpoint (what koopman_tools uses) --------------------------

@@ -36,13 +36,21 @@ def _layers(mlp: BMLP) -> list[tuple[np.ndarray, np.ndarray, bool]]:
     return out
 
 
+def _tanh(x: np.ndarray) -> np.ndarray:
+    """tanh with each trial's slice through the same SIMD path whatever S is: one call when a
+    slice is whole vectors (16 floats), else one call per trial."""
+    if x[0].size % 16 == 0:
+        return np.tanh(x)
+    return np.stack([np.tanh(row) for row in x])
+
+
 def _forward(layers, x: np.ndarray) -> np.ndarray:
     """x [S, N, in] -> [S, N, out]: tanh between layers, the last layer linear."""
     last = len(layers) - 1
     for i, (w, b, head) in enumerate(layers):
         x = (x * w).sum(-1, keepdims=True) + b if head else np.matmul(x, w) + b
         if i < last:
-            x = np.tanh(x)
+            x = _tanh(x)
     return x
 
 
@@ -58,10 +66,12 @@ class NumpyPolicy:
         self.encoder = _layers(self.km.encoder) if self.km is not None else None
         self.actor = _layers(self.ac.actor_mean)
         self.critic = _layers(self.ac.critic)
-        logstd = self.ac.actor_logstd.detach().cpu().numpy()  # [S, 1, A]
-        self.logstd = logstd[:, 0]
-        self.std = np.exp(logstd[:, 0])
-        self.var = np.exp(2 * logstd[:, 0])
+        logstd = self.ac.actor_logstd.detach().cpu().numpy()[:, 0]  # [S, A]
+        self.logstd = logstd
+        # exp per trial: a SIMD loop and its scalar tail round differently, and which elements
+        # fall in the tail depends on S
+        self.std = np.stack([np.exp(row) for row in logstd])
+        self.var = np.stack([np.exp(2 * row) for row in logstd])
 
     def features(self, obs: np.ndarray) -> np.ndarray:
         """[S, d] normalised observations -> the policy's input [S, 1, in] (phi_x(x) for KIPPO)."""

@@ -115,8 +115,10 @@ def clip_grad_norm_per_trial_(params: list[torch.Tensor], max_norm: float) -> to
     S = grads[0].shape[0]
     norms = torch.cat([g.reshape(S, -1) for g in grads], 1).norm(dim=1)  # one pass over all grads
     coef = torch.clamp(max_norm / (norms + 1e-6), max=1.0)
-    if S == 1:
-        torch._foreach_mul_(grads, coef[0])
+    if S == 1:  # a Python float: _foreach_mul_ with a tensor scalar goes the slow way on CPU
+        c = float(coef[0])
+        if c < 1.0:
+            torch._foreach_mul_(grads, c)
     else:
         for g in grads:
             g.mul_(coef.view(S, *([1] * (g.dim() - 1))))

@@ -1,44 +1,94 @@
-"""Adam with torch's fused kernel, called directly.
+"""Adam over one flat, padded buffer per network: the trainer's optimiser.
 
-`torch.optim.Adam(fused=True)` runs one kernel for all parameters, but its Python step (grouping
-tensors by device and dtype, checks, state bookkeeping) costs ~0.4 ms, more than the kernel on
-these small networks, and the trainer steps two optimisers 320 times per iteration. This class
-keeps torch's Adam (its state dict, `opt.state[p]` layout and hyperparameters, so checkpoints
-and `adam_slice` / `adam_load` are unchanged) and replaces only `step()` with the two calls the
-fused path makes: step counters + 1, then `torch._fused_adam_`. Same kernel, same arguments, so
-the same numbers (tests/test_losses.py checks it bit for bit against torch.optim.Adam).
+Why flat: `torch.optim.Adam(fused=True)` runs one kernel, but its Python step (grouping by device
+and dtype, per-parameter step counters; `_foreach_add_` has no fused CPU kernel) costs ~0.3 ms,
+more than the kernel on these small networks, and the trainer steps two optimisers 320 times per
+iteration; zeroing and per-trial clipping cost one op per parameter as well. Here a module's
+parameters (and their gradients) are views into one [S, P] buffer, so zeroing, the per-trial
+gradient-norm clip and the Adam step are one op each.
+
+Why padded: elementwise CPU kernels run a vectorised main loop and a scalar tail, which round
+differently (FMA). With a [S, 3] bias, trial 0's elements fall in the vector loop when S = 4 and
+in the tail when S = 1, so a seed's numbers depended on how many trials shared its process. Each
+trial's row is padded to a multiple of 16 floats (one AVX-512 vector), so every element takes the
+same path whatever S is: batched trials equal separate runs bit for bit. The padding's gradient
+is zero, so Adam leaves it at zero.
+
+The update rule is torch's (`torch._fused_adam_`, the kernel torch.optim.Adam(fused=True) calls,
+with the same arguments); tests/test_losses.py checks it against torch.optim.Adam bit for bit.
+The checkpoint keeps torch.nn names and shapes per trial (`state_slice` / `load_slices`).
 """
 
 from __future__ import annotations
 
 import torch
+from torch import nn
+
+ALIGN = 16  # floats per trial row: one AVX-512 register (and two AVX2 ones)
 
 
-class FusedAdam(torch.optim.Adam):
-    def __init__(self, params, lr: float, eps: float = 1e-5, betas=(0.9, 0.999)):
-        super().__init__(params, lr=lr, eps=eps, betas=betas, fused=True)
-        if len(self.param_groups) != 1:
-            raise ValueError("FusedAdam takes one parameter group")
+class FlatAdam:
+    def __init__(self, module: nn.Module, lr: float, eps: float = 1e-5, betas=(0.9, 0.999)):
+        named = list(module.named_parameters())
+        S = named[0][1].shape[0]
+        self.names = [n for n, _ in named]
+        self.shapes = [tuple(p.shape) for _, p in named]
+        sizes = [p[0].numel() for _, p in named]
+        self.offsets = [sum(sizes[:i]) for i in range(len(sizes))]
+        self.sizes = sizes
+        P = -(-sum(sizes) // ALIGN) * ALIGN
+        dev = named[0][1].device
+        self.data = torch.zeros(S, P, device=dev)
+        self.grad = torch.zeros(S, P, device=dev)
+        self.exp_avg = torch.zeros(S, P, device=dev)
+        self.exp_avg_sq = torch.zeros(S, P, device=dev)
+        self.step_count = torch.zeros((), dtype=torch.float32, device=dev)
+        with torch.no_grad():
+            for (_, p), view in zip(named, self._views(self.data)):
+                view.copy_(p)
+                p.data = view  # the parameter now lives in the flat buffer
+            for (_, p), view in zip(named, self._views(self.grad)):
+                p.grad = view  # autograd accumulates into it in place
+        self.param_groups = [{"lr": lr, "betas": betas, "eps": eps}]
+
+    def _views(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        """Per-parameter views [S, *shape] of a flat [S, P] buffer."""
+        S = flat.shape[0]
+        return [flat[:, o:o + n].view(S, *shape[1:]) for o, n, shape in zip(self.offsets, self.sizes, self.shapes)]
+
+    def zero_grad(self) -> None:
+        self.grad.zero_()
+
+    def clip_grad_norm_per_trial_(self, max_norm: float) -> torch.Tensor:
+        """torch.nn.utils.clip_grad_norm_ for each trial's gradients; returns the norms [S] before."""
+        norms = self.grad.norm(dim=1)
+        self.grad.mul_(torch.clamp(max_norm / (norms + 1e-6), max=1.0).unsqueeze(1))
+        return norms
 
     @torch.no_grad()
-    def step(self, closure=None):  # noqa: D102 - torch.optim.Adam's step, its fused path only
-        if closure is not None:
-            raise ValueError("FusedAdam.step takes no closure")
-        group = self.param_groups[0]
-        params = [p for p in group["params"] if p.grad is not None]
-        if not params:
-            return None
-        state = self.state
-        for p in params:
-            if not state[p]:  # lazy init, as torch.optim.Adam._init_group for fused
-                state[p] = {"step": torch.zeros((), dtype=torch.float32, device=p.device),
-                            "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
-                            "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format)}
-        steps = [state[p]["step"] for p in params]
-        torch._foreach_add_(steps, 1)
-        beta1, beta2 = group["betas"]
-        torch._fused_adam_(params, [p.grad for p in params], [state[p]["exp_avg"] for p in params],
-                           [state[p]["exp_avg_sq"] for p in params], [], steps, amsgrad=False, lr=group["lr"],
-                           beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"], eps=group["eps"],
+    def step(self) -> None:
+        g = self.param_groups[0]
+        beta1, beta2 = g["betas"]
+        self.step_count.add_(1)
+        torch._fused_adam_([self.data], [self.grad], [self.exp_avg], [self.exp_avg_sq], [], [self.step_count],
+                           amsgrad=False, lr=g["lr"], beta1=beta1, beta2=beta2, weight_decay=0.0, eps=g["eps"],
                            maximize=False, grad_scale=None, found_inf=None)
-        return None
+
+    # ---- per-trial state as the checkpoint stores it (torch.nn names and shapes) -----------------
+    def state_slice(self, s: int) -> dict:
+        return {"step": float(self.step_count),
+                "exp_avg": {n: v[s].detach().cpu().clone() for n, v in zip(self.names, self._views(self.exp_avg))},
+                "exp_avg_sq": {n: v[s].detach().cpu().clone()
+                               for n, v in zip(self.names, self._views(self.exp_avg_sq))}}
+
+    @torch.no_grad()
+    def load_slices(self, slices: list[dict]) -> None:
+        """The inverse of `state_slice`, one slice per trial (all at the same step)."""
+        self.step_count.fill_(float(slices[0]["step"]))
+        if not slices[0]["exp_avg"]:  # saved before the first update
+            self.exp_avg.zero_()
+            self.exp_avg_sq.zero_()
+            return
+        for key, flat in (("exp_avg", self.exp_avg), ("exp_avg_sq", self.exp_avg_sq)):
+            for n, view in zip(self.names, self._views(flat)):
+                view.copy_(torch.stack([sl[key][n] for sl in slices]).to(view.device))

@@ -20,7 +20,7 @@ from kippo.config import TrainConfig
 from kippo.envs import TrialEnvs
 from kippo.metrics import EWMA
 from kippo.networks import ActorCritic, KoopmanModel, trial_generators
-from kippo.optim import FusedAdam
+from kippo.optim import FlatAdam
 
 
 @dataclass
@@ -33,8 +33,8 @@ class TrainState:
     envs: TrialEnvs
     ac: ActorCritic
     km: Optional[KoopmanModel]  # None for PPO / RPO
-    opt_ac: FusedAdam
-    opt_km: Optional[FusedAdam]
+    opt_ac: FlatAdam  # its parameters live in its flat buffer (kippo.optim)
+    opt_km: Optional[FlatAdam]
     gens: list[torch.Generator]  # per trial: init, then action noise and RPO noise
     np_rngs: list[np.random.Generator]  # per trial: minibatch shuffles
     next_obs: np.ndarray  # [S, obs_dim] normalised observation to act on next
@@ -76,8 +76,8 @@ def build_state(cfg: TrainConfig, run_dirs: list[str], dt: float) -> TrainState:
     ac = ActorCritic(S, cfg.latent_dim if km is not None else envs.obs_dim, envs.act_dim, gens).to(device)
     return TrainState(
         cfg=cfg, seeds=seeds, run_dirs=run_dirs, device=device, dt=dt, envs=envs, ac=ac, km=km,
-        opt_ac=FusedAdam(ac.parameters(), lr=cfg.learning_rate, eps=1e-5),
-        opt_km=FusedAdam(km.parameters(), lr=cfg.koopman_lr, eps=1e-5) if km is not None else None,
+        opt_ac=FlatAdam(ac, lr=cfg.learning_rate, eps=1e-5),
+        opt_km=FlatAdam(km, lr=cfg.koopman_lr, eps=1e-5) if km is not None else None,
         gens=gens, np_rngs=[np.random.default_rng(s) for s in seeds],
         next_obs=envs.reset(seeds), next_done=np.zeros(S, dtype=bool),
         ewmas=[EWMA() for _ in range(S)], episodes=[0] * S, iteration=0,

@@ -29,7 +29,7 @@ from kippo.atomic import write_json
 from kippo.config import ConfigError, TrainConfig
 from kippo.envs import check_env_id, control_dt
 from kippo.inference import NumpyPolicy, draw_action_noise
-from kippo.losses import clip_grad_norm_per_trial_, koopman_losses, ppo_loss
+from kippo.losses import koopman_losses, ppo_loss
 from kippo.metrics import RunWriter, cte, explained_variance, step_errors
 from kippo.rollout import RolloutStorage, build_windows, compute_gae
 from kippo.state import TrainState, build_state
@@ -253,8 +253,6 @@ def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, r
         rpo = torch.stack([torch.empty(cfg.update_epochs, T, state.envs.act_dim).uniform_(
             -cfg.rpo_alpha, cfg.rpo_alpha, generator=g) for g in state.gens]).to(dev)
     ar = torch.arange(S, device=dev)[:, None]
-    ac_params = list(state.ac.parameters())
-    km_params = list(km.parameters()) if km is not None else []
     sums = torch.zeros(len(_SUMMED), S, device=dev)
     zero = torch.zeros(S, device=dev)
     n_mb = 0
@@ -280,11 +278,11 @@ def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, r
             if state.opt_km is not None:
                 state.opt_km.zero_grad()
             loss.sum().backward()
-            clip_grad_norm_per_trial_(ac_params, cfg.max_grad_norm)
+            state.opt_ac.clip_grad_norm_per_trial_(cfg.max_grad_norm)
             state.opt_ac.step()
             if state.opt_km is not None:
                 if cfg.koopman_max_grad_norm > 0:
-                    clip_grad_norm_per_trial_(km_params, cfg.koopman_max_grad_norm)
+                    state.opt_km.clip_grad_norm_per_trial_(cfg.koopman_max_grad_norm)
                 state.opt_km.step()
             with torch.no_grad():
                 kterms = (kt.rec, kt.pred_latent, kt.pred_state) if km is not None else (zero, zero, zero)

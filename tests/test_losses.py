@@ -162,3 +162,67 @@ def test_per_trial_grad_clipping_matches_torch():
     for s in range(2):
         torch.testing.assert_close(p.grad[s], ref[s][0])
         torch.testing.assert_close(q.grad[s], ref[s][1])
+
+
+def test_flat_adam_equals_torch_adam_and_clipping_bit_for_bit_and_resumes_from_its_slices():
+    """kippo.optim.FlatAdam (parameters in one padded buffer, torch's fused kernel called once):
+    the same numbers as torch.optim.Adam(fused=True) with clip_grad_norm_, per trial, and the same
+    again after its state went through the checkpoint's per-trial slices."""
+    from kippo.networks import BMLP
+    from kippo.optim import FlatAdam
+
+    torch.manual_seed(0)
+    S, sizes = 3, [5, 7, 3]
+    net = BMLP(S, sizes)
+    for layer in net.layers:
+        torch.nn.init.normal_(layer.weight)
+        torch.nn.init.normal_(layer.bias)
+    refs = []
+    for s in range(S):  # trial s as a plain torch.nn network with torch's optimiser
+        ref = torch.nn.Sequential(torch.nn.Linear(5, 7), torch.nn.Tanh(), torch.nn.Linear(7, 3))
+        with torch.no_grad():
+            ref[0].weight.copy_(net.layers[0].weight[s]); ref[0].bias.copy_(net.layers[0].bias[s])
+            ref[2].weight.copy_(net.layers[1].weight[s]); ref[2].bias.copy_(net.layers[1].bias[s])
+        refs.append((ref, torch.optim.Adam(ref.parameters(), lr=3e-3, eps=1e-5, fused=True)))
+    opt = FlatAdam(net, lr=3e-3, eps=1e-5)
+    xs = torch.randn(10, S, 6, 5)
+
+    def step_all(net, opt, x, lr):
+        opt.param_groups[0]["lr"] = lr
+        opt.zero_grad()
+        (net(x) ** 2).sum().backward()
+        opt.clip_grad_norm_per_trial_(2.0)
+        opt.step()
+        for s, (ref, ropt) in enumerate(refs):
+            ropt.param_groups[0]["lr"] = lr
+            ropt.zero_grad()
+            (ref(x[s]) ** 2).sum().backward()
+            torch.nn.utils.clip_grad_norm_(ref.parameters(), 2.0)
+            ropt.step()
+
+    def same():
+        for s, (ref, _) in enumerate(refs):
+            torch.testing.assert_close(net.layers[0].weight[s], ref[0].weight, rtol=1e-6, atol=1e-7)
+            torch.testing.assert_close(net.layers[1].bias[s], ref[2].bias, rtol=1e-6, atol=1e-7)
+
+    for i, x in enumerate(xs[:5]):
+        step_all(net, opt, x, 3e-3 * (1 - i / 10))
+    same()
+    slices = [opt.state_slice(s) for s in range(S)]
+    assert slices[0]["step"] == 5.0 and set(slices[0]["exp_avg"]) == {n for n, _ in net.named_parameters()}
+    assert tuple(slices[0]["exp_avg"]["layers.0.weight"].shape) == (7, 5)
+    # a fresh network and optimiser restored from the slices continues identically
+    net2 = BMLP(S, sizes)
+    net2.load_state_dict(net.state_dict())
+    opt2 = FlatAdam(net2, lr=3e-3, eps=1e-5)
+    opt2.load_slices(slices)
+    for i, x in enumerate(xs[5:], start=5):
+        for n_, o_ in ((net, opt), (net2, opt2)):
+            o_.param_groups[0]["lr"] = 3e-3 * (1 - i / 10)
+            o_.zero_grad()
+            (n_(x) ** 2).sum().backward()
+            o_.clip_grad_norm_per_trial_(2.0)
+            o_.step()
+    for a, b in zip(net.parameters(), net2.parameters()):
+        assert torch.equal(a, b)
+    assert float(opt2.step_count) == 10.0

@@ -79,17 +79,28 @@ def test_interrupt_then_resume_equals_uninterrupted(tiny, tmp_path, algo):
     assert rows(part.run_dir) == rows(full.run_dir)
 
 
-def test_batched_seeds_equal_separate_runs(tiny, tmp_path):
-    batched = train(tiny(run_dir=str(tmp_path / "batch"), seeds=[1, 2]))
-    assert [r.seed for r in batched] == [1, 2]
-    for r in batched:
-        alone = train(tiny(run_dir=str(tmp_path / f"alone{r.seed}"), seed=r.seed))[0]
-        a, b = as_floats(rows(r.run_dir)), as_floats(rows(alone.run_dir))
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, equal_nan=True)
-        ka, kb = ckpt_mod.load(r.run_dir), ckpt_mod.load(alone.run_dir)
-        for name, t in kb["model"]["koopman"].items():
-            torch.testing.assert_close(ka["model"]["koopman"][name], t, rtol=1e-4, atol=1e-5)
-        assert ka["config"]["seed"] == r.seed and ka["config"]["seeds"] is None
+@pytest.mark.parametrize("algo", ["ppo", "kippo"])
+def test_batched_and_split_seeds_equal_separate_runs_bit_for_bit(tiny, tmp_path, algo):
+    """A seed's numbers do not depend on how many trials share its process or how the seeds are
+    split over worker processes: every metric and every weight is bit-identical, over a Hopper
+    run long enough (10 iterations) for float-rounding differences to grow into visible ones."""
+    kw = dict(env_id="Hopper-v4", algo=algo, num_steps=256, num_minibatches=4, update_epochs=2,
+              total_timesteps=256 * 10, latent_dim=16, horizon=3)
+    batched = train(tiny(run_dir=str(tmp_path / "batch"), seeds=[1, 2, 3], workers=1, **kw))
+    split = train(tiny(run_dir=str(tmp_path / "split"), seeds=[1, 2, 3], workers=2, **kw))
+    assert [r.seed for r in batched] == [r.seed for r in split] == [1, 2, 3]
+    for seed, b, p in ((1, batched[0], split[0]), (3, batched[2], split[2])):
+        alone = train(tiny(run_dir=str(tmp_path / f"alone{seed}"), seed=seed, **kw))[0]
+        ra, rb, rp = rows(alone.run_dir), rows(b.run_dir), rows(p.run_dir)
+        assert len(ra) == 10 and ra == rb == rp, f"seed {seed} differs"
+        ka, kb, kp = (ckpt_mod.load(r.run_dir) for r in (alone, b, p))
+        for part in ("actor_critic", "koopman"):
+            if ka["model"][part] is None:
+                continue
+            for name, t in ka["model"][part].items():
+                assert torch.equal(kb["model"][part][name], t) and torch.equal(kp["model"][part][name], t), name
+        assert kb["config"]["seed"] == seed and kb["config"]["seeds"] is None
+    assert rows(batched[0].run_dir) != rows(batched[1].run_dir)
 
 
 @pytest.mark.parametrize("algo", ["kippo", "ppo"])
