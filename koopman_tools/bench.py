@@ -1,48 +1,87 @@
-"""Benchmark of `kippo inspect` (not a test): the time per stage on a Hopper-v4 checkpoint with 10
-episodes and H_max 20, written into its own section of docs/benchmarks.md.
+"""Benchmark of `kippo inspect` (not a test): the wall time of the real command, in a fresh
+process as a user runs it (interpreter start and imports included), with the time of each stage
+from its summary.json, for the defaults (persistence and affine DMDc: no pykoopman) and with
+`--baselines all` (the EDMDc fits import pykoopman), written into its own section of
+docs/benchmarks.md.
 
-    uv run python -m koopman_tools.bench [CHECKPOINT ...]
+    uv run python -m koopman_tools.bench CHECKPOINT [CHECKPOINT ...]
 
-Without a checkpoint it trains a short Hopper-v4 KIPPO run first (not timed); an untrained
-Hopper falls within tens of steps, so pass a trained checkpoint to time a full 10k-step audit. The section is
-replaced between its markers (kippo.bench.write_section), so `kippo bench` and this one share the file.
+Without a checkpoint it trains a short InvertedPendulum-v4 KIPPO run first (not timed; an
+untrained pendulum falls within tens of steps, so pass a trained checkpoint to time a full
+10,000-step audit). The section is replaced between its markers (kippo.bench.write_section), so
+`kippo bench` and this one share the file. Python's bytecode cache is reported too: with
+PYTHONDONTWRITEBYTECODE=1 every import is compiled from source in every process, which costs
+seconds for torch, scipy and python-control alone.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import platform
+import subprocess
 import sys
 import tempfile
 import time
+
+CONFIGS = (("defaults", []), ("--baselines all", ["--baselines", "all"]))
+
 
 def _checkpoint(tmp: str) -> str:
     from kippo.config import TrainConfig
     from kippo.trainer import train
 
-    cfg = TrainConfig(env_id="Hopper-v4", algo="kippo", total_timesteps=2 * 2048, run_dir=os.path.join(tmp, "hopper"),
-                      progress=False, track_tensorboard=False)
+    cfg = TrainConfig(env_id="InvertedPendulum-v4", algo="kippo", total_timesteps=8 * 2048,
+                      run_dir=os.path.join(tmp, "ip"), progress=False, track_tensorboard=False)
     return train(cfg)[0].checkpoint
+
+
+def time_inspect(checkpoint: str, out: str, extra: list, env: dict) -> tuple[float, dict]:
+    """(wall seconds of `python -m kippo.cli inspect CHECKPOINT --out OUT --no-progress EXTRA`,
+    its summary.json)."""
+    cmd = [sys.executable, "-m", "kippo.cli", "inspect", checkpoint, "--out", out, "--no-progress", *extra]
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - t
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    with open(os.path.join(out, "summary.json")) as fh:
+        return wall, json.load(fh)
 
 
 def main(argv: list[str]) -> int:
     from kippo.bench import write_section
-    from koopman_tools.report import inspect
 
     out_md = "docs/benchmarks.md"
+    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    cache = "off (PYTHONDONTWRITEBYTECODE=1: every import compiled from source)" if env.get("PYTHONDONTWRITEBYTECODE") \
+        else "on"
     parts = ["## kippo inspect", "",
              f"Written by `python -m koopman_tools.bench{' ' + ' '.join(argv) if argv else ''}` on "
-             f"{time.strftime('%Y-%m-%d %H:%M')}: 10 episodes, H_max 20, all baselines, per checkpoint. "
-             "The pykoopman import (lightning, torch._dynamo) is a fixed cost of every process.", ""]
+             f"{time.strftime('%Y-%m-%d %H:%M')}: `kippo inspect CHECKPOINT` (10 episodes, H_max 20) as a fresh "
+             f"process; {os.cpu_count()} cores, Python {platform.python_version()}, bytecode cache {cache}. "
+             "Wall time is the whole command; `start-up and imports` is wall minus the stages "
+             "(interpreter, torch, gymnasium, matplotlib, python-control; pykoopman has its own stage).", ""]
     with tempfile.TemporaryDirectory() as tmp:
         for ckpt in argv or [_checkpoint(tmp)]:
-            t = time.perf_counter()
-            res = inspect(ckpt, os.path.join(tmp, "inspect"), episodes=10, h_max=20, progress=False)
-            wall = time.perf_counter() - t
-            s = res.summary
-            parts += [f"### {s['checkpoint']['env_id']}, checkpoint at step {s['checkpoint']['global_step']}: "
-                      f"{s['rollout']['transitions']} transitions, wall time {wall:.1f} s", "",
-                      "| stage | seconds |", "|---|---:|"]
-            parts += [f"| {k} | {v:.2f} |" for k, v in res.timings.items()] + [""]
+            results = []
+            for label, extra in CONFIGS:
+                wall, s = time_inspect(ckpt, os.path.join(tmp, "inspect_" + label.strip("-").replace(" ", "_")),
+                                       extra, env)
+                results.append((label, wall, s))
+            s0 = results[0][2]
+            parts += [f"### {s0['checkpoint']['env_id']}, checkpoint at step {s0['checkpoint']['global_step']}: "
+                      f"{s0['rollout']['transitions']} transitions", "",
+                      "| stage | " + " | ".join(label for label, _, _ in results) + " |",
+                      "|---|" + "---:|" * len(results)]
+            stages = list(dict.fromkeys(k for _, _, s in results for k in s["timings_s"]))
+            for k in stages:
+                parts.append(f"| {k} | " + " | ".join(f"{s['timings_s'][k]:.2f}" if k in s["timings_s"] else "–"
+                                                      for _, _, s in results) + " |")
+            parts.append("| start-up and imports | " + " | ".join(
+                f"{wall - sum(s['timings_s'].values()):.2f}" for _, wall, s in results) + " |")
+            parts.append("| **wall time** | " + " | ".join(f"**{wall:.1f}**" for _, wall, _ in results) + " |")
+            parts.append("")
     section = "\n".join(parts)
     write_section(out_md, "koopman_tools.bench", section)
     print(section)

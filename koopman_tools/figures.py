@@ -54,7 +54,7 @@ def plot_control(reps: dict, normalize: Callable[[np.ndarray], np.ndarray], path
         for i in range(d):
             axes[i].plot(dev[:, i], color=f"C{j}", ls=styles[j % len(styles)], lw=1.1, label=label if i == 0 else None)
     for i in range(d):
-        name = names[i] if names and i < len(names) else f"x[{i}]"
+        name = names[i] if names and i < len(names) else f"observation x[{i}]"
         axes[i].set(title=name, xlabel="step", ylabel="x_n − x*_n (normalised)")
         axes[i].grid(alpha=0.3)
         axes[i].title.set_fontsize(8)

@@ -245,8 +245,8 @@ class _Observables(AffineLinear):
 
 
 class EDMDcRBF(_Observables):
-    """Gaussian RBFs plus the state, centred on `n_centers` training states drawn with the seed
-    (pykoopman's default would draw from numpy's global RNG); kernel width 1 / (median distance
+    """Gaussian RBFs plus the state, centred on `n_centers` distinct training states drawn with the
+    seed (pykoopman's default would draw from numpy's global RNG); kernel width 1 / (median distance
     from the training states to the centres), so the features neither vanish nor saturate."""
 
     name, label = "edmdc_rbf", "EDMDc (RBF)"
@@ -254,8 +254,9 @@ class EDMDcRBF(_Observables):
 
     def make_observables(self, pk, x: np.ndarray):
         rng = np.random.default_rng(self.seed)
-        n = min(self.n_centers, len(x))
-        centers = x[rng.choice(len(x), size=n, replace=False)]
+        distinct = np.unique(x, axis=0)  # a policy that rests repeats one state: duplicate centres = duplicate features
+        n = min(self.n_centers, len(distinct))
+        centers = distinct[rng.choice(len(distinct), size=n, replace=False)]
         sub = x[rng.choice(len(x), size=min(len(x), 500), replace=False)]
         med = float(np.median(np.linalg.norm(sub[:, None] - centers[None], axis=-1)))
         self.kernel_width = 1.0 / med if med > 0 else 1.0

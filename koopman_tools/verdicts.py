@@ -91,7 +91,8 @@ def stability_verdicts(spec, modes, dmdc_modes=None, dmdc_radius: Optional[float
         weak = int((modes.unstable & modes.supported & ~modes.unstable_supported).sum())
         unmatched = rest - unsupported - weak
         why = [f"{unsupported} not supported by the data (unexcited or residual > {tol:g})" if unsupported else "",
-               f"{weak} supported but within its residual of the unit circle (|λ| − ρ ≤ 1)" if weak else "",
+               f"{weak} supported but within {'its' if weak == 1 else 'their'} residual of the unit circle "
+               "(|λ| − ρ ≤ 1)" if weak else "",
                f"{unmatched} with no matching unstable eigenvalue of the affine DMDc{dm}" if unmatched else ""]
         out.append(Verdict("stability",
                            f"{'The other ' if pairs else ''}{rest} of K's {n_unst} unstable modes "
