@@ -36,6 +36,13 @@ def plot_control(reps: dict, normalize: Callable[[np.ndarray], np.ndarray], path
     """One panel per observation dimension: x_n,i(t) - x*_n,i in normalised units (the units the
     models work in, so metres, radians and their rates are never summed) for one episode of
     each controller and of the trained policy (same seed). reps: label -> ControllerReport."""
+    control_figure(reps, normalize, names, episode).savefig(path, dpi=100)
+    return path
+
+
+def control_figure(reps: dict, normalize: Callable[[np.ndarray], np.ndarray], names: Optional[list] = None,
+                   episode: int = 0):
+    """The matplotlib Figure plot_control saves."""
     from matplotlib.figure import Figure
 
     first = next(iter(reps.values()))
@@ -66,5 +73,4 @@ def plot_control(reps: dict, normalize: Callable[[np.ndarray], np.ndarray], path
     fig.suptitle(f"closed loop, episode {episode} (seed {first.seed + episode}): deviation from the target per "
                  "observation dimension", fontsize=9, y=0.995 - 0.35 / (2.4 * nrows + 0.6))
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.6 / (2.4 * nrows + 0.6)))
-    fig.savefig(path, dpi=100)
-    return path
+    return fig

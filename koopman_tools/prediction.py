@@ -178,6 +178,12 @@ def style(name: str, i: int = 0) -> dict:
 def plot_errors(report: PredictionReport, path: str, title: str = "") -> str:
     """One PNG, two panels: e(k) and CTE(H) for every model, side by side (log scale), each model
     with its own colour, line style and marker; the float32 floor as a grey band."""
+    errors_figure(report, title).savefig(path, dpi=110)
+    return path
+
+
+def errors_figure(report: PredictionReport, title: str = ""):
+    """The matplotlib Figure plot_errors saves."""
     from matplotlib.figure import Figure  # object API: never switches a notebook's pyplot backend
 
     fig = Figure(figsize=(11, 4.2))
@@ -204,5 +210,4 @@ def plot_errors(report: PredictionReport, path: str, title: str = "") -> str:
     axes[1].legend(fontsize=7)
     fig.suptitle(title + f"  (normalised observations; {len(report.test_episodes)} test episodes)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    return path
+    return fig

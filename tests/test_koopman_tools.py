@@ -504,3 +504,21 @@ def test_plots_give_every_model_its_own_style_and_label_their_axes(affine_ckpts,
     assert set(STYLES) >= set(kt.PREDICTORS)
     res, s, html = _inspect(affine_ckpts["stable"], tmp_path, "plots")
     assert all(os.path.getsize(res.files[k]) > 1000 for k in ("errors_png", "spectrum_png", "control_png"))
+    from koopman_tools.figures import control_figure
+    from koopman_tools.prediction import errors_figure
+
+    m = kt.load(affine_ckpts["stable"])
+    traj = kt.collect(m, episodes=3, seed=0, deterministic=False, progress=False)
+    rep, fitted = kt.evaluate_predictions(m, traj, h_max=5, predictors=list(kt.PREDICTORS))
+    fig = errors_figure(rep)
+    for ax in fig.axes:
+        assert "normalised" in ax.get_ylabel() and ax.get_xlabel()
+        drawn = [(str(ln.get_color()), str(ln.get_linestyle()), ln.get_marker()) for ln in ax.get_lines()]
+        assert len(drawn) == len(kt.PREDICTORS) and len(set(drawn)) == len(drawn)
+    ctrl = kt.run_controller(m, episodes=1, seed=0, controller=kt.BaselineLQRController(m, fitted["dmdc"]))
+    cf = control_figure({"LQR on dmdc": ctrl}, m.normalize)
+    panels = [ax for ax in cf.axes if ax.get_visible()]
+    assert len(panels) == m.obs_dim and all("normalised" in ax.get_ylabel() for ax in panels)
+    first = cf.axes[0].get_lines()[0].get_ydata()  # x_n[0] - x*_n[0] of the first episode, by hand
+    x0 = ctrl.controller_states[0][:, 0]
+    np.testing.assert_allclose(first, (x0 - MU[0]) / SIGMA[0] - (0 - MU[0]) / SIGMA[0], atol=1e-5)
