@@ -24,8 +24,20 @@ from typing import Literal, Optional, Sequence
 
 import numpy as np
 
-from koopman_tools.regression import eig_with_left
 from koopman_tools.spectrum import UNIT_CIRCLE_TOL, continuous_time
+
+def eig_with_left(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eigenvalues, right eigenvectors V (columns) and left eigenvectors W (columns, w_i^H M =
+    lambda_i w_i^H) scaled so that w_i^H v_i = 1 (the biorthogonal pair a modal expansion
+    z = sum_i v_i (w_i^H z) needs)."""
+    import scipy.linalg
+
+    lam, W, V = scipy.linalg.eig(np.asarray(M, dtype=np.float64), left=True, right=True)
+    d = np.einsum("ij,ij->j", W.conj(), V)  # w_i^H v_i
+    with np.errstate(divide="ignore", invalid="ignore"):
+        W = W / d.conj()[None, :]
+    return lam.astype(complex), V.astype(complex), W.astype(complex)
+
 
 RESIDUAL_TOL = 0.1
 MIN_EXCITATION = 1e-3

@@ -118,19 +118,6 @@ def choose_ridge(z: np.ndarray, u: np.ndarray, z_next: np.ndarray, score,
     return best, scores
 
 
-def eig_with_left(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Eigenvalues, right eigenvectors V (columns) and left eigenvectors W (columns, w_i^H M =
-    lambda_i w_i^H) scaled so that w_i^H v_i = 1 (the biorthogonal pair a modal expansion
-    z = sum_i v_i (w_i^H z) needs)."""
-    import scipy.linalg
-
-    lam, W, V = scipy.linalg.eig(np.asarray(M, dtype=np.float64), left=True, right=True)
-    d = np.einsum("ij,ij->j", W.conj(), V)  # w_i^H v_i
-    with np.errstate(divide="ignore", invalid="ignore"):
-        W = W / d.conj()[None, :]
-    return lam.astype(complex), V.astype(complex), W.astype(complex)
-
-
 def condition_note(fit: AffineFit, name: str, limit: float = 1e8) -> Optional[str]:
     """A sentence for the report when a fit's regressors are ill-conditioned."""
     if fit.rank < fit.n_regressors:

@@ -522,3 +522,26 @@ def test_plots_give_every_model_its_own_style_and_label_their_axes(affine_ckpts,
     first = cf.axes[0].get_lines()[0].get_ydata()  # x_n[0] - x*_n[0] of the first episode, by hand
     x0 = ctrl.controller_states[0][:, 0]
     np.testing.assert_allclose(first, (x0 - MU[0]) / SIGMA[0] - (0 - MU[0]) / SIGMA[0], atol=1e-5)
+
+
+def test_affine_ridge_regression_by_hand():
+    """z' = 2 z + 3 u + 1: least squares recovers it; ridge lam on the centred regressors shrinks
+    the slope to sum(z~ z~') / (sum(z~^2) + lam) (one regressor, by hand) and the intercept
+    follows from the means, unpenalised."""
+    z = np.array([[0.0], [1.0], [2.0], [4.0]])
+    u = np.array([[1.0], [0.0], [2.0], [1.0]])
+    zn = 2 * z + 3 * u + 1
+    f = kt.fit_affine(z, u, zn)
+    np.testing.assert_allclose([f.A[0, 0], f.B[0, 0], f.c[0]], [2, 3, 1], atol=1e-12)
+    assert f.rank == 2 and f.n_regressors == 2 and f.n_samples == 4
+    zt, ynt = z[:, 0] - z.mean(), (2 * z[:, 0] + 1) - (2 * z[:, 0] + 1).mean()
+    g = kt.fit_affine(z, np.zeros((4, 0)), 2 * z + 1, ridge=3.5)
+    slope = (zt @ ynt) / (zt @ zt + 3.5)
+    np.testing.assert_allclose(g.A[0, 0], slope, rtol=1e-12)
+    np.testing.assert_allclose(g.c[0], (2 * z + 1).mean() - slope * z.mean(), rtol=1e-12)
+    rel = kt.fit_affine(z, np.zeros((4, 0)), 2 * z + 1, ridge=0.5, relative=True)  # 0.5 x mean s^2 = 0.5 sum z~^2
+    np.testing.assert_allclose(rel.A[0, 0], (zt @ ynt) / (1.5 * (zt @ zt)), rtol=1e-12)
+    dup = kt.fit_affine(np.c_[z, z], u, np.c_[zn, zn])  # two identical regressors: rank-deficient, said so
+    assert dup.rank == 2 and dup.n_regressors == 3 and not np.isfinite(dup.condition_number) and dup.notes
+    with pytest.raises(ValueError, match="NaN or inf"):
+        kt.fit_affine(np.array([[np.nan], [1.0]]), np.zeros((2, 1)), np.zeros((2, 1)))
