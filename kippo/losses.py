@@ -123,3 +123,122 @@ def clip_grad_norm_per_trial_(params: list[torch.Tensor], max_norm: float) -> to
         for g in grads:
             g.mul_(coef.view(S, *([1] * (g.dim() - 1))))
     return norms
+
+
+# ---- the representation's losses with hand-written gradients -------------------------------------
+#
+# The same maths as `koopman_losses` (which stays the reference, and what the tests differentiate
+# with autograd). Why by hand: the representation's update is ~100 MFLOP per minibatch, which
+# MKL runs in ~1.4 ms here, but autograd's bookkeeping (a node, saved tensors and an engine step
+# for each of ~150 ops, then one AccumulateGrad per parameter) tripled that. Written out, the
+# backward is the matmuls and elementwise ops it needs and nothing else, and the gradients go
+# straight into the optimiser's flat buffer (the parameters' .grad views).
+
+def _mlp_forward(mlp, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """x [S, N, in] -> out [S, N, out] and each layer's input (the activations backward needs)."""
+    inputs = []
+    last = len(mlp.layers) - 1
+    for i, layer in enumerate(mlp.layers):
+        inputs.append(x)
+        x = layer(x)
+        if i < last:
+            x = torch.tanh(x)
+    return x, inputs
+
+
+def _mlp_backward(mlp, inputs: list[torch.Tensor], d_out: torch.Tensor, need_input_grad: bool) -> Optional[torch.Tensor]:
+    """Accumulate the layers' weight and bias gradients into their .grad for d_out = dL/d(out);
+    returns dL/d(input) when asked. A hidden layer's output is tanh(z) = the next layer's input."""
+    d = d_out
+    for i in range(len(mlp.layers) - 1, -1, -1):
+        layer, x = mlp.layers[i], inputs[i]
+        if i < len(mlp.layers) - 1:  # d was dL/d tanh(z): dL/dz = d (1 - tanh^2)
+            d = torch.ops.aten.tanh_backward(d, inputs[i + 1])
+        w = layer.weight  # [S, out, in]
+        if w.shape[1] == 1:  # the mul-and-sum head (networks.BLinear)
+            layer.weight.grad.add_((d * x).sum(1, keepdim=True))
+        else:
+            layer.weight.grad.baddbmm_(d.transpose(1, 2), x)  # [S, out, N] @ [S, N, in]
+        layer.bias.grad.add_(d.sum(1))
+        if i > 0 or need_input_grad:
+            d = d * w if w.shape[1] == 1 else torch.bmm(d, w)  # [S, N, out] @ [S, out, in]
+    return d if need_input_grad else None
+
+
+@torch.no_grad()
+def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor,
+                            w_rec: float, w_pred_latent: float, w_pred_state: float) -> KoopmanTerms:
+    """`koopman_losses` and the gradient of w_rec L_rec + w_pred_latent L_pred-ls + w_pred_state
+    L_pred-ss (per trial, summed over trials), added to the model's parameters' .grad.
+
+    states [S, M, H+1, d], acts [S, M, H, A], mask [S, M, H]. Returns the terms, as koopman_losses.
+    """
+    S, M, H1, d = states.shape
+    H = H1 - 1
+    need_latent, need_state = w_pred_latent > 0, w_pred_state > 0
+    zero = states.new_zeros(S)
+    # ---- forward ----
+    enc_in = states.reshape(S, M * H1, d) if need_latent else states[:, :, 0]
+    y_enc, enc_acts = _mlp_forward(model.encoder, enc_in)
+    L = y_enc.shape[-1]
+    y0 = y_enc.view(S, M, H1, L)[:, :, 0] if need_latent else y_enc  # [S, M, L]
+    if need_latent or need_state:
+        v, aenc_acts = _mlp_forward(model.action_encoder, acts.reshape(S, M * H, -1))  # [S, M*H, La]
+        bv = torch.bmm(v, model.B.transpose(1, 2)).view(S, M, H, L)
+        kt = model.K.transpose(1, 2)
+        ys = [y0]
+        for h in range(H):
+            ys.append(torch.baddbmm(bv[:, :, h], ys[-1], kt))
+        y_hat = torch.stack(ys[1:], 2)  # [S, M, H, L]
+    if need_state:  # one decoder pass for the reconstruction and the H predictions
+        dec_in = torch.cat([y0.unsqueeze(2), y_hat], 2).view(S, M * H1, L)
+        x_dec, dec_acts = _mlp_forward(model.decoder, dec_in)
+        x_dec = x_dec.view(S, M, H1, d)
+        r_rec = x_dec[:, :, 0] - states[:, :, 0]  # [S, M, d]
+        r_state = x_dec[:, :, 1:] - states[:, :, 1:]  # [S, M, H, d]
+        pred_state = ((r_state ** 2).mean(-1) * mask).sum(-1).div(H).mean(1)
+    else:
+        x_rec, dec_acts = _mlp_forward(model.decoder, y0)
+        r_rec = x_rec - states[:, :, 0]
+        pred_state = zero
+    rec = (r_rec ** 2).mean((1, 2))
+    pred_latent = zero
+    if need_latent:
+        y_tgt = y_enc.view(S, M, H1, L)[:, :, 1:]
+        r_lat = y_hat - y_tgt  # [S, M, H, L]
+        pred_latent = ((r_lat ** 2).mean(-1) * mask).sum(-1).div(H).mean(1)
+    # ---- backward: dL/d(everything) for L = sum over trials of the weighted terms ----
+    d_rec = r_rec * (2.0 * w_rec / (M * d))  # dL/d x_dec[:, :, 0]: d/dr of w mean(r^2)
+    if need_state:
+        d_xdec = torch.empty_like(x_dec)
+        d_xdec[:, :, 0] = d_rec
+        d_xdec[:, :, 1:] = r_state * (mask * (2.0 * w_pred_state / (H * M * d))).unsqueeze(-1)
+        d_dec_in = _mlp_backward(model.decoder, dec_acts, d_xdec.view(S, M * H1, d), True).view(S, M, H1, L)
+        d_y0 = d_dec_in[:, :, 0]
+        d_yhat = d_dec_in[:, :, 1:]
+    else:
+        d_y0 = _mlp_backward(model.decoder, dec_acts, d_rec, True)
+        d_yhat = None
+    if need_latent:
+        d_lat = r_lat * (mask * (2.0 * w_pred_latent / (H * M * L))).unsqueeze(-1)  # dL/d y_hat (and -dL/d target)
+        d_yhat = d_lat if d_yhat is None else d_yhat + d_lat
+    if d_yhat is not None:  # through the recursion y_h = y_{h-1} K^T + B v_h, last step first
+        K = model.K
+        d_bv = torch.empty_like(y_hat)
+        g = d_yhat[:, :, H - 1]
+        for h in range(H - 1, -1, -1):
+            d_bv[:, :, h] = g
+            K.grad.baddbmm_(g.transpose(1, 2), ys[h])  # dK += g^T y_{h-1}
+            g = torch.bmm(g, K) + (d_yhat[:, :, h - 1] if h > 0 else 0.0)
+        d_y0 = d_y0 + g
+        d_bv = d_bv.view(S, M * H, L)
+        model.B.grad.baddbmm_(d_bv.transpose(1, 2), v)
+        _mlp_backward(model.action_encoder, aenc_acts, torch.bmm(d_bv, model.B), False)
+    if need_latent:
+        d_enc = torch.empty_like(y_enc).view(S, M, H1, L)
+        d_enc[:, :, 0] = d_y0
+        d_enc[:, :, 1:] = -d_lat
+        _mlp_backward(model.encoder, enc_acts, d_enc.view(S, M * H1, L), False)
+    else:
+        _mlp_backward(model.encoder, enc_acts, d_y0, False)
+    return KoopmanTerms(rec, pred_latent, pred_state, y0)

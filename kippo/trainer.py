@@ -29,7 +29,7 @@ from kippo.atomic import write_json
 from kippo.config import ConfigError, TrainConfig
 from kippo.envs import check_env_id, control_dt
 from kippo.inference import NumpyPolicy, draw_action_noise
-from kippo.losses import koopman_losses, ppo_loss
+from kippo.losses import koopman_losses_backward, ppo_loss
 from kippo.metrics import RunWriter, cte, explained_variance, step_errors
 from kippo.rollout import RolloutStorage, build_windows, compute_gae
 from kippo.state import TrainState, build_state
@@ -71,17 +71,16 @@ def train(cfg: TrainConfig, callback: Optional[Callback] = None) -> list[TrialRe
     workers = n_workers(cfg)
     if workers > 1:
         from kippo.workers import train_on_workers
-        return train_on_workers(cfg, run_dirs, resume, workers, callback)
+        return train_on_workers(cfg, run_dirs, resume, workers, callback, spare_core=cores() >= 2 * workers)
     ckpts = [ckpt_mod.load(p) for p in resume] if resume else None
     return train_group(cfg, run_dirs, ckpts, callback)
 
 
 def n_workers(cfg: TrainConfig) -> int:
-    """--workers, or one process per core (at most one per seed). target_kl needs one trial per
-    process, so it trains in one."""
+    """--workers, or one process per core (at most one per seed)."""
     if cfg.workers is not None:
         return min(cfg.workers, len(cfg.trial_seeds))
-    return max(1, min(len(cfg.trial_seeds), os.cpu_count() or 1))
+    return max(1, min(len(cfg.trial_seeds), cores()))
 
 
 def _default_run_dir(cfg: TrainConfig, seed: int) -> str:
@@ -127,13 +126,24 @@ def _prepare(cfg: TrainConfig) -> tuple[TrainConfig, list[str], Optional[list[st
 # the loop
 # ---------------------------------------------------------------------------------------------
 
+def cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
 def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict]] = None,
-                callback: Optional[Callback] = None) -> list[TrialResult]:
-    """Train cfg.trial_seeds batched in this process (cfg resolved; ckpts: resume from these)."""
+                callback: Optional[Callback] = None, spare_core: Optional[bool] = None) -> list[TrialResult]:
+    """Train cfg.trial_seeds batched in this process (cfg resolved; ckpts: resume from these).
+    spare_core: whether this process has a second core for the representation's updates
+    (default: whether the machine has two)."""
     torch.set_num_threads(cfg.torch_threads)
     probe = check_env_id(cfg.env_id)
     state = build_state(cfg, run_dirs, control_dt(probe))
     probe.close()
+    state.spare_core = cores() >= 2 if spare_core is None else spare_core
     if ckpts:
         ckpt_mod.restore(state, ckpts)
     for s, d in enumerate(run_dirs):
@@ -235,71 +245,142 @@ class UpdateStats:
 
 
 # the per-minibatch terms summed over an iteration (one op per minibatch; a NaN anywhere stays NaN)
-_SUMMED = ("clipfrac", "pg_loss", "value_loss", "rec_loss", "pred_latent_loss", "pred_state_loss")
+_PPO_SUMMED = ("clipfrac", "pg_loss", "value_loss")
+_KM_SUMMED = ("rec_loss", "pred_latent_loss", "pred_state_loss")
 
 
 def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, returns: np.ndarray) -> UpdateStats:
     """CleanRL's update epochs over shuffled minibatches, per trial, with the representation's
-    losses (thesis Eq. 3.3-3.7) and its own optimiser beside the policy's."""
+    losses (thesis Eq. 3.3-3.7) and its own optimiser beside the policy's.
+
+    The representation's updates never depend on the policy's (PPO reads phi_x(x) of each
+    minibatch, with the stop-gradient), so with a spare core they run in a thread of their own
+    (`RepresentationUpdates`), handing each minibatch's phi_x(x) to the policy's loop as it goes:
+    the same ops on the same tensors in the same order, so the same numbers."""
     cfg, km, S, T = state.cfg, state.km, state.S, state.cfg.num_steps
     dev = state.device
     t = lambda a: torch.from_numpy(a).to(dev)
     obs, actions, logprobs = t(storage.obs), t(storage.actions), t(storage.logprobs)
     adv, rets, values = t(advantages), t(returns), t(storage.values)
-    if km is not None:  # the representation learns the dynamics of the actions the env executed (clipped)
-        windows = build_windows(obs, t(storage.next_obs), t(storage.applied), t(storage.ended), cfg.horizon)
     rpo = None
     if cfg.uses_rpo:  # [S, epochs, T, A]: one draw per trial per iteration
         rpo = torch.stack([torch.empty(cfg.update_epochs, T, state.envs.act_dim).uniform_(
             -cfg.rpo_alpha, cfg.rpo_alpha, generator=g) for g in state.gens]).to(dev)
-    ar = torch.arange(S, device=dev)[:, None]
-    sums = torch.zeros(len(_SUMMED), S, device=dev)
-    zero = torch.zeros(S, device=dev)
+    draw = lambda: torch.from_numpy(np.stack([r.permutation(T) for r in state.np_rngs])).to(dev)  # [S, T]
+    rep = None
+    if km is not None:  # the representation learns the dynamics of the actions the env executed (clipped)
+        windows = build_windows(obs, t(storage.next_obs), t(storage.applied), t(storage.ended), cfg.horizon)
+        threaded = state.spare_core and cfg.target_kl is None  # target_kl decides epoch by epoch
+        perms = [draw() for _ in range(cfg.update_epochs)] if threaded else None
+        rep = RepresentationUpdates(state, windows, perms)
+    sums = torch.zeros(len(_PPO_SUMMED), S, device=dev)
     n_mb = 0
     M = cfg.minibatch_size
-    for epoch in range(cfg.update_epochs):
-        perms = torch.from_numpy(np.stack([r.permutation(T) for r in state.np_rngs])).to(dev)  # [S, T]
-        for start in range(0, T, M):
-            mb = perms[:, start:start + M]  # [S, M]
-            if km is not None:
-                w_states, w_acts, w_mask = windows
-                kt = koopman_losses(km, w_states[ar, mb], w_acts[ar, mb], w_mask[ar, mb],
-                                    need_latent=cfg.w_pred_latent > 0, need_state=cfg.w_pred_state > 0)
-                x_mb = kt.y0.detach()  # stop-gradient: PPO never updates the representation
-            else:
-                x_mb = obs[ar, mb]
-            pt = ppo_loss(state.ac, x_mb, actions[ar, mb], logprobs[ar, mb], adv[ar, mb], rets[ar, mb],
-                          values[ar, mb], clip_coef=cfg.clip_coef, norm_adv=cfg.norm_adv, clip_vloss=cfg.clip_vloss,
-                          rpo_noise=rpo[:, epoch, start:start + M] if rpo is not None else None)
-            loss = pt.total(cfg.ent_coef, cfg.vf_coef)  # [S]
-            if km is not None:
-                loss = loss + kt.total(cfg.w_rec, cfg.w_pred_latent, cfg.w_pred_state)
-            state.opt_ac.zero_grad()
-            if state.opt_km is not None:
-                state.opt_km.zero_grad()
-            loss.sum().backward()
-            state.opt_ac.clip_grad_norm_per_trial_(cfg.max_grad_norm)
-            state.opt_ac.step()
-            if state.opt_km is not None:
-                if cfg.koopman_max_grad_norm > 0:
-                    state.opt_km.clip_grad_norm_per_trial_(cfg.koopman_max_grad_norm)
-                state.opt_km.step()
-            with torch.no_grad():
-                kterms = (kt.rec, kt.pred_latent, kt.pred_state) if km is not None else (zero, zero, zero)
-                sums += torch.stack([pt.clipfrac, pt.pg_loss.detach(), pt.v_loss.detach(), *(k.detach() for k in kterms)])
-            n_mb += 1
-        if cfg.target_kl is not None and float(pt.approx_kl[0]) > cfg.target_kl:
-            break  # as CleanRL: the policy moved far enough this iteration (one trial, S == 1)
-    sums = sums.cpu().numpy()
-    if not np.isfinite(sums[1:]).all():
-        _diverged(state, sums)
+    try:
+        for epoch in range(cfg.update_epochs):
+            perm = rep.perms[epoch] if rep is not None and rep.perms is not None else draw()
+            for start in range(0, T, M):
+                mb = perm[:, start:start + M]  # [S, M]
+                x_mb = rep.next_features(mb) if rep is not None else obs[ar_(S, dev), mb]
+                pt = ppo_loss(state.ac, x_mb, *(b[ar_(S, dev), mb] for b in (actions, logprobs, adv, rets, values)),
+                              clip_coef=cfg.clip_coef, norm_adv=cfg.norm_adv, clip_vloss=cfg.clip_vloss,
+                              rpo_noise=rpo[:, epoch, start:start + M] if rpo is not None else None)
+                state.opt_ac.zero_grad()
+                pt.total(cfg.ent_coef, cfg.vf_coef).sum().backward()  # [S] -> the actor-critic's gradients
+                state.opt_ac.clip_grad_norm_per_trial_(cfg.max_grad_norm)
+                state.opt_ac.step()
+                with torch.no_grad():
+                    sums += torch.stack([pt.clipfrac, pt.pg_loss.detach(), pt.v_loss.detach()])
+                n_mb += 1
+            if cfg.target_kl is not None and float(pt.approx_kl[0]) > cfg.target_kl:
+                break  # as CleanRL: the policy moved far enough this iteration (one trial, S == 1)
+        km_sums = rep.finish() if rep is not None else np.full((len(_KM_SUMMED), S), np.nan)
+    finally:
+        if rep is not None:
+            rep.stop()
+    means = {k: v / n_mb for k, v in zip(_PPO_SUMMED + _KM_SUMMED, np.concatenate([sums.cpu().numpy(), km_sums]))}
+    bad = [(k, s) for k in ("pg_loss", "value_loss", *(_KM_SUMMED if km is not None else ())) for s in range(S)
+           if not np.isfinite(means[k][s])]
+    if bad:
+        _diverged(state, bad)
     last = {k: v.detach().cpu().numpy() for k, v in (("pg_loss", pt.pg_loss), ("value_loss", pt.v_loss),
             ("entropy", pt.entropy), ("old_approx_kl", pt.old_approx_kl), ("approx_kl", pt.approx_kl))}
-    means = {k: sums[i] / n_mb for i, k in enumerate(_SUMMED)}
     if km is not None:
         with torch.inference_mode():
             state.last_cte = rollout_cte(km, *windows)
     return UpdateStats(last, means)
+
+
+def ar_(S: int, device) -> torch.Tensor:
+    """[S, 1] trial indices: x[ar_(S), mb] gathers each trial's minibatch rows mb [S, M]."""
+    return torch.arange(S, device=device)[:, None]
+
+
+class RepresentationUpdates:
+    """The representation's minibatch updates (losses, hand-written gradients, clip, Adam) in the
+    order the policy's loop visits the minibatches, giving it each minibatch's phi_x(x).
+
+    With `perms` (all epochs' shuffles, drawn up front) they run in a thread on the spare core
+    and the policy's loop takes the features as they come; without, each runs when asked.
+    torch releases the GIL inside its ops, so the two loops overlap."""
+
+    def __init__(self, state: TrainState, windows, perms: Optional[list[torch.Tensor]]):
+        self.state, self.windows, self.perms = state, windows, perms
+        self.sums = torch.zeros(len(_KM_SUMMED), state.S, device=state.device)
+        self.n = 0
+        self.thread = None
+        if perms is not None:
+            import queue
+            import threading
+            self.q: queue.Queue = queue.Queue()
+            self._halt = threading.Event()
+            self.thread = threading.Thread(target=self._run, name="kippo-representation", daemon=True)
+            self.thread.start()
+
+    def step(self, mb: torch.Tensor) -> torch.Tensor:
+        """One minibatch's update; returns phi_x(x_t) of its window starts [S, M, L] (before it)."""
+        st, cfg = self.state, self.state.cfg
+        w_states, w_acts, w_mask = self.windows
+        ar = ar_(st.S, st.device)
+        st.opt_km.zero_grad()
+        kt = koopman_losses_backward(st.km, w_states[ar, mb], w_acts[ar, mb], w_mask[ar, mb],
+                                     cfg.w_rec, cfg.w_pred_latent, cfg.w_pred_state)
+        if cfg.koopman_max_grad_norm > 0:
+            st.opt_km.clip_grad_norm_per_trial_(cfg.koopman_max_grad_norm)
+        st.opt_km.step()
+        self.sums += torch.stack([kt.rec, kt.pred_latent, kt.pred_state])
+        self.n += 1
+        return kt.y0  # no gradient flows back: PPO never updates the representation
+
+    def _run(self) -> None:
+        M = self.state.cfg.minibatch_size
+        try:
+            for perm in self.perms:
+                for start in range(0, perm.shape[1], M):
+                    if self._halt.is_set():
+                        return
+                    self.q.put(self.step(perm[:, start:start + M]))
+        except BaseException as e:  # noqa: BLE001 - raised in the policy's loop
+            self.q.put(e)
+
+    def next_features(self, mb: torch.Tensor) -> torch.Tensor:
+        if self.thread is None:
+            return self.step(mb)
+        item = self.q.get()
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+    def finish(self) -> np.ndarray:
+        """Wait for the updates to end; the summed terms [3, S] (rec, pred_latent, pred_state)."""
+        if self.thread is not None:
+            self.thread.join()
+        return self.sums.cpu().numpy()
+
+    def stop(self) -> None:
+        if self.thread is not None and self.thread.is_alive():
+            self._halt.set()
+            self.thread.join()
 
 
 def rollout_cte(km, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor) -> list[float]:
@@ -358,12 +439,11 @@ def results(state: TrainState, snapshots: Optional[list[dict]], history: list[li
             for s, d in enumerate(state.run_dirs)]
 
 
-def _diverged(state: TrainState, sums: np.ndarray) -> None:
+def _diverged(state: TrainState, bad: list[tuple[str, int]]) -> None:
     """A loss was NaN or Inf in this iteration (train_group saves the last completed one)."""
     names = {"pg_loss": "policy loss (pg)", "value_loss": "value loss", "rec_loss": "reconstruction loss",
              "pred_latent_loss": "latent prediction loss", "pred_state_loss": "state prediction loss"}
-    bad = [(i, s) for i in range(1, len(_SUMMED)) for s in range(state.S) if not np.isfinite(sums[i, s])]
-    which = ", ".join(f"{names[_SUMMED[i]]} of seed {state.seeds[s]}" for i, s in bad)
+    which = ", ".join(f"{names[k]} of seed {state.seeds[s]}" for k, s in bad)
     raise DivergenceError(f"non-finite loss in iteration {state.iteration + 1}: {which}")
 
 

@@ -35,7 +35,7 @@ def split(items: list, n: int) -> list[list]:
     return [[items[i] for i in g] for g in idx if len(g)]
 
 
-def _worker(j: int, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]], q) -> None:
+def _worker(j: int, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]], spare_core: bool, q) -> None:
     import warnings
 
     import gymnasium  # noqa: F401 - its import resets the DeprecationWarning filter: import it first
@@ -53,7 +53,8 @@ def _worker(j: int, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list
 
     try:
         ckpts = [ckpt_mod.load(p) for p in resume] if resume else None
-        res = train_group(cfg, run_dirs, ckpts, callback=lambda it, rows: q.put(("rows", j, it, rows)))
+        res = train_group(cfg, run_dirs, ckpts, callback=lambda it, rows: q.put(("rows", j, it, rows)),
+                          spare_core=spare_core)
         q.put(("done", j, res))
     except KeyboardInterrupt:  # before the loop started: nothing to save
         q.put(("interrupted", j, None))
@@ -68,7 +69,7 @@ def _worker(j: int, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list
 
 
 def train_on_workers(cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]], workers: int,
-                     callback=None) -> list:
+                     callback=None, spare_core: bool = False) -> list:
     """Train cfg.trial_seeds (resolved cfg) on `workers` processes; TrialResults in seed order."""
     from kippo.trainer import Progress, TrialResult
 
@@ -82,7 +83,8 @@ def train_on_workers(cfg: TrainConfig, run_dirs: list[str], resume: Optional[lis
                      [run_dirs[i] for i in g], [resume[i] for i in g] if resume else None))
     ctx = mp.get_context("spawn")  # a clean interpreter per worker (no forked torch state)
     q = ctx.Queue()
-    procs = [ctx.Process(target=_worker, args=(j, *job, q), name=f"kippo-worker{j}") for j, job in enumerate(jobs)]
+    procs = [ctx.Process(target=_worker, args=(j, *job, spare_core, q), name=f"kippo-worker{j}")
+             for j, job in enumerate(jobs)]
     start_it = 0
     if resume:
         from kippo import checkpoint as ckpt_mod

@@ -226,3 +226,41 @@ def test_flat_adam_equals_torch_adam_and_clipping_bit_for_bit_and_resumes_from_i
     for a, b in zip(net.parameters(), net2.parameters()):
         assert torch.equal(a, b)
     assert float(opt2.step_count) == 10.0
+
+
+@pytest.mark.parametrize("hidden_layers, horizon, weights, obs_dim", [
+    (2, 3, (0.75, 0.1, 0.5), 5),
+    (1, 1, (0.75, 0.1, 0.5), 1),  # one-output decoder head; H = 1
+    (0, 2, (0.3, 0.0, 0.7), 4),  # linear maps; no latent prediction loss
+    (2, 4, (0.5, 0.2, 0.0), 3),  # no state prediction loss
+    (2, 2, (1.0, 0.0, 0.0), 3),  # reconstruction only
+])
+def test_hand_written_koopman_gradients_equal_autograd(hidden_layers, horizon, weights, obs_dim):
+    """koopman_losses_backward's terms equal koopman_losses', and its gradients equal autograd's
+    through koopman_losses, for every parameter, trial by trial (masks with ended episodes)."""
+    from kippo.losses import koopman_losses_backward
+
+    S, M, A, L = 2, 6, 2, 4
+    gens = trial_generators([3, 4])
+    ref = KoopmanModel(S, obs_dim, A, L, 3, hidden_layers, 8, gens)
+    ours = KoopmanModel(S, obs_dim, A, L, 3, hidden_layers, 8)
+    ours.load_state_dict(ref.state_dict())
+    with torch.no_grad():  # B starts at zero: give it values so its gradient paths are exercised
+        for m in (ref, ours):
+            m.B.copy_(torch.linspace(-1, 1, m.B.numel()).view_as(m.B))
+    g = torch.Generator().manual_seed(0)
+    states = torch.randn(S, M, horizon + 1, obs_dim, generator=g)
+    acts = torch.randn(S, M, horizon, A, generator=g)
+    mask = (torch.rand(S, M, horizon, generator=g) > 0.3).float()
+    w1, w2, w3 = weights
+    t_ref = koopman_losses(ref, states, acts, mask, need_latent=w2 > 0, need_state=w3 > 0)
+    t_ref.total(w1, w2, w3).sum().backward()
+    for p in ours.parameters():
+        p.grad = torch.zeros_like(p)
+    t_ours = koopman_losses_backward(ours, states, acts, mask, w1, w2, w3)
+    for name in ("rec", "pred_latent", "pred_state", "y0"):
+        torch.testing.assert_close(getattr(t_ours, name), getattr(t_ref, name).detach(), rtol=1e-5, atol=1e-6)
+    for (name, p_ref), p in zip(ref.named_parameters(), ours.parameters()):
+        expected = p_ref.grad if p_ref.grad is not None else torch.zeros_like(p)  # unused: no gradient
+        torch.testing.assert_close(p.grad, expected, rtol=1e-4, atol=1e-6, msg=name)
+    assert float(ours.encoder.layers[0].weight.grad.abs().max()) > 0
