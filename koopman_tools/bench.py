@@ -9,9 +9,9 @@ docs/benchmarks.md.
 Without a checkpoint it trains a short InvertedPendulum-v4 KIPPO run first (not timed; an
 untrained pendulum falls within tens of steps, so pass a trained checkpoint to time a full
 10,000-step audit). The section is replaced between its markers (kippo.bench.write_section), so
-`kippo bench` and this one share the file. Python's bytecode cache is reported too: with
-PYTHONDONTWRITEBYTECODE=1 every import is compiled from source in every process, which costs
-seconds for torch, scipy and python-control alone.
+`kippo bench` and this one share the file. Each configuration runs without and with Python's
+bytecode cache: with PYTHONDONTWRITEBYTECODE=1 every import is compiled from source in every
+process, which costs seconds for torch, scipy and python-control alone.
 """
 
 from __future__ import annotations
@@ -53,26 +53,31 @@ def main(argv: list[str]) -> int:
     from kippo.bench import write_section
 
     out_md = "docs/benchmarks.md"
-    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
-    cache = "off (PYTHONDONTWRITEBYTECODE=1: every import compiled from source)" if env.get("PYTHONDONTWRITEBYTECODE") \
-        else "on"
+    base = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     parts = ["## kippo inspect", "",
              f"Written by `python -m koopman_tools.bench{' ' + ' '.join(argv) if argv else ''}` on "
              f"{time.strftime('%Y-%m-%d %H:%M')}: `kippo inspect CHECKPOINT` (10 episodes, H_max 20) as a fresh "
-             f"process; {os.cpu_count()} cores, Python {platform.python_version()}, bytecode cache {cache}. "
-             "Wall time is the whole command; `start-up and imports` is wall minus the stages "
-             "(interpreter, torch, gymnasium, matplotlib, python-control; pykoopman has its own stage).", ""]
+             f"process; {os.cpu_count()} cores, Python {platform.python_version()}. Two conditions: without a "
+             "bytecode cache (PYTHONDONTWRITEBYTECODE=1, as on the machine this ran on: every import is compiled "
+             "from source in every process) and with Python's usual cache, warmed by one run first. Wall time "
+             "is the whole command; `start-up and imports` is wall minus the stages (interpreter, torch, "
+             "gymnasium, matplotlib, python-control; pykoopman has its own stage).", ""]
     with tempfile.TemporaryDirectory() as tmp:
+        cached = {k: v for k, v in base.items() if k != "PYTHONDONTWRITEBYTECODE"}
+        cached["PYTHONPYCACHEPREFIX"] = os.path.join(tmp, "pycache")
+        conditions = (("no bytecode cache", {**base, "PYTHONDONTWRITEBYTECODE": "1"}), ("bytecode cache", cached))
         for ckpt in argv or [_checkpoint(tmp)]:
             results = []
-            for label, extra in CONFIGS:
-                wall, s = time_inspect(ckpt, os.path.join(tmp, "inspect_" + label.strip("-").replace(" ", "_")),
-                                       extra, env)
-                results.append((label, wall, s))
+            for cond, env in conditions:
+                if cond == "bytecode cache":  # warm-up: fills the cache (not timed)
+                    time_inspect(ckpt, os.path.join(tmp, "warmup"), ["--baselines", "all"], env)
+                for label, extra in CONFIGS:
+                    wall, s = time_inspect(ckpt, os.path.join(tmp, "inspect"), extra, env)
+                    results.append((f"{label}, {cond}", wall, s))
             s0 = results[0][2]
             parts += [f"### {s0['checkpoint']['env_id']}, checkpoint at step {s0['checkpoint']['global_step']}: "
                       f"{s0['rollout']['transitions']} transitions", "",
-                      "| stage | " + " | ".join(label for label, _, _ in results) + " |",
+                      "| stage (s) | " + " | ".join(label for label, _, _ in results) + " |",
                       "|---|" + "---:|" * len(results)]
             stages = list(dict.fromkeys(k for _, _, s in results for k in s["timings_s"]))
             for k in stages:
