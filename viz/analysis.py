@@ -25,24 +25,34 @@ class Analysis:
 
 
 def compute(model, traj, h_max: int, baseline: bool = True) -> Analysis:
+    """The numbers `kippo inspect` reports for these trajectories: predictors fitted on the first
+    episodes and scored on the rest, the mode evidence of K and of the affine DMDc on those held-out
+    episodes, and the spectrum plot with supported modes filled and unsupported ones hollow."""
     from PIL import Image
 
+    from koopman_tools.modes import latent_modes, linear_modes
     from koopman_tools.prediction import evaluate_predictions
     from koopman_tools.spectrum import plot_spectrum, spectrum
 
+    report, fitted = evaluate_predictions(model, traj, h_max=h_max,
+                                          predictors=PREDICTORS + (("edmdc_rbf",) if baseline else ()))
     spec = spectrum(model)
+    modes = latent_modes(model, traj, report.test_episodes)
+    dmdc = linear_modes(fitted["dmdc"], traj, report.test_episodes, model.dt)
+    sup = np.array([modes.supported[int(np.argmin(np.abs(modes.eigenvalues - lam)))] for lam in spec.eigenvalues])
     fd, path = tempfile.mkstemp(suffix=".png", prefix="kippo-view-spectrum-")
     os.close(fd)
     try:
-        plot_spectrum(spec, path, title=f"eigenvalues of K ({model.env_id})")
+        plot_spectrum(spec, path, title=f"eigenvalues of K ({model.env_id})", others={"affine DMDc": dmdc.eigenvalues},
+                      supported=sup, others_supported={"affine DMDc": dmdc.supported})
         img = np.asarray(Image.open(path).convert("RGB"))
     finally:
         os.unlink(path)
     summary = (f"K: {spec.eigenvalues.size} eigenvalues, spectral radius **{spec.spectral_radius:.4f}**, "
-               f"{spec.n_outside_unit_circle} outside the unit circle "
-               f"({'stable' if spec.stable else 'unstable'} latent model)")
+               f"{spec.n_outside_unit_circle} outside the unit circle; {modes.n_supported} modes supported by the "
+               f"held-out episodes, {modes.n_unstable_supported} of them with a supported instability "
+               f"(affine DMDc's spectral radius {float(np.abs(dmdc.eigenvalues).max()):.4f})")
     out = Analysis(summary=summary, spectrum_png=img)
-    report, _ = evaluate_predictions(model, traj, h_max=h_max, predictors=PREDICTORS + (("edmdc_rbf",) if baseline else ()))
     h = np.asarray(report.horizons)
     finite = np.all([np.isfinite(v) for v in report.step_error.values()], axis=0)
     n = int(np.argmin(finite)) if not finite.all() else len(h)
