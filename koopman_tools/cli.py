@@ -31,7 +31,8 @@ class InspectConfig:
     """fraction of the episodes (the first ones) the baselines are fitted on"""
     baselines: tuple[str, ...] = ("persistence", "dmdc")
     """baselines to fit and score: persistence, dmdc (affine least squares, numpy), edmdc_rbf, edmdc_poly2
-    (pykoopman observables, ridge chosen on validation episodes; importing pykoopman adds 20-35 s), or all"""
+    (pykoopman observables, ridge chosen on validation episodes; importing pykoopman adds 6-35 s), or all.
+    DMDc always runs: it is the reference of the spectrum verdict and of the reference LQR"""
     residual_tol: float = 0.1
     """largest relative residual of a mode the held-out data still support"""
     control_episodes: Optional[int] = None

@@ -57,6 +57,19 @@ def system_unstable_modes(modes, dmdc_modes, match_tol: float = 1e-3) -> list[tu
     return pairs
 
 
+def missed_unstable_modes(modes, dmdc_modes, match_tol: float = 1e-3) -> list[int]:
+    """DMDc mode indices whose instability is supported by the data but that no unstable mode of
+    K matches (within the two residuals + match_tol)."""
+    if dmdc_modes is None:
+        return []
+    out = []
+    for j in np.flatnonzero(dmdc_modes.unstable_supported):
+        d = np.abs(modes.eigenvalues - dmdc_modes.eigenvalues[j])
+        if not (modes.unstable & (d <= modes.residual + dmdc_modes.residual[j] + match_tol)).any():
+            out.append(int(j))
+    return out
+
+
 def stability_verdicts(spec, modes, dmdc_modes=None, dmdc_radius: Optional[float] = None) -> list[Verdict]:
     """What the spectrum of K says, with its evidence (see the module docstring)."""
     out = []
@@ -67,6 +80,14 @@ def stability_verdicts(spec, modes, dmdc_modes=None, dmdc_radius: Optional[float
                        f"(excitation ≥ {modes.min_excitation:g} and residual ρ ≤ {tol:g}); the rest are marked "
                        "'not supported' and drawn hollow.", [TAB_MODES, FIG_SPECTRUM],
                        {"n_supported": modes.n_supported, "n_modes": L, "residual_tol": tol}))
+    missed = missed_unstable_modes(modes, dmdc_modes)
+    if missed:
+        out.append(Verdict("stability",
+                           f"The affine DMDc has {len(missed)} unstable mode{'s' if len(missed) > 1 else ''} whose "
+                           "instability the held-out data support (|μ| − ρ > 1) and that no unstable mode of K "
+                           "matches: μ = " + ", ".join(_lam(dmdc_modes.eigenvalues[j]) for j in missed)
+                           + ". K does not model that growth.", [TAB_DMDC_MODES, FIG_SPECTRUM],
+                           {"missed": missed}))
     if spec.n_outside_unit_circle == 0:
         out.append(Verdict("stability", f"K is stable: all {L} eigenvalues lie inside the unit circle "
                            f"(spectral radius {spec.spectral_radius:.4f}).", [FIG_SPECTRUM, TAB_MODES],

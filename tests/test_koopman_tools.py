@@ -545,3 +545,18 @@ def test_affine_ridge_regression_by_hand():
     assert dup.rank == 2 and dup.n_regressors == 3 and not np.isfinite(dup.condition_number) and dup.notes
     with pytest.raises(ValueError, match="NaN or inf"):
         kt.fit_affine(np.array([[np.nan], [1.0]]), np.zeros((2, 1)), np.zeros((2, 1)))
+
+
+def test_a_stable_K_that_misses_the_systems_instability_is_said_so(linear_ckpts, affine_ckpts, tmp_path):
+    """env A_UNSTABLE but K = the stable default A: DMDc's unstable pair is supported by the data
+    and K has no unstable mode to match it."""
+    ck = ckpt_mod.load(affine_ckpts["unstable"])
+    ck["model"]["koopman"]["K"] = torch.tensor(A, dtype=torch.float32)
+    path = str(tmp_path / "misses.pt")
+    ckpt_mod.save(ck, path)
+    res, s, html = _inspect(path, tmp_path, "misses")
+    texts = [v["text"] for v in s["verdicts"] if v["topic"] == "stability"]
+    assert any(t.startswith("The affine DMDc has 2 unstable modes whose instability the held-out data support")
+               for t in texts), texts
+    assert any(t.startswith("K is stable") for t in texts)
+    assert s["dmdc_modes"]["n_unstable_supported"] == 2
