@@ -11,6 +11,12 @@ import numpy as np
 from koopman_tools.trajectories import latent_pca
 
 
+def plain(text: str) -> str:
+    """Text from a checkpoint for a matplotlib title: '$' escaped, so it is never parsed as
+    mathtext (a stray '$\\frac{' would stop the report)."""
+    return str(text).replace("$", r"\$")
+
+
 def plot_pca(traj, path: str) -> Optional[str]:
     if traj.latents is None or len(traj) < 3:
         return None

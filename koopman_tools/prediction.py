@@ -208,6 +208,7 @@ def errors_figure(report: PredictionReport, title: str = ""):
             ax.set_yscale("log")
         ax.grid(alpha=0.3)
     axes[1].legend(fontsize=7)
-    fig.suptitle(title + f"  (normalised observations; {len(report.test_episodes)} test episodes)", fontsize=9)
+    from koopman_tools.figures import plain
+    fig.suptitle(plain(title) + f"  (normalised observations; {len(report.test_episodes)} test episodes)", fontsize=9)
     fig.tight_layout()
     return fig

@@ -87,6 +87,8 @@ def plot_spectrum(spec: Spectrum, path: str, title: str = "eigenvalues of K",
     own marker; `others_supported` ({label: bool [m]}) draws their unsupported ones hollow."""
     from matplotlib.figure import Figure  # object API: never switches a notebook's pyplot backend
 
+    from koopman_tools.figures import plain
+
     fig = Figure(figsize=(5.6, 5.6))
     ax = fig.subplots()
     th = np.linspace(0, 2 * np.pi, 400)
@@ -115,7 +117,7 @@ def plot_spectrum(spec: Spectrum, path: str, title: str = "eigenvalues of K",
                            facecolors=f"C{2 + i}" if filled else "none", edgecolors=f"C{2 + i}", label=f"{label}{tag}")
     lim = max(1.1, 1.05 * float(spec.magnitude.max(initial=0.0)))
     ax.set(xlim=(-lim, lim), ylim=(-lim, lim), aspect="equal", xlabel="Re λ (per step)", ylabel="Im λ (per step)",
-           title=f"{title}\nspectral radius {spec.spectral_radius:.4f}, {spec.n_outside_unit_circle} outside")
+           title=f"{plain(title)}\nspectral radius {spec.spectral_radius:.4f}, {spec.n_outside_unit_circle} outside")
     ax.axhline(0, color="0.85", lw=0.5)
     ax.axvline(0, color="0.85", lw=0.5)
     ax.legend(loc="upper right", fontsize=6.5)

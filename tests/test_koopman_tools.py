@@ -482,17 +482,18 @@ def test_a_spurious_unstable_mode_is_the_models(affine_ckpts, tmp_path):
 
 
 def test_report_escapes_hostile_checkpoint_values(linear_ckpts, tmp_path):
-    hostile = "<script>alert(1)</script>"
+    hostile = "<script>alert(1)</script>$\\frac{"  # HTML, and mathtext for the plot titles
     ck = ckpt_mod.load(linear_ckpts["identity"])
     ck["global_step"] = hostile
     ck["created"] = hostile
-    ck["config"]["seed"] = hostile
+    ck["config"]["seed"] = hostile  # in LoadedModel.name: the plots' titles
     ck["env"]["kwargs"] = {"max_episode_steps": 30}
     path = str(tmp_path / "hostile.pt")
     ckpt_mod.save(ck, path)
     res, s, html = _inspect(path, tmp_path, "hostile")
     assert s["checkpoint"]["global_step"] == hostile  # the value is kept (summary.json is data) ...
     assert "<script" not in html and "&lt;script&gt;alert(1)&lt;/script&gt;" in html  # ... and escaped in HTML
+    assert os.path.getsize(res.files["errors_png"]) > 1000  # the title with it still renders
 
 
 def test_plots_give_every_model_its_own_style_and_label_their_axes(affine_ckpts, tmp_path):
