@@ -561,3 +561,16 @@ def test_a_stable_K_that_misses_the_systems_instability_is_said_so(linear_ckpts,
                for t in texts), texts
     assert any(t.startswith("K is stable") for t in texts)
     assert s["dmdc_modes"]["n_unstable_supported"] == 2
+
+
+def test_inspect_rejects_unknown_baselines_clearly(linear_ckpts, tmp_path, capsys):
+    import kippo.cli
+
+    assert kippo.cli.main(["inspect", linear_ckpts["identity"], "--out", str(tmp_path / "o"),
+                           "--baselines", "dmdc", "edmdc_cubic"]) == 2
+    err = capsys.readouterr().err
+    assert "--baselines edmdc_cubic: unknown" in err and "edmdc_rbf" in err
+    with pytest.raises(ValueError, match="unknown predictor"):
+        kt.make_predictor("edmdc_cubic")
+    with pytest.raises(ValueError, match="fit it before predicting"):
+        kt.make_predictor("dmdc").predict(np.zeros((1, 3)), np.zeros((1, 2, 1)))
