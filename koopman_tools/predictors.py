@@ -245,20 +245,27 @@ class _Observables(AffineLinear):
 
 
 class EDMDcRBF(_Observables):
-    """Gaussian RBFs plus the state, centred on `n_centers` distinct training states drawn with the
-    seed (pykoopman's default would draw from numpy's global RNG); kernel width 1 / (median distance
-    from the training states to the centres), so the features neither vanish nor saturate."""
+    """Gaussian RBFs plus the state, centred on `n_centers` training states picked by farthest-point
+    sampling (from a seeded start, over at most 2,000 seeded draws of the training states), so the
+    centres cover the visited states instead of piling up where a resting policy spends its time
+    (near-duplicate centres give near-duplicate features: a rank-deficient regression); kernel
+    width 1 / (median distance between the centres), so the features neither vanish nor saturate."""
 
     name, label = "edmdc_rbf", "EDMDc (RBF)"
     n_centers = 20
 
     def make_observables(self, pk, x: np.ndarray):
         rng = np.random.default_rng(self.seed)
-        distinct = np.unique(x, axis=0)  # a policy that rests repeats one state: duplicate centres = duplicate features
-        n = min(self.n_centers, len(distinct))
-        centers = distinct[rng.choice(len(distinct), size=n, replace=False)]
-        sub = x[rng.choice(len(x), size=min(len(x), 500), replace=False)]
-        med = float(np.median(np.linalg.norm(sub[:, None] - centers[None], axis=-1)))
+        pool = x[rng.choice(len(x), size=min(len(x), 2000), replace=False)]
+        chosen = [int(rng.integers(len(pool)))]
+        dist = np.linalg.norm(pool - pool[chosen[0]], axis=1)
+        while len(chosen) < min(self.n_centers, len(pool)) and dist.max() > 0:
+            chosen.append(int(dist.argmax()))
+            dist = np.minimum(dist, np.linalg.norm(pool - pool[chosen[-1]], axis=1))
+        centers = pool[chosen]
+        n = len(centers)
+        pair = np.linalg.norm(centers[:, None] - centers[None], axis=-1)[np.triu_indices(n, 1)]
+        med = float(np.median(pair)) if len(pair) else 0.0
         self.kernel_width = 1.0 / med if med > 0 else 1.0
         return pk.observables.RadialBasisFunction(rbf_type="gauss", n_centers=n, centers=centers.T.copy(),
                                                   kernel_width=self.kernel_width, include_state=True)
