@@ -136,10 +136,11 @@ class AffineLinear:
                 w = make_windows(traj, self.validation_horizon)
                 w = w.subset(val_rows)
 
-                def score(f: AffineFit) -> float:
-                    e = step_errors(self._rollout(f, w.states[:, 0], w.actions), w.states[:, 1:], w.mask)
-                    e = e[np.isfinite(e)] if np.isfinite(e).any() else np.array([np.inf])
-                    return cte(e)
+                valid = w.mask.sum(0) > 0  # horizons some validation window reaches
+
+                def score(f: AffineFit) -> float:  # CTE on the validation windows; a divergence is inf
+                    e = step_errors(self._rollout(f, w.states[:, 0], w.actions), w.states[:, 1:], w.mask)[valid]
+                    return cte(e) if len(e) and np.isfinite(e).all() else np.inf
                 self.relative_ridge, self.validation = choose_ridge(*self._pairs(traj, fit_rows), score)
             else:
                 self.notes.append(f"{self.name}: too few training episodes/steps for a validation split; no ridge")

@@ -574,3 +574,25 @@ def test_inspect_rejects_unknown_baselines_clearly(linear_ckpts, tmp_path, capsy
         kt.make_predictor("edmdc_cubic")
     with pytest.raises(ValueError, match="fit it before predicting"):
         kt.make_predictor("dmdc").predict(np.zeros((1, 3)), np.zeros((1, 2, 1)))
+
+
+def test_ridge_validation_never_prefers_a_diverging_fit():
+    """choose_ridge on data where the unregularised fit explodes on a validation rollout: its
+    score is inf (EDMDc's validation CTE is inf for any diverging window), and a finite penalty
+    is chosen instead of it."""
+    from koopman_tools.regression import choose_ridge
+
+    rng = np.random.default_rng(1)
+    z = rng.normal(size=(40, 2))
+    z[:, 1] = z[:, 0] + 1e-9 * rng.normal(size=40)  # two nearly identical regressors
+    zn = 0.5 * z
+    zn[:, 1] += 1e-7 * rng.normal(size=40)  # noise the collinear pair amplifies
+
+    def score(f):
+        x = np.array([[1.0, -1.0]])  # off the training manifold: an ill-posed A blows up
+        for _ in range(50):
+            x = f.step(x, np.zeros((1, 0)))
+        return float(np.abs(x).sum()) if np.isfinite(x).all() and np.abs(x).max() < 1e6 else np.inf
+
+    rel, scores = choose_ridge(z, np.zeros((40, 0)), zn, score)
+    assert not np.isfinite(scores[0.0]) and rel > 0 and np.isfinite(scores[rel])
