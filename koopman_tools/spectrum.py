@@ -84,43 +84,66 @@ def plot_spectrum(spec: Spectrum, path: str, title: str = "eigenvalues of K",
     spec's order; see koopman_tools.modes) draws modes the held-out data support as filled dots
     and the others as hollow ones; colour tells inside (blue) from outside (red) the circle.
     `others` overlays e.g. the affine DMDc's eigenvalues ({label: eigenvalues}), each with its
-    own marker; `others_supported` ({label: bool [m]}) draws their unsupported ones hollow."""
+    own marker; `others_supported` ({label: bool [m]}) draws their unsupported ones hollow.
+    When the supported modes and the overlays sit in a small region (typically near λ = 1), a
+    second panel zooms onto it."""
     from matplotlib.figure import Figure  # object API: never switches a notebook's pyplot backend
 
     from koopman_tools.figures import plain
 
-    fig = Figure(figsize=(5.6, 5.6))
-    ax = fig.subplots()
-    th = np.linspace(0, 2 * np.pi, 400)
-    ax.plot(np.cos(th), np.sin(th), color="0.6", lw=1, label="unit circle")
     lam = spec.eigenvalues
-    inside = spec.magnitude <= 1 + UNIT_CIRCLE_TOL
     sup = np.ones(len(lam), dtype=bool) if supported is None else np.asarray(supported, dtype=bool)
-    for ok, where, color, what in ((sup, inside, "C0", "|λ| ≤ 1"), (sup, ~inside, "C3", "|λ| > 1")):
-        for filled in (True, False):
-            m = where & (ok if filled else ~ok)
-            if not m.any():
-                continue
-            tag = "" if supported is None else (", supported" if filled else ", not supported")
-            ax.scatter(lam.real[m], lam.imag[m], s=30, marker="o", zorder=3, linewidths=1.2,
-                       facecolors=color if filled else "none", edgecolors=color, label=f"K ({what}{tag})")
-    for i, (label, ev) in enumerate((others or {}).items()):
-        ev = np.asarray(ev)
-        ok = np.ones(len(ev), dtype=bool) if not others_supported or label not in others_supported \
-            else np.asarray(others_supported[label], dtype=bool)
-        marker = "sD^v"[i % 4]
-        for filled in (True, False):
-            m = ok if filled else ~ok
-            if m.any():
-                tag = "" if not others_supported else (", supported" if filled else ", not supported")
-                ax.scatter(ev.real[m], ev.imag[m], marker=marker, s=60, zorder=2, linewidths=1.3, alpha=0.7,
-                           facecolors=f"C{2 + i}" if filled else "none", edgecolors=f"C{2 + i}", label=f"{label}{tag}")
+    focus = np.concatenate([lam[sup] if supported is not None else np.zeros(0)]
+                           + [np.asarray(ev, dtype=complex) for ev in (others or {}).values()])
     lim = max(1.1, 1.05 * float(spec.magnitude.max(initial=0.0)))
-    ax.set(xlim=(-lim, lim), ylim=(-lim, lim), aspect="equal", xlabel="Re λ (per step)", ylabel="Im λ (per step)",
-           title=f"{plain(title)}\nspectral radius {spec.spectral_radius:.4f}, {spec.n_outside_unit_circle} outside")
-    ax.axhline(0, color="0.85", lw=0.5)
-    ax.axvline(0, color="0.85", lw=0.5)
-    ax.legend(loc="upper right", fontsize=6.5)
+    zoom = None
+    if len(focus):
+        lo, hi = np.array([focus.real.min(), focus.imag.min()]), np.array([focus.real.max(), focus.imag.max()])
+        half = max(float((hi - lo).max()) / 2 * 1.3, 0.02)
+        if half < 0.25 * lim:
+            zoom = ((lo + hi) / 2, half)
+    fig = Figure(figsize=(11, 5.6) if zoom else (5.6, 5.6))
+    axes = fig.subplots(1, 2 if zoom else 1, squeeze=False)[0]
+    th = np.linspace(0, 2 * np.pi, 2000)
+    inside = spec.magnitude <= 1 + UNIT_CIRCLE_TOL
+    for ax in axes:
+        ax.plot(np.cos(th), np.sin(th), color="0.6", lw=1, label="unit circle")
+        for where, color, what in ((inside, "C0", "|λ| ≤ 1"), (~inside, "C3", "|λ| > 1")):
+            for filled in (True, False):
+                m = where & (sup if filled else ~sup)
+                if not m.any():
+                    continue
+                tag = "" if supported is None else (", supported" if filled else ", not supported")
+                ax.scatter(lam.real[m], lam.imag[m], s=30, marker="o", zorder=3, linewidths=1.2,
+                           facecolors=color if filled else "none", edgecolors=color, label=f"K ({what}{tag})")
+        for i, (label, ev) in enumerate((others or {}).items()):
+            ev = np.asarray(ev)
+            ok = np.ones(len(ev), dtype=bool) if not others_supported or label not in others_supported \
+                else np.asarray(others_supported[label], dtype=bool)
+            marker = "sD^v"[i % 4]
+            for filled in (True, False):
+                m = ok if filled else ~ok
+                if m.any():
+                    tag = "" if not others_supported else (", supported" if filled else ", not supported")
+                    ax.scatter(ev.real[m], ev.imag[m], marker=marker, s=60, zorder=2, linewidths=1.3, alpha=0.7,
+                               facecolors=f"C{2 + i}" if filled else "none", edgecolors=f"C{2 + i}",
+                               label=f"{label}{tag}")
+        ax.axhline(0, color="0.85", lw=0.5)
+        ax.axvline(0, color="0.85", lw=0.5)
+        ax.set(aspect="equal", xlabel="Re λ (per step)", ylabel="Im λ (per step)")
+    axes[0].set(xlim=(-lim, lim), ylim=(-lim, lim),
+                title=f"{plain(title)}\nspectral radius {spec.spectral_radius:.4f}, {spec.n_outside_unit_circle} outside")
+    axes[0].legend(loc="upper right", fontsize=6.5)
+    if zoom:
+        (cx, cy), half = zoom
+        axes[1].set(xlim=(cx - half, cx + half), ylim=(cy - half, cy + half),
+                    title="zoom onto the supported modes and the overlay")
+        axes[0].add_patch(_rectangle(cx - half, cy - half, 2 * half))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     return path
+
+
+def _rectangle(x: float, y: float, size: float):
+    from matplotlib.patches import Rectangle
+    return Rectangle((x, y), size, size, fill=False, ec="0.3", lw=0.8, ls="--")
