@@ -32,10 +32,12 @@ ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (
 
 ALGO_NAMES: tuple[str, ...] = tuple(ALGORITHMS)
 KOOPMAN_ALGOS: tuple[str, ...] = tuple(n for n, a in ALGORITHMS.items() if a.koopman)
+BASELINE_ALGOS: tuple[str, ...] = tuple(n for n, a in ALGORITHMS.items() if not a.koopman)
 
 # tyro reads the choices from these types (Literal over the table's names)
 AlgoName = Literal[ALGO_NAMES]  # type: ignore[valid-type]
 KoopmanAlgoName = Literal[KOOPMAN_ALGOS]  # type: ignore[valid-type]
+BaselineAlgoName = Literal[BASELINE_ALGOS]  # type: ignore[valid-type]
 
 
 def get(name: str) -> Algorithm:

@@ -3,9 +3,11 @@ written to docs/benchmarks.md. A benchmark, not a test: the machines are shared 
 only ratios measured side by side mean anything.
 
 Measured per environment: the env alone with random actions (bare, with CleanRL's gymnasium
-wrapper stack, with kippo's vectorised statistics), single-seed PPO and KIPPO, and 4-seed batched
-PPO and KIPPO (aggregate steps/s). Each training measurement runs in its own process (peak RSS is
-that process's) for a few iterations; the first iteration (warm-up) is not counted.
+wrapper stack, with kippo's vectorised statistics), single-seed PPO and KIPPO, and 4-seed PPO and
+KIPPO (aggregate steps/s over the worker processes `kippo train --seeds` uses). Each training
+measurement runs in its own process tree for a few iterations; the first iteration (warm-up) is
+not counted. `--against REV` measures a second checkout (a git worktree of REV) measurement by
+measurement in the same run, so before/after is a ratio taken minutes apart under the same load.
 """
 
 from __future__ import annotations
@@ -40,6 +42,8 @@ class BenchConfig:
     cleanrl_script: Optional[str] = None
     """a local copy of CleanRL's ppo_continuous_action.py (ported to gymnasium 1.x) to time beside
     kippo's PPO; kippo ships none of CleanRL's code"""
+    against: Optional[str] = None
+    """a git revision (e.g. main, HEAD~3) to measure beside this checkout in the same run"""
 
 
 def env_only(env_id: str, steps: int, mode: str) -> float:
@@ -76,9 +80,13 @@ def env_only(env_id: str, steps: int, mode: str) -> float:
 
 
 def _one(env_id: str, algo: str, seeds: int, iterations: int) -> dict:
-    """Runs in a child process: train a few iterations, report steady-state SPS and peak RSS."""
+    """Runs in a child process: train a few iterations, report steady-state SPS and peak RSS.
+    With several seeds the trainer splits them over worker processes: the aggregate SPS is the sum
+    of the workers' (each row's sps is its own process's) and the peak RSS this process's plus
+    the workers' (each worker counted at the largest worker's peak)."""
     from kippo.config import TrainConfig
-    from kippo.trainer import train
+    from kippo.trainer import n_workers, train
+    from kippo.workers import split
 
     with tempfile.TemporaryDirectory() as d:
         cfg = TrainConfig(env_id=env_id, algo=algo, total_timesteps=2048 * iterations, run_dir=os.path.join(d, "r"),
@@ -87,18 +95,50 @@ def _one(env_id: str, algo: str, seeds: int, iterations: int) -> dict:
         t = time.perf_counter()
         res = train(cfg)
         wall = time.perf_counter() - t
-    rows = res[0].history[1:] or res[0].history
-    sps = float(np.median([r["sps"] for r in rows]))
-    return {"sps": sps, "wall_s": wall, "rollout_s": float(np.median([r["rollout_s"] for r in rows])),
-            "update_s": float(np.median([r["update_s"] for r in rows])), "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    workers = n_workers(cfg)
+    groups = split(list(range(len(res))), workers) if workers > 1 else [list(range(len(res)))]
+    med = lambda i, k: float(np.median([r[k] for r in (res[i].history[1:] or res[i].history)]))
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if workers > 1:  # every worker counted at the largest one's peak; shared pages counted in each
+        rss += workers * resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    return {"sps": sum(med(g[0], "sps") for g in groups), "wall_s": wall, "rollout_s": med(0, "rollout_s"),
+            "update_s": med(0, "update_s"), "peak_rss_mb": rss, "pss_mb": res[0].memory_mb, "workers": workers}
 
 
-def training(env_id: str, algo: str, seeds: int, iterations: int) -> dict:
+def training(env_id: str, algo: str, seeds: int, iterations: int, root: Optional[str] = None) -> dict:
+    """One measurement in a fresh process, of this checkout or of the checkout at `root`."""
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    if root is not None:  # the other checkout's packages first on the path
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     cmd = [sys.executable, "-m", "kippo.bench", "--one", env_id, algo, str(seeds), str(iterations)]
-    out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=root)
     if out.returncode != 0:
-        raise RuntimeError(f"benchmark child failed: {' '.join(cmd)}\n{out.stderr[-2000:]}")
+        raise RuntimeError(f"benchmark child failed: {' '.join(cmd)} (in {root or 'this checkout'})\n{out.stderr[-2000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+class Worktree:
+    """A temporary git worktree of `rev` (detached), removed afterwards."""
+
+    def __init__(self, rev: str):
+        repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        git = lambda *a: subprocess.run(["git", "-C", repo, *a], capture_output=True, text=True)
+        sha = git("rev-parse", "--short", rev)
+        if sha.returncode != 0:
+            from kippo.config import ConfigError
+            raise ConfigError(f"--against {rev!r}: not a git revision of {repo} ({sha.stderr.strip()}); "
+                              "give a branch, tag or commit, e.g. --against main")
+        self.rev, self.sha, self.repo, self.git = rev, sha.stdout.strip(), repo, git
+        self.path = tempfile.mkdtemp(prefix=f"kippo-bench-{self.sha}-")
+
+    def __enter__(self) -> "Worktree":
+        out = self.git("worktree", "add", "--detach", self.path, self.sha)
+        if out.returncode != 0:
+            raise RuntimeError(f"git worktree add failed: {out.stderr.strip()}")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.git("worktree", "remove", "--force", self.path)
 
 
 def cleanrl(script: str, env_id: str, iterations: int) -> float:
@@ -137,71 +177,142 @@ def write_section(path: str, name: str, body: str) -> None:
         text = text[:text.index(begin)] + section + text[text.index(end) + len(end):]
     else:
         text = text.rstrip("\n") + "\n\n" + section + "\n"
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    from kippo.atomic import write_text
+    write_text(path, text)
+
+
+# the issue's targets (Hopper-v4): (figure, target text, value from the results, passes)
+def targets(r: dict, cleanrl_sps: Optional[float], seeds: int) -> list[tuple[str, str, Optional[float], str]]:
+    p1, k1, pn, kn = (r[k]["sps"] for k in ("ppo_x1", "kippo_x1", f"ppo_x{seeds}", f"kippo_x{seeds}"))
+    return [
+        ("KIPPO / PPO wall time, 1 seed", "<= 1.25x", p1 / k1, "x"),
+        (f"KIPPO {seeds} x 1M steps wall (min; aggregate steps/s)", "<= 25 min (>= 2,700 steps/s)",
+         1e6 * seeds / kn / 60, "min"),
+        (f"{seeds}-seed PPO aggregate vs 1-seed PPO", ">= 3x", pn / p1, "x"),
+        ("1-seed PPO vs CleanRL's script", ">= 1.5x", p1 / cleanrl_sps if cleanrl_sps else None, "x"),
+        (f"memory, {seeds}-seed KIPPO (MB: PSS summed over its processes; a checkout that does not report "
+         "PSS: its peak RSS)", "<= 1,024 MB", _memory(r[f"kippo_x{seeds}"]), "MB"),
+    ]
+
+
+def _memory(m: dict) -> float:
+    pss = m.get("pss_mb")
+    return pss if pss is not None and pss == pss else m["peak_rss_mb"]
+
+
+_LIMITS = {"<= 1.25x": lambda v: v <= 1.25, "<= 25 min (>= 2,700 steps/s)": lambda v: v <= 25,
+           ">= 3x": lambda v: v >= 3, ">= 1.5x": lambda v: v >= 1.5, "<= 1,024 MB": lambda v: v <= 1024}
+
+
+def _fmt(v: Optional[float], unit: str) -> str:
+    if v is None:
+        return "not measured"
+    return f"{v:.2f}x" if unit == "x" else f"{v:.0f} {unit}"
 
 
 def run(cfg: BenchConfig) -> str:
+    import contextlib
+
     from rich.console import Console
 
     console = Console()
     lines = []
     started = time.strftime("%Y-%m-%d %H:%M")
-    for env_id in cfg.envs:
-        r = {}
-        with console.status(f"{env_id}: env only") as status:
-            for mode in ("bare", "wrappers", "kippo"):
-                r[f"env_{mode}"] = env_only(env_id, cfg.env_steps, mode)
-            if cfg.cleanrl_script:
-                status.update(f"{env_id}: CleanRL's script")
-                r["cleanrl"] = cleanrl(cfg.cleanrl_script, env_id, cfg.iterations)
-            for algo in ("ppo", "kippo"):
-                for n in (1, cfg.seeds):
-                    status.update(f"{env_id}: {algo} x{n}")
-                    r[f"{algo}_x{n}"] = training(env_id, algo, n, cfg.iterations)
-        p1, k1 = r["ppo_x1"]["sps"], r["kippo_x1"]["sps"]
-        pn, kn = r[f"ppo_x{cfg.seeds}"]["sps"], r[f"kippo_x{cfg.seeds}"]["sps"]
-        block = [
-            f"### {env_id}", "",
-            "| measurement | steps/s | ratio |", "|---|---:|---|",
-            f"| env only, bare (random actions) | {r['env_bare']:.0f} | 1.00 x bare |",
-            f"| env only, CleanRL's wrapper stack | {r['env_wrappers']:.0f} | {r['env_wrappers'] / r['env_bare']:.2f} x bare |",
-            f"| env only, kippo's vectorised statistics | {r['env_kippo']:.0f} | {r['env_kippo'] / r['env_bare']:.2f} x bare |",
-            f"| PPO, 1 seed | {p1:.0f} | 1.00 |",
-        ] + ([f"| CleanRL ppo_continuous_action.py, 1 seed | {r['cleanrl']:.0f} | kippo PPO = {p1 / r['cleanrl']:.2f} x CleanRL |"]
-             if "cleanrl" in r else []) + [
-            f"| KIPPO, 1 seed | {k1:.0f} | wall time {p1 / k1:.2f} x PPO's |",
-            f"| PPO, {cfg.seeds} seeds batched (aggregate) | {pn:.0f} | {pn / p1:.2f} x PPO 1 seed |",
-            f"| KIPPO, {cfg.seeds} seeds batched (aggregate) | {kn:.0f} | {kn / k1:.2f} x KIPPO 1 seed |",
-            "",
-            f"Peak RSS: PPO x{cfg.seeds} {r[f'ppo_x{cfg.seeds}']['peak_rss_mb']:.0f} MB, "
-            f"KIPPO x{cfg.seeds} {r[f'kippo_x{cfg.seeds}']['peak_rss_mb']:.0f} MB "
-            f"(1 seed: PPO {r['ppo_x1']['peak_rss_mb']:.0f} MB, KIPPO {r['kippo_x1']['peak_rss_mb']:.0f} MB). "
-            f"1M steps x {cfg.seeds} seeds of KIPPO at this rate: {1e6 * cfg.seeds / kn / 60:.0f} min.", "",
-            "Where an iteration's time goes (median seconds per iteration: rollout = env steps + policy "
-            "forward; update = GAE, windows, 10 epochs x 32 minibatches):", "",
-            "| run | rollout s | update s |", "|---|---:|---:|",
-        ] + [f"| {k.replace('_x', ' x')} | {r[k]['rollout_s']:.2f} | {r[k]['update_s']:.2f} |"
-             for k in ("ppo_x1", "kippo_x1", f"ppo_x{cfg.seeds}", f"kippo_x{cfg.seeds}")] + [
-            "",
-        ]
-        console.print("\n".join(block))
-        lines += block
+    with contextlib.ExitStack() as stack:
+        other = stack.enter_context(Worktree(cfg.against)) if cfg.against else None
+        sides = [("this checkout", None)] + ([(f"{other.rev} ({other.sha})", other.path)] if other else [])
+        cleanrl_sps = None
+        for env_id in cfg.envs:
+            r: dict[str, dict] = {name: {} for name, _ in sides}
+            with console.status(f"{env_id}: env only") as status:
+                env = {mode: env_only(env_id, cfg.env_steps, mode) for mode in ("bare", "wrappers", "kippo")}
+                if cfg.cleanrl_script:
+                    status.update(f"{env_id}: CleanRL's script")
+                    env["cleanrl"] = cleanrl(cfg.cleanrl_script, env_id, cfg.iterations)
+                    if env_id == "Hopper-v4":
+                        cleanrl_sps = env["cleanrl"]
+                for algo in ("ppo", "kippo"):
+                    for n in (1, cfg.seeds):
+                        for name, root in reversed(sides):  # the other checkout first, then this one
+                            status.update(f"{env_id}: {algo} x{n} ({name})")
+                            r[name][f"{algo}_x{n}"] = training(env_id, algo, n, cfg.iterations, root)
+            block = _env_block(env_id, env, r, sides, cfg.seeds)
+            if env_id == "Hopper-v4":
+                block += _targets_block(r, sides, env.get("cleanrl"), cfg.seeds)
+            console.print("\n".join(block))
+            lines += block
+    argv = " ".join(["kippo bench"] + sys.argv[2:]) if sys.argv[1:2] == ["bench"] else "kippo bench"
     report = "\n".join([
         "## Training throughput", "",
-        f"Written by `{' '.join(['kippo bench'] + sys.argv[2:])}` on {started}.", "",
+        f"Written by `{argv}` on {started}.", "",
         f"Machine: {machine()}.", "",
         "Ratios are measured in the same run, on the same machine; absolute numbers move with the load "
         "on a shared machine. Training SPS is the median over iterations after the first (warm-up), "
-        "2048 steps per trial per iteration, CleanRL's defaults, CPU.", "",
+        "2048 steps per trial per iteration, CleanRL's defaults, CPU. Several seeds: the aggregate over "
+        "the worker processes `kippo train --seeds` starts (one per core).", "",
     ] + lines)
     if cfg.out:
         write_section(cfg.out, "kippo.bench", report)
         console.print(f"wrote {cfg.out}")
     return report
+
+
+def _env_block(env_id: str, env: dict, r: dict, sides: list, seeds: int) -> list[str]:
+    names = [n for n, _ in sides]
+    head = "| measurement | " + " | ".join(f"{n} steps/s" for n in names) + " |"
+    rows = [f"### {env_id}", "", head, "|---|" + "---:|" * len(names),
+            f"| env only, bare (random actions) | {env['bare']:.0f} |" + " |" * (len(names) - 1),
+            f"| env only, CleanRL's wrapper stack | {env['wrappers']:.0f} |" + " |" * (len(names) - 1),
+            f"| env only, kippo's vectorised statistics | {env['kippo']:.0f} |" + " |" * (len(names) - 1)]
+    if "cleanrl" in env:
+        rows.append(f"| CleanRL ppo_continuous_action.py, 1 seed | {env['cleanrl']:.0f} |" + " |" * (len(names) - 1))
+    for key, what in (("ppo_x1", "PPO, 1 seed"), ("kippo_x1", "KIPPO, 1 seed"),
+                      (f"ppo_x{seeds}", f"PPO, {seeds} seeds (aggregate)"),
+                      (f"kippo_x{seeds}", f"KIPPO, {seeds} seeds (aggregate)")):
+        rows.append(f"| {what} | " + " | ".join(f"{r[n][key]['sps']:.0f}" for n in names) + " |")
+    rows += ["", "Ratios (each checkout's own):", "", "| ratio | " + " | ".join(names) + " |",
+             "|---|" + "---:|" * len(names)]
+    ratio = {
+        "KIPPO wall time / PPO's, 1 seed": lambda x: x["ppo_x1"]["sps"] / x["kippo_x1"]["sps"],
+        f"PPO {seeds} seeds / 1 seed": lambda x: x[f"ppo_x{seeds}"]["sps"] / x["ppo_x1"]["sps"],
+        f"KIPPO {seeds} seeds / 1 seed": lambda x: x[f"kippo_x{seeds}"]["sps"] / x["kippo_x1"]["sps"],
+    }
+    if "cleanrl" in env:
+        ratio["PPO 1 seed / CleanRL's script"] = lambda x: x["ppo_x1"]["sps"] / env["cleanrl"]
+    for what, f in ratio.items():
+        rows.append(f"| {what} | " + " | ".join(f"{f(r[n]):.2f}x" for n in names) + " |")
+    if len(names) > 1:
+        rows += ["", f"Speed-up of this checkout over {names[1]} (same run):", ""]
+        rows += [", ".join(f"{k.replace('_x', ' x')} {r[names[0]][k]['sps'] / r[names[1]][k]['sps']:.2f}x"
+                           for k in r[names[0]]) + "."]
+    rows += ["", "Memory (MB: PSS summed over the processes at the end / peak RSS summed, shared pages counted in "
+             "each process) and where an iteration's time goes (median seconds; rollout = env steps + policy "
+             "forward, update = GAE, windows, 10 epochs x 32 minibatches; several seeds: one worker's):", "",
+             "| run | " + " | ".join(f"{n}: PSS / RSS / rollout s / update s" for n in names) + " |",
+             "|---|" + "---|" * len(names)]
+    pss = lambda m: f"{m['pss_mb']:.0f}" if m.get("pss_mb") is not None and m["pss_mb"] == m["pss_mb"] else "-"
+    for k in r[names[0]]:
+        rows.append(f"| {k.replace('_x', ' x')} | " + " | ".join(
+            f"{pss(r[n][k])} / {r[n][k]['peak_rss_mb']:.0f} / {r[n][k]['rollout_s']:.2f} / {r[n][k]['update_s']:.2f}"
+            for n in names) + " |")
+    return rows + [""]
+
+
+def _targets_block(r: dict, sides: list, cleanrl_sps: Optional[float], seeds: int) -> list[str]:
+    names = [n for n, _ in sides]
+    figs = {n: targets(r[n], cleanrl_sps, seeds) for n in names}
+    rows = ["#### Targets (Hopper-v4)", "", "| figure | target | " + " | ".join(names) + " | this checkout |",
+            "|---|---|" + "---:|" * len(names) + "---|"]
+    for i, (what, target, _, unit) in enumerate(figs[names[0]]):
+        vals = [figs[n][i][2] for n in names]
+        if unit == "min":
+            cells = [f"{v:.0f} min ({1e6 * seeds / v / 60:.0f} steps/s)" for v in vals]
+        else:
+            cells = [_fmt(v, unit) for v in vals]
+        v0 = vals[0]
+        verdict = "not measured" if v0 is None else ("pass" if _LIMITS[target](v0) else "miss")
+        rows.append(f"| {what} | {target} | " + " | ".join(cells) + f" | {verdict} |")
+    return rows + [""]
 
 
 def main(argv: list[str]) -> int:

@@ -139,12 +139,11 @@ def _truncate_csv(path: str, keep) -> None:
         fields = rows[0].keys() if rows else None
     if fields is None:
         return
-    tmp = path + ".tmp"
-    with open(tmp, "w", newline="") as f:
+    from kippo.atomic import atomic_open
+    with atomic_open(path, newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(fields))
         w.writeheader()
         w.writerows(r for r in rows if keep(r))
-    os.replace(tmp, path)
 
 
 def read_metrics(run_dir: str):

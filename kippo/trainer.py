@@ -54,6 +54,7 @@ class TrialResult:
     sps: float
     interrupted: bool = False
     history: list = field(default_factory=list, repr=False)  # the metrics rows
+    memory_mb: float = float("nan")  # proportional set size of the training's processes at its end
 
 
 # ---------------------------------------------------------------------------------------------
@@ -429,9 +430,12 @@ def save_checkpoints(state: TrainState, snapshots: list[dict]) -> None:
 
 def results(state: TrainState, snapshots: Optional[list[dict]], history: list[list[dict]], completed: int,
             interrupted: bool) -> list[TrialResult]:
+    from kippo.workers import memory_mb
+
     wall = time.time() - state.t_start
     sps = completed * state.cfg.num_steps * state.S / wall if wall > 0 else float("nan")
-    return [TrialResult(seed=state.seeds[s], run_dir=d, checkpoint=ckpt_mod.checkpoint_path(d),
+    mem = memory_mb()
+    return [TrialResult(memory_mb=mem, seed=state.seeds[s], run_dir=d, checkpoint=ckpt_mod.checkpoint_path(d),
                         global_step=snapshots[s]["global_step"] if snapshots else 0,
                         final_ewma=snapshots[s]["train_state"]["ewma"] if snapshots else None,
                         cte=state.last_cte[s], episodes=snapshots[s]["train_state"]["episodes"] if snapshots else 0,

@@ -3,14 +3,18 @@
 One process steps its trials' envs and runs their networks on one core, so a second core stays
 idle however the work inside a process is arranged. Here the seeds are split into contiguous
 groups ([1, 2, 3, 4] on 2 workers: [1, 2] and [3, 4]), each group trained batched by
-`kippo.trainer.train_group` in a spawned process; the parent shows one progress bar (steps/s
+`kippo.trainer.train_group` in a child process; the parent shows one progress bar (steps/s
 summed over the workers) and calls the user's callback once per iteration with every seed's row.
-A seed's numbers do not depend on the split (the trainer's arithmetic is S-invariant), and
+On Linux the workers are forked: they share the parent's imported torch (~570 MB resident per
+process here, most of it the same pages) instead of loading their own. Elsewhere they are
+spawned. A seed's numbers do not depend on the split (the trainer's arithmetic is S-invariant), and
 every seed keeps its own run directory and checkpoint, so a run trained on N workers resumes on M.
 
 Ctrl-C reaches every process of the terminal's group: each worker saves its checkpoints at its
-last completed iteration and returns; a callback that raises KeyboardInterrupt stops the workers
-the same way (SIGINT). A worker's error is raised in the parent after the others have stopped.
+last completed iteration and returns. With a callback the workers go in step: after each
+iteration each waits for the parent's word, so a callback that raises KeyboardInterrupt stops
+every seed at that same iteration, as in one process. A worker's error is raised in the parent
+after the others have stopped.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import os
 import pickle
 import queue as queue_mod
 import signal
+import sys
 import time
 from typing import Optional
 
@@ -35,7 +40,8 @@ def split(items: list, n: int) -> list[list]:
     return [[items[i] for i in g] for g in idx if len(g)]
 
 
-def _worker(j: int, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]], spare_core: bool, q) -> None:
+def _worker(j: int, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]], spare_core: bool, q,
+            acks=None) -> None:
     import warnings
 
     import gymnasium  # noqa: F401 - its import resets the DeprecationWarning filter: import it first
@@ -53,9 +59,13 @@ def _worker(j: int, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list
 
     try:
         ckpts = [ckpt_mod.load(p) for p in resume] if resume else None
-        res = train_group(cfg, run_dirs, ckpts, callback=lambda it, rows: q.put(("rows", j, it, rows)),
-                          spare_core=spare_core)
-        q.put(("done", j, res))
+        def report(iteration: int, rows: list[dict]) -> None:
+            q.put(("rows", j, iteration, rows))
+            if acks is not None and acks.get() == "stop":  # in step with the parent's callback
+                raise KeyboardInterrupt
+
+        res = train_group(cfg, run_dirs, ckpts, callback=report, spare_core=spare_core)
+        q.put(("done", j, res, memory_mb()))
     except KeyboardInterrupt:  # before the loop started: nothing to save
         q.put(("interrupted", j, None))
     except BaseException as e:  # noqa: BLE001 - handed to the parent, which raises it
@@ -81,9 +91,11 @@ def train_on_workers(cfg: TrainConfig, run_dirs: list[str], resume: Optional[lis
         jobs.append((dataclasses.replace(cfg, seeds=sub if len(sub) > 1 else None, seed=sub[0], progress=False,
                                          workers=1),
                      [run_dirs[i] for i in g], [resume[i] for i in g] if resume else None))
-    ctx = mp.get_context("spawn")  # a clean interpreter per worker (no forked torch state)
+    # fork shares the parent's imports (the parent has started no threads yet); spawn elsewhere
+    ctx = mp.get_context("fork" if sys.platform == "linux" else "spawn")
     q = ctx.Queue()
-    procs = [ctx.Process(target=_worker, args=(j, *job, spare_core, q), name=f"kippo-worker{j}")
+    acks = [ctx.Queue() for _ in jobs] if callback is not None else [None] * len(jobs)
+    procs = [ctx.Process(target=_worker, args=(j, *job, spare_core, q, acks[j]), name=f"kippo-worker{j}")
              for j, job in enumerate(jobs)]
     start_it = 0
     if resume:
@@ -93,6 +105,7 @@ def train_on_workers(cfg: TrainConfig, run_dirs: list[str], resume: Optional[lis
     t0 = time.time()
     pending: dict[int, dict[int, list[dict]]] = {}  # iteration -> worker -> its rows
     parts: dict[int, list] = {}
+    mem: dict[int, float] = {}
     exited: set[int] = set()
     failure: Optional[BaseException] = None
     interrupted = False
@@ -122,13 +135,15 @@ def train_on_workers(cfg: TrainConfig, run_dirs: list[str], resume: Optional[lis
                             progress.update(all_rows[0]["global_step"], all_rows,
                                             sps=sum(got[k][0]["sps"] for k in got))
                         if callback is not None:
+                            word = "go"
                             try:
                                 callback(iteration, all_rows)
-                            except KeyboardInterrupt:  # the callback asks to stop: as Ctrl-C
-                                interrupted = True
-                                _interrupt(procs, exited)
+                            except KeyboardInterrupt:  # the callback asks to stop: every seed here
+                                interrupted, word = True, "stop"
+                            for a in acks:
+                                a.put(word)
                 elif kind == "done":
-                    parts[j] = payload[0]
+                    parts[j], mem[j] = payload
                 elif kind == "interrupted":
                     interrupted = True
                 elif kind == "error":
@@ -150,11 +165,23 @@ def train_on_workers(cfg: TrainConfig, run_dirs: list[str], resume: Optional[lis
     wall = time.time() - t0
     done = [r for j in range(len(procs)) for r in parts.get(j, [])]
     sps = sum(len(r.history) for r in done) * cfg.num_steps / wall if wall > 0 else float("nan")
-    out: list[TrialResult] = [dataclasses.replace(r, wall_s=wall, sps=sps, interrupted=r.interrupted or interrupted)
-                              for r in done]
+    total_mem = memory_mb() + sum(mem.values())  # this process and every worker, at their ends
+    out: list[TrialResult] = [dataclasses.replace(r, wall_s=wall, sps=sps, interrupted=r.interrupted or interrupted,
+                                                  memory_mb=total_mem) for r in done]
     if len(out) != len(seeds):  # a worker stopped before its loop: report what exists
         raise KeyboardInterrupt
     return out
+
+
+def memory_mb() -> float:
+    """This process's proportional set size (MB): its private pages plus its share of the pages it
+    shares (forked workers share most of torch), so summing it over processes counts each page
+    once. NaN where /proc has no smaps_rollup."""
+    try:
+        with open("/proc/self/smaps_rollup") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("Pss:")) / 1024
+    except (OSError, StopIteration, ValueError):
+        return float("nan")
 
 
 def _interrupt(procs, exited: set[int]) -> None:

@@ -245,7 +245,7 @@ def test_a_ray_worker_that_dies_is_recorded_as_failed_and_the_sweep_goes_on(tmp_
 
 def test_jobs_split_the_seeds_over_processes_with_the_same_numbers(tmp_path):
     """--jobs 2 trains seeds [1, 2] and [3] of every method in two processes; the runs equal the
-    one-process batch (batched trials == separate runs) and a re-run with --jobs 1 trains nothing."""
+    one-process batch exactly (batched trials == separate runs) and a re-run with --jobs 1 trains nothing."""
     from kippo.experiments.parallel import split_seeds
     assert split_seeds([1, 2, 3, 4], 2) == [[1, 2], [3, 4]] and split_seeds([1, 2, 3], 2) == [[1, 2], [3]]
     assert split_seeds([7], 4) == [[7]]
@@ -254,8 +254,9 @@ def test_jobs_split_the_seeds_over_processes_with_the_same_numbers(tmp_path):
     two = compare(CompareConfig(out=str(tmp_path / "two"), jobs=2, **kw))
     a, b = pd.read_csv(one["runs_csv"]), pd.read_csv(two["runs_csv"])
     assert list(b["seed"]) == [1, 2, 3, 1, 2, 3] and set(b["status"]) == {"trained"}
-    np.testing.assert_allclose(b["final_ewma"], a["final_ewma"], rtol=1e-5)
-    np.testing.assert_allclose(b["cte"], a["cte"], rtol=1e-4, equal_nan=True)
+    # bit for bit: a seed's arithmetic does not depend on the trials beside it or the process
+    np.testing.assert_array_equal(b["final_ewma"], a["final_ewma"])
+    np.testing.assert_array_equal(b["cte"], a["cte"])
     for r in b["run_dir"]:
         assert ckpt_mod.load(r)["config"]["seeds"] is None  # each seed's run is a run of its own
     again = compare(CompareConfig(out=str(tmp_path / "two"), **kw))
@@ -267,7 +268,7 @@ def test_jobs_hand_a_worker_failure_to_the_parent(tmp_path, monkeypatch, how):
     """A job whose env raises hands that exception to the parent; a job that dies outright
     (os._exit) becomes an error naming its exit code. The batches before it completed."""
     from kippo.experiments.parallel import run_parallel
-    from kippo.experiments.runner import Reporter
+    from kippo.experiments.reporter import Reporter
     mod_dir = tmp_path / "mods"
     mod_dir.mkdir()
     (mod_dir / "kippo_dies_env.py").write_text(DIES_ON_STEP)
@@ -300,8 +301,8 @@ def test_a_crashing_trial_is_recorded_with_its_error(tmp_path, monkeypatch):
 
 def test_plans_of_ablate_and_grid_follow_the_thesis():
     batches = ablate_plan(AblateConfig(env=(ENV,), seeds=(1, 2), steps=128, overrides=dict(TINY)))
-    assert [b[1] for b in batches] == ["ppo", "kippo_rec", "kippo_rec_latent", "kippo_rec_latent_state"]
-    weights = [(b[2].w_rec, b[2].w_pred_latent, b[2].w_pred_state) for b in batches[1:]]
+    assert [b.label for b in batches] == ["ppo", "kippo_rec", "kippo_rec_latent", "kippo_rec_latent_state"]
+    weights = [(b.cfg.w_rec, b.cfg.w_pred_latent, b.cfg.w_pred_state) for b in batches[1:]]
     assert weights == [(0.75, 0.0, 0.0), (0.75, 0.1, 0.0), (0.75, 0.1, 0.5)]
     # InvertedPendulum's defaults are latent 32, horizon 3 (Tables 4.5/4.6): its pair is trained once
     g = GridConfig(env=(ENV,), latent_dims=(16, 32, 48), horizons=(1, 3, 5, 10))

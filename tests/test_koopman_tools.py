@@ -596,3 +596,19 @@ def test_ridge_validation_never_prefers_a_diverging_fit():
 
     rel, scores = choose_ridge(z, np.zeros((40, 0)), zn, score)
     assert not np.isfinite(scores[0.0]) and rel > 0 and np.isfinite(scores[rel])
+
+
+def test_ranking_ties_models_at_the_float32_floor_by_hand():
+    from koopman_tools.prediction import FLOOR_TIE, PredictionReport
+
+    floor = np.full(5, 1e-8)
+    errs = {"poly": 0.5 * floor, "rbf": 2 * floor, "dmdc": 10 * floor, "persistence": np.full(5, 1e-3),
+            "diverged": np.array([1e-3, 1.0, np.inf, np.nan, np.nan])}
+    rep = PredictionReport(horizons=np.arange(1, 6), step_error=errs, cte={k: np.zeros(5) for k in errs},
+                           latent_step_error=None, latent_cte=None, n_windows=np.full(5, 10), floor=floor,
+                           train_episodes=[0], test_episodes=[1])
+    assert FLOOR_TIE < 10
+    # poly's 0.5 x floor is no better than rbf's 2 x floor: both round-off, one tied group
+    assert rep.ranking() == [["poly", "rbf"], ["dmdc"], ["persistence"], ["diverged"]]
+    np.testing.assert_allclose(rep.ranked_cte("poly"), rep.floor_cte)  # clipped at the floor
+    assert rep.at_floor("rbf") and not rep.at_floor("dmdc")

@@ -4,13 +4,13 @@ weight to 0; an included loss keeps its weight (TrainConfig's default, or --w-re
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
-from typing import Literal, Optional
+from typing import Optional
 
+from kippo.algorithms import BaselineAlgoName, KoopmanAlgoName, baseline_of
 from kippo.config import TrainConfig
-from kippo.experiments.common import PASS_THROUGH, ExperimentOptions, env_dir, parse, validate_options
-from kippo.experiments.runner import Reporter, make_config
+from kippo.experiments.common import PASS_THROUGH, Batch, ExperimentOptions, parse, run_plan, validate_options
+from kippo.experiments.runner import make_config
 from kippo.experiments.tables import ewma_cte_markdown, summary_row, write_outputs
 
 # (label, losses included) in the order of Table 4.7
@@ -25,9 +25,9 @@ LOSS_NAMES = {"w_rec": "L_rec", "w_pred_latent": "L_pred-ls", "w_pred_state": "L
 
 @dataclass
 class AblateConfig(ExperimentOptions):
-    algo: Literal["kippo", "kirpo"] = "kippo"
+    algo: KoopmanAlgoName = "kippo"
     """the Koopman-inspired method whose losses are ablated"""
-    baseline: Optional[Literal["ppo", "rpo"]] = None
+    baseline: Optional[BaselineAlgoName] = None
     """the baseline of the first row (default: ppo for kippo, rpo for kirpo)"""
     out: str = "runs/ablate"
     """output directory: ablate.csv / ablate.md (Table 4.7), runs/"""
@@ -37,32 +37,26 @@ DESCRIPTION = ("KIPPO's loss subsets (thesis Table 4.7): reconstruction only; + 
                "prediction (all), with final EWMA and CTE over seeds; the baseline first. " + PASS_THROUGH)
 
 
-def plan(cfg: AblateConfig) -> list[tuple[str, str, TrainConfig, str]]:
-    """(env, label, TrainConfig, setting) per batch, baseline first per env."""
-    base_algo = cfg.baseline or ("rpo" if cfg.algo == "kirpo" else "ppo")
+def plan(cfg: AblateConfig) -> list[Batch]:
+    """One batch per table row, the baseline first per env (setting: the row's label)."""
+    base_algo = cfg.baseline or baseline_of(cfg.algo)
     on = {k: cfg.overrides.get(k, getattr(TrainConfig, k)) for k in LOSSES}
     out = []
     for env_id in cfg.env:
-        out.append((env_id, base_algo, make_config(env_id, base_algo, cfg.seeds, cfg.steps, cfg.overrides),
-                    "baseline"))
+        out.append(Batch(env_id, base_algo, make_config(env_id, base_algo, cfg.seeds, cfg.steps, cfg.overrides),
+                         "baseline"))
         for label, included in SUBSETS:
             weights = {k: (on[k] if k in included else 0.0) for k in LOSSES}
             tc = make_config(env_id, cfg.algo, cfg.seeds, cfg.steps, cfg.overrides, **weights)
-            out.append((env_id, f"{cfg.algo}_{label}", tc, " + ".join(LOSS_NAMES[k] for k in included)))
+            out.append(Batch(env_id, f"{cfg.algo}_{label}", tc, " + ".join(LOSS_NAMES[k] for k in included)))
     return out
 
 
 def ablate(cfg: AblateConfig) -> dict:
     validate_options(cfg, "ablate")
-    batches = plan(cfg)
-    os.makedirs(cfg.out, exist_ok=True)
-    rows = []
-    with Reporter("kippo ablate", len(batches), cfg.progress) as rep:
-        results = rep.run_all([(tc, os.path.join(env_dir(cfg.out, env_id), label), f"{env_id} {label}")
-                               for env_id, label, tc, _ in batches], cfg.jobs)
-    for (env_id, _, _, setting), res in zip(batches, results):
-        base = next(r for r in results if r.env_id == env_id)  # the env's first batch: its baseline
-        rows.append(summary_row(res, setting, base))
+    done = run_plan("kippo ablate", plan(cfg), cfg)
+    results = [r for _, r, _ in done]
+    rows = [summary_row(r, b.setting, base) for b, r, base in done]
     md = ("# kippo ablate\n\nLoss components of the representation (thesis Table 4.7): ✓ included, – weight 0. "
           f"Final EWMA and CTE, mean and std over seeds {list(cfg.seeds)}; the baseline is the first row.\n\n")
 

@@ -205,7 +205,7 @@ def analyze(cfg: AnalyzeConfig) -> dict:
     """Write the analysis; returns {"importance", "standardized", "md", "pngs", ...paths}."""
     from kippo.experiments import plots
     from kippo.experiments.tables import fmt, markdown
-    from kippo.experiments.runner import Reporter
+    from kippo.experiments.reporter import Reporter
 
     df, params = load_sweep(cfg.sweep_dir)
     base, notes = baseline_table(df, cfg)

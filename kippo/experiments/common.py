@@ -11,7 +11,10 @@ from typing import Annotated, Optional, TypeVar
 
 import tyro
 
-from kippo.experiments.runner import CONTROLLED, ExperimentError, check_overrides, overrides_from_argv
+from kippo.config import TrainConfig
+from kippo.experiments.reporter import Reporter
+from kippo.experiments.runner import (CONTROLLED, BatchResult, ExperimentError, check_overrides, overrides_from_argv,
+                                      read_batch)
 
 PASS_THROUGH = ("Any other `kippo train` option (e.g. --num-steps 64 --hidden-size 32) is passed "
                 "to every run.")
@@ -65,6 +68,33 @@ def probe_envs(env_ids) -> None:
 
 def env_dir(out: str, env_id: str) -> str:
     return os.path.join(out, "runs", env_id.replace("/", "_"))
+
+
+@dataclass
+class Batch:
+    """One method/setting on one environment over the seeds: a row of the command's table."""
+    env_id: str
+    label: str  # its folder under <out>/runs/<env>/ and its name in the progress
+    cfg: TrainConfig
+    setting: object = None  # what the command's table shows for it
+
+
+def run_plan(title: str, batches: list[Batch], opts: ExperimentOptions, read_only: bool = False,
+             at_step: Optional[int] = None) -> list[tuple[Batch, BatchResult, BatchResult]]:
+    """The loop compare / ablate / grid share: train (or continue, or with read_only just read)
+    every batch under <out>/runs/<env>/<label>, then pair each with its environment's baseline,
+    the env's first batch. Returns (batch, result, baseline result) in the plan's order."""
+    work = [(b.cfg, os.path.join(env_dir(opts.out, b.env_id), b.label), f"{b.env_id} {b.label}") for b in batches]
+    os.makedirs(opts.out, exist_ok=True)
+    if read_only:
+        results = [read_batch(cfg, base_dir, label, at_step) for cfg, base_dir, label in work]
+    else:
+        with Reporter(title, len(work), opts.progress) as rep:
+            results = rep.run_all(work, opts.jobs)
+    first: dict[str, BatchResult] = {}
+    for b, r in zip(batches, results):
+        first.setdefault(b.env_id, r)
+    return [(b, r, first[b.env_id]) for b, r in zip(batches, results)]
 
 
 T = TypeVar("T")

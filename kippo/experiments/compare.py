@@ -5,18 +5,17 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Literal, Optional
+from typing import Optional
 
-from kippo.experiments.common import PASS_THROUGH, ExperimentOptions, env_dir, parse, validate_options
-from kippo.experiments.runner import ExperimentError, Reporter, make_config, read_batch
-from kippo.experiments.tables import METHOD_NAMES, compare_markdown, summary_row, write_outputs
-
-Algo = Literal["ppo", "rpo", "kippo", "kirpo"]
+from kippo.algorithms import AlgoName, label
+from kippo.experiments.common import PASS_THROUGH, Batch, ExperimentOptions, parse, run_plan, validate_options
+from kippo.experiments.runner import ExperimentError, make_config
+from kippo.experiments.tables import compare_markdown, summary_row, write_outputs
 
 
 @dataclass
 class CompareConfig(ExperimentOptions):
-    algos: tuple[Algo, ...] = ("ppo", "kippo")
+    algos: tuple[AlgoName, ...] = ("ppo", "kippo")
     """methods, the first is the baseline (e.g. --algos ppo kippo rpo kirpo)"""
     out: str = "runs/compare"
     """output directory: compare.csv / compare.md (Table 4.3), curves.png (Figure 4.2), runs/"""
@@ -40,22 +39,14 @@ def compare(cfg: CompareConfig) -> dict:
     if len(set(cfg.algos)) != len(cfg.algos):
         raise ExperimentError(f"--algos {list(cfg.algos)}: methods must be distinct")
     validate_options(cfg, "compare")
-    plan = [(env_id, algo, make_config(env_id, algo, cfg.seeds, cfg.steps, cfg.overrides))
+    plan = [Batch(env_id, algo, make_config(env_id, algo, cfg.seeds, cfg.steps, cfg.overrides))
             for env_id in cfg.env for algo in cfg.algos]
-    os.makedirs(cfg.out, exist_ok=True)
-    results, rows, curves = [], [], {}
-    if cfg.report_only:
-        results = [read_batch(tc, os.path.join(env_dir(cfg.out, env_id), algo), f"{env_id} {algo}", cfg.at_step)
-                   for env_id, algo, tc in plan]
-    else:
-        with Reporter("kippo compare", len(plan), cfg.progress) as rep:
-            results = rep.run_all([(tc, os.path.join(env_dir(cfg.out, env_id), algo), f"{env_id} {algo}")
-                                   for env_id, algo, tc in plan], cfg.jobs)
-    for env_id in cfg.env:
-        batch = [r for r in results if r.env_id == env_id]
-        for r in batch:
-            rows.append(summary_row(r, "baseline" if r is batch[0] else "", batch[0]))
-        curves[env_id] = [(METHOD_NAMES[r.cfg.algo], r.curves()) for r in batch]
+    done = run_plan("kippo compare", plan, cfg, read_only=cfg.report_only, at_step=cfg.at_step)
+    results = [r for _, r, _ in done]
+    rows = [summary_row(r, "baseline" if r is base else "", base) for _, r, base in done]
+    curves: dict = {}
+    for b, r, _ in done:
+        curves.setdefault(b.env_id, []).append((label(r.cfg.algo), r.curves()))
     paths = write_outputs(cfg.out, "compare", rows, results, _markdown(cfg, rows))
     paths["png"] = training_curves(curves, os.path.join(cfg.out, "curves.png"))
     return {"rows": rows, "results": results, **paths}
@@ -64,7 +55,7 @@ def compare(cfg: CompareConfig) -> dict:
 def _markdown(cfg: CompareConfig, rows: list[dict]) -> str:
     steps = rows[0]["steps"] if rows else cfg.steps
     head = (f"# kippo compare\n\nFinal EWMA of the episodic return, mean and std over seeds "
-            f"{list(cfg.seeds)} ({steps} steps each); % Diff. is relative to {METHOD_NAMES[cfg.algos[0]]} "
+            f"{list(cfg.seeds)} ({steps} steps each); % Diff. is relative to {label(cfg.algos[0])} "
             "(thesis Table 4.3).\n\n")
     return head + compare_markdown(rows, list(cfg.algos)) + "\n![training curves](curves.png)\n"
 

@@ -4,13 +4,13 @@ default latent dimension (ENV_DEFAULTS); `--full` trains every pair instead. The
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
-from typing import Literal, Optional
+from typing import Optional
 
-from kippo.config import ENV_DEFAULTS, GENERIC_DEFAULTS, TrainConfig
-from kippo.experiments.common import PASS_THROUGH, ExperimentOptions, env_dir, parse, validate_options
-from kippo.experiments.runner import CONTROLLED, ExperimentError, Reporter, make_config
+from kippo.algorithms import BaselineAlgoName, KoopmanAlgoName, baseline_of
+from kippo.config import ENV_DEFAULTS, GENERIC_DEFAULTS
+from kippo.experiments.common import PASS_THROUGH, Batch, ExperimentOptions, parse, run_plan, validate_options
+from kippo.experiments.runner import CONTROLLED, ExperimentError, make_config
 from kippo.experiments.tables import ewma_cte_markdown, fmt, summary_row, write_outputs
 
 
@@ -22,8 +22,8 @@ class GridConfig(ExperimentOptions):
     """prediction horizons (Table 4.6), at the env's default latent dimension"""
     full: bool = False
     """train the full latent dimension x horizon grid"""
-    algo: Literal["kippo", "kirpo"] = "kippo"
-    baseline: Optional[Literal["ppo", "rpo"]] = None
+    algo: KoopmanAlgoName = "kippo"
+    baseline: Optional[BaselineAlgoName] = None
     """the baseline of the first row (default: ppo for kippo, rpo for kirpo)"""
     out: str = "runs/grid"
     """output directory: grid.csv / grid.md (Tables 4.5, 4.6), runs/"""
@@ -43,14 +43,15 @@ def pairs(cfg: GridConfig, env_id: str) -> list[tuple[int, int]]:
     return list(dict.fromkeys(out))
 
 
-def plan(cfg: GridConfig) -> list[tuple[str, str, TrainConfig, Optional[tuple[int, int]]]]:
-    base_algo = cfg.baseline or ("rpo" if cfg.algo == "kirpo" else "ppo")
+def plan(cfg: GridConfig) -> list[Batch]:
+    """The baseline, then one batch per (latent dim, horizon) pair, per env (setting: the pair)."""
+    base_algo = cfg.baseline or baseline_of(cfg.algo)
     out = []
     for env_id in cfg.env:
-        out.append((env_id, base_algo, make_config(env_id, base_algo, cfg.seeds, cfg.steps, cfg.overrides), None))
+        out.append(Batch(env_id, base_algo, make_config(env_id, base_algo, cfg.seeds, cfg.steps, cfg.overrides)))
         for L, H in pairs(cfg, env_id):
             tc = make_config(env_id, cfg.algo, cfg.seeds, cfg.steps, cfg.overrides, latent_dim=L, horizon=H)
-            out.append((env_id, f"{cfg.algo}_L{L}_H{H}", tc, (L, H)))
+            out.append(Batch(env_id, f"{cfg.algo}_L{L}_H{H}", tc, (L, H)))
     return out
 
 
@@ -62,16 +63,10 @@ def grid(cfg: GridConfig) -> dict:
             raise ExperimentError(f"--{name} {list(vals)}: values must be positive integers")
     validate_options(cfg, "grid", CONTROLLED | {"latent_dim", "horizon"},
                      {"latent_dim": "use --latent-dims", "horizon": "use --horizons"})
-    batches = plan(cfg)
-    os.makedirs(cfg.out, exist_ok=True)
-    rows, keys = [], []
-    with Reporter("kippo grid", len(batches), cfg.progress) as rep:
-        results = rep.run_all([(tc, os.path.join(env_dir(cfg.out, env_id), label), f"{env_id} {label}")
-                               for env_id, label, tc, _ in batches], cfg.jobs)
-    for (env_id, _, _, key), res in zip(batches, results):
-        base = next(r for r in results if r.env_id == env_id)  # the env's first batch: its baseline
-        rows.append(summary_row(res, "baseline" if key is None else "", base))
-        keys.append((env_id, key))
+    done = run_plan("kippo grid", plan(cfg), cfg)
+    results = [r for _, r, _ in done]
+    rows = [summary_row(r, "baseline" if b.setting is None else "", base) for b, r, base in done]
+    keys = [(b.env_id, b.setting) for b, _, _ in done]
     md = f"# kippo grid\n\nFinal EWMA and CTE, mean and std over seeds {list(cfg.seeds)}; the baseline first.\n\n"
     if cfg.full:
         md += "## Latent dimension x prediction horizon\n\n"

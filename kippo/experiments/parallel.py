@@ -17,16 +17,16 @@ import queue as queue_mod
 import signal
 import time
 
-import numpy as np
 
 from kippo.config import TrainConfig
+from kippo.workers import split
 from kippo.experiments.runner import BatchResult, batch_state, planned_iterations, rows_progress, run_batch
 
 
 def split_seeds(seeds: list[int], jobs: int) -> list[list[int]]:
-    """Contiguous groups, the first ones one longer when the seeds do not divide evenly; no empty groups."""
-    groups = [list(map(int, g)) for g in np.array_split(np.asarray(seeds), min(jobs, len(seeds)))]
-    return [g for g in groups if g]
+    """Contiguous groups, the first ones one longer when the seeds do not divide evenly; no empty
+    groups (the split `kippo train --workers` makes too)."""
+    return [[int(s) for s in g] for g in split(list(seeds), jobs)]
 
 
 def _worker(job: int, work: list[tuple[int, TrainConfig, str, str]], q) -> None:
@@ -67,7 +67,8 @@ def run_parallel(rep, batches: list[tuple[TrainConfig, str, str]], jobs: int) ->
         groups = split_seeds(cfg.trial_seeds, n_jobs)
         expected.append(len(groups))
         for j, group in enumerate(groups):
-            work[j].append((idx, dataclasses.replace(cfg, seeds=group, seed=group[0]), base_dir, label))
+            # one process per job already: its share trains batched in it (no worker processes of its own)
+            work[j].append((idx, dataclasses.replace(cfg, seeds=group, seed=group[0], workers=1), base_dir, label))
     n_iter = [planned_iterations(cfg) for cfg, _, _ in batches]
 
     ctx = mp.get_context("spawn")  # a clean interpreter per job (no forked torch / rich state)

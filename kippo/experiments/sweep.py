@@ -35,10 +35,12 @@ import logging
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Annotated, Literal, Optional
+from typing import Annotated, Optional
 
 import tyro
 
+from kippo.algorithms import KoopmanAlgoName, baseline_of
+from kippo.atomic import write_json
 from kippo.experiments.runner import (CONTROLLED, ExperimentError, check_overrides, make_config,
                                       overrides_from_argv)
 from kippo.experiments.space import load_space, sample, trial_id
@@ -62,7 +64,7 @@ class SweepConfig:
     """seed of the trial sampler (deterministic: the same seed samples the same trials)"""
     space: Optional[str] = None
     """search space as a JSON / YAML file (default: thesis Table 4.8)"""
-    algo: Literal["kippo", "kirpo"] = "kippo"
+    algo: KoopmanAlgoName = "kippo"
     baseline: bool = True
     """also train the baseline (ppo; rpo for kirpo) on each env with the same seeds and steps"""
     steps: Optional[int] = None
@@ -154,10 +156,7 @@ def _read_json(path: str):
 
 
 def _write_json(path: str, obj) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True)
-    os.replace(tmp, path)
+    write_json(path, obj)
 
 
 def plan_trials(cfg: SweepConfig, sweep_dir: str) -> tuple[dict, list[dict]]:
@@ -174,7 +173,7 @@ def plan_trials(cfg: SweepConfig, sweep_dir: str) -> tuple[dict, list[dict]]:
     check_overrides(cfg.overrides, "sweep", CONTROLLED | set(space),
                     {k: "a hyperparameter of the search space (set it there)" for k in space})
     probe_envs(cfg.envs)
-    baseline_algo = "rpo" if cfg.algo == "kirpo" else "ppo"
+    baseline_algo = baseline_of(cfg.algo)
     spec = {"algo": cfg.algo, "baseline_algo": baseline_algo, "seeds": [int(s) for s in cfg.seeds],
             "steps": cfg.steps, "overrides": _jsonable(cfg.overrides), "space": space, "seed": cfg.seed,
             "envs": list(dict.fromkeys(cfg.envs)), "sweep_dir": sweep_dir, "param_names": list(space)}

@@ -10,9 +10,9 @@ import math
 import os
 from typing import Optional
 
+from kippo.algorithms import label as method_name
+from kippo.atomic import atomic_open
 from kippo.experiments.runner import BatchResult, pct_diff
-
-METHOD_NAMES = {"ppo": "PPO", "rpo": "RPO", "kippo": "KIPPO", "kirpo": "KIRPO"}
 
 SUMMARY_FIELDS = ["env", "method", "setting", "algo", "latent_dim", "horizon", "hidden_layers", "hidden_size",
                   "w_rec", "w_pred_latent", "w_pred_state", "final_ewma_mean", "final_ewma_std", "cte_mean",
@@ -26,7 +26,7 @@ def summary_row(res: BatchResult, setting: str, baseline: Optional[BatchResult])
     cm, cs = res.cte
     koop = cfg.uses_koopman
     row = {
-        "env": res.env_id, "method": METHOD_NAMES.get(cfg.algo, cfg.algo),
+        "env": res.env_id, "method": method_name(cfg.algo),
         "setting": setting or (f"latent={cfg.latent_dim} H={cfg.horizon}" if koop else ""), "algo": cfg.algo,
         "latent_dim": cfg.latent_dim if koop else "", "horizon": cfg.horizon if koop else "",
         "hidden_layers": cfg.hidden_layers if koop else "", "hidden_size": cfg.hidden_size if koop else "",
@@ -44,13 +44,11 @@ def summary_row(res: BatchResult, setting: str, baseline: Optional[BatchResult])
 
 
 def write_csv(rows: list[dict], path: str, fields: list[str]) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w", newline="") as f:
+    with atomic_open(path, newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         w.writeheader()
         for r in rows:
             w.writerow({k: _csv(r.get(k, "")) for k in fields})
-    os.replace(tmp, path)
 
 
 def _csv(v):
@@ -99,8 +97,8 @@ def markdown(header: list[str], rows: list[list[str]]) -> str:
 def compare_markdown(rows: list[dict], algos: list[str]) -> str:
     """Table 4.3: per environment the baseline's mean/std, then per method mean/std and the %
     difference of both to the baseline (the first algo)."""
-    base = METHOD_NAMES.get(algos[0], algos[0])
-    others = [METHOD_NAMES.get(a, a) for a in algos[1:]]
+    base = method_name(algos[0])
+    others = [method_name(a) for a in algos[1:]]
     header = ["Environment", f"{base} Mean", f"{base} Std."]
     for o in others:
         header += [f"{o} Mean", f"{o} Std.", f"{o} % Diff. Mean", f"{o} % Diff. Std."]
