@@ -4,10 +4,10 @@ the one definition) for the learned model and the baselines, on the same held-ou
 (koopman_tools.windows), every model through the one predictor interface
 (koopman_tools.predictors).
 
-Precision floor: observations are float32, so an error below their float32 resolution (the mean
-spacing of float32 numbers at the true values) is round-off, not skill. e(k) at or below the
-floor is reported as such, and rankings compare errors clipped at the floor, so two models that
-are both exact to float32 tie instead of one "winning" on noise.
+Precision floor: observations are float32, so an error at their float32 resolution (the mean
+spacing of float32 numbers at the true values, up to FLOOR_TIE of them) is round-off, not skill.
+Such e(k) are reported as such, and rankings compare errors clipped at the floor, so two models
+that are both exact to float32 tie instead of one "winning" on noise.
 """
 
 from __future__ import annotations
@@ -23,8 +23,10 @@ from koopman_tools.predictors import DEFAULT_BASELINES, LEARNED, PREDICTORS, fit
 from koopman_tools.trajectories import Trajectories
 from koopman_tools.windows import Windows, make_windows, split_episodes
 
-FLOOR_TIE = 1.05
-"""Models whose floor-clipped CTE is within this factor of the floor's own CTE are tied at it."""
+FLOOR_TIE = 4.0
+"""Models whose floor-clipped CTE is within this factor of the floor's own CTE are tied at it: a
+model exact but for the float32 rounding of its inputs and targets still misses by one or two
+spacings per step, so 4 spacings is round-off, while 10 is not."""
 
 
 def float32_floor(states: np.ndarray, mask: np.ndarray) -> np.ndarray:

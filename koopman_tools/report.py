@@ -20,7 +20,7 @@ from koopman_tools.control import BaselineLQRController, NotStabilisableError, l
 from koopman_tools.figures import plot_control, plot_pca
 from koopman_tools.loading import NoLatentModelError, load
 from koopman_tools.modes import RESIDUAL_TOL, latent_modes, linear_modes, match_modes
-from koopman_tools.prediction import evaluate_predictions, plot_errors
+from koopman_tools.prediction import FLOOR_TIE, evaluate_predictions, plot_errors
 from koopman_tools.predictors import BASELINES, DEFAULT_BASELINES, LEARNED, NEEDS_PYKOOPMAN, _pykoopman
 from koopman_tools.spectrum import plot_spectrum, spectrum
 from koopman_tools.trajectories import collect
@@ -364,8 +364,8 @@ def _write_html(path: str, s: dict, files: dict) -> None:
               f"split of them), everything scored on the windows of episodes {_fmt(pr['test_episodes'])} (normalised "
               "observations, applied actions; windows never cross an episode end). e(k) = mean |x̂_k − x_k|; CTE(H) "
               "from kippo.metrics (thesis Eq. 4.2). The float32 floor row is the error of a prediction one float32 "
-              "spacing off at every true value: numbers at or below it are round-off and are marked ≤ floor; "
-              "rankings clip at it.</p>",
+              f"spacing off at every true value: numbers within {FLOOR_TIE:g}× of it are round-off and are marked "
+              "'at floor'; rankings clip at it and tie the models there.</p>",
               "".join(f"<p class=warn>{_fmt(n)}</p>" for n in pr["notes"]),
               _img(files.get("errors_png"), "prediction errors")]
     H = len(pr["horizons"])
@@ -376,7 +376,7 @@ def _write_html(path: str, s: dict, files: dict) -> None:
             return txt
         hh = int(c[c.index("(") + 1:-1])
         f_ = floor[hh - 1] if c.startswith("e(") else s["prediction"]["float32_floor_cte"][hh - 1]
-        return txt + " (≤ floor)" if f_ is not None and math.isfinite(v) and v <= 1.05 * f_ else txt
+        return txt + " (at floor)" if f_ is not None and math.isfinite(v) and v <= FLOOR_TIE * f_ else txt
     table = {k: v for k, v in pr["table"].items() if not k.endswith("(latent space)")}
     parts.append("<div id=prediction-table></div>" + _table(table, "model", cell=pcell))
     lat = {k: v for k, v in pr["table"].items() if k.endswith("(latent space)")}

@@ -15,6 +15,7 @@ from typing import Optional
 
 import numpy as np
 
+from koopman_tools.prediction import FLOOR_TIE
 from koopman_tools.predictors import LEARNED
 
 FIG_SPECTRUM = "spectrum.png"
@@ -138,7 +139,7 @@ def prediction_verdicts(pred) -> list[Verdict]:
     at_floor = [n for n in pred.step_error if np.isfinite(cte[n]) and pred.at_floor(n)]
     if at_floor:
         out.append(Verdict("prediction", f"{', '.join(at_floor)} predict{'s' if len(at_floor) == 1 else ''} the test "
-                           f"windows to float32 resolution (CTE({H}) ≤ {1.05 * floor:.3g}, the floor of the observations' "
+                           f"windows to float32 resolution (CTE({H}) ≤ {FLOOR_TIE:g} × {floor:.3g}, the floor of the observations' "
                            "float32 spacing): their differences are round-off and are not ranked.",
                            [TAB_PREDICTION, FIG_ERRORS], {"at_floor": at_floor, "floor_cte": floor}))
     baselines = [n for n in pred.step_error if n != LEARNED]
