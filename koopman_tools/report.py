@@ -137,6 +137,12 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
     test = pred.test_episodes
     verdicts = []
     with timer("spectrum and modes"):
+        if traj.rows(test).sum() < 2:  # e.g. a lander that crashed at once: no held-out transition pair
+            test = list(range(traj.n_episodes))
+            summary["prediction"]["notes"].append(
+                "the test episodes hold fewer than 2 transitions: the mode evidence uses every episode, the "
+                "training ones included")
+        summary["mode_evidence_episodes"] = test
         dmdc_modes = linear_modes(fitted["dmdc"], traj, test, model.dt, residual_tol=residual_tol)
         summary["dmdc_modes"] = dmdc_modes.to_dict()
         try:
@@ -329,7 +335,10 @@ def _write_html(path: str, s: dict, files: dict) -> None:
         parts.append(f"<p>Spectral radius {_fmt(sp['spectral_radius'])}; {_fmt(sp['n_outside_unit_circle'])} of "
                      f"{_fmt(len(sp['magnitude']))} eigenvalues outside the unit circle. Each mode's eigenfunction "
                      "ψᵢ(x) = wᵢᴴ φx(x) (wᵢ a left eigenvector of K) is evaluated on the "
-                     f"{_fmt(m['n_transitions'])} held-out transitions (test episodes {_fmt(pr['test_episodes'])}): "
+                     f"{_fmt(m['n_transitions'])} transitions of episodes {_fmt(s['mode_evidence_episodes'])} "
+                     + ("(the held-out test episodes): " if list(s["mode_evidence_episodes"]) == list(pr["test_episodes"])
+                        else "(every episode: the test episodes were too short): ")
+                     + 
                      "<b>excitation</b> is the share of the latent motion the mode carries, <b>residual ρ</b> = "
                      "‖ψᵢ(x<sub>t+1</sub>) − λᵢ ψᵢ(x<sub>t</sub>) − wᵢᴴ B φu(u<sub>t</sub>)‖ / ‖ψᵢ(x<sub>t</sub>)‖ "
                      "(ResDMD's residual, Colbrook &amp; Townsend 2023). A mode is supported when its excitation is ≥ "
