@@ -78,8 +78,9 @@ def stability_verdicts(spec, modes, dmdc_modes=None, dmdc_radius: Optional[float
     tol = modes.residual_tol
     out.append(Verdict("stability",
                        f"{modes.n_supported} of K's {L} modes are supported by the held-out transitions "
-                       f"(excitation ≥ {modes.min_excitation:g} and residual ρ ≤ {tol:g}); the rest are marked "
-                       "'not supported' and drawn hollow.", [TAB_MODES, FIG_SPECTRUM],
+                       f"(excitation ≥ {modes.min_excitation:g} and residual ρ ≤ {tol:g})"
+                       + ("; the rest are marked 'not supported' and drawn hollow." if modes.n_supported < L else "."),
+                       [TAB_MODES, FIG_SPECTRUM],
                        {"n_supported": modes.n_supported, "n_modes": L, "residual_tol": tol}))
     missed = missed_unstable_modes(modes, dmdc_modes)
     if missed:
