@@ -242,3 +242,62 @@ def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: tor
     else:
         _mlp_backward(model.encoder, enc_acts, d_y0, False)
     return KoopmanTerms(rec, pred_latent, pred_state, y0)
+
+
+@torch.no_grad()
+def ppo_loss_backward(ac: ActorCritic, x: torch.Tensor, actions: torch.Tensor, old_logprob: torch.Tensor,
+                      advantages: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor, *, clip_coef: float,
+                      ent_coef: float, vf_coef: float, norm_adv: bool = True, clip_vloss: bool = True,
+                      rpo_noise: Optional[torch.Tensor] = None) -> PPOTerms:
+    """`ppo_loss` and the gradient of its total (pg - ent_coef entropy + vf_coef v_loss, summed
+    over trials) added to the actor-critic's parameters' .grad, written by hand for the same
+    reason as `koopman_losses_backward` (the minibatch is 64 rows of 64-wide layers: autograd's
+    bookkeeping was most of the cost). Where autograd's subgradient has a choice it is followed:
+    torch.max splits the gradient evenly on ties, torch.clamp passes it strictly inside (min, max)."""
+    S, M, _ = x.shape
+    mean, actor_acts = _mlp_forward(ac.actor_mean, x)
+    if rpo_noise is not None:
+        mean = mean + rpo_noise
+    logstd = ac.actor_logstd.expand_as(mean)
+    newlogprob = ac.log_prob(actions, mean, logstd)
+    entropy = ac.entropy(logstd)
+    value_out, critic_acts = _mlp_forward(ac.critic, x)
+    newvalue = value_out.squeeze(-1)
+    logratio = newlogprob - old_logprob
+    ratio = logratio.exp()
+    old_approx_kl = (-logratio).mean(1)
+    approx_kl = ((ratio - 1) - logratio).mean(1)
+    clipfrac = ((ratio - 1.0).abs() > clip_coef).float().mean(1)
+    if norm_adv:
+        advantages = (advantages - advantages.mean(1, keepdim=True)) / (advantages.std(1, keepdim=True) + 1e-8)
+    lo, hi = 1 - clip_coef, 1 + clip_coef
+    pg_loss1 = -advantages * ratio
+    pg_loss2 = -advantages * torch.clamp(ratio, lo, hi)
+    pg_loss = torch.max(pg_loss1, pg_loss2).mean(1)
+    if clip_vloss:
+        v_loss_unclipped = (newvalue - returns) ** 2
+        v_clipped = old_values + torch.clamp(newvalue - old_values, -clip_coef, clip_coef)
+        v_loss_clipped = (v_clipped - returns) ** 2
+        v_loss = 0.5 * torch.max(v_loss_unclipped, v_loss_clipped).mean(1)
+    else:
+        v_loss = 0.5 * ((newvalue - returns) ** 2).mean(1)
+    # ---- backward ----
+    first = lambda a, b: torch.where(a > b, 1.0, torch.where(a == b, 0.5, 0.0))  # torch.max's share to a
+    inside = lambda t, a, b: ((t > a) & (t < b)).float()  # torch.clamp passes the gradient strictly inside
+    w1 = first(pg_loss1, pg_loss2)
+    d_ratio = (-advantages / M) * (w1 + (1 - w1) * inside(ratio, lo, hi))
+    d_logprob = d_ratio * ratio  # [S, M]: d/d newlogprob (= d/d logratio)
+    diff = actions - mean
+    var = torch.exp(2 * logstd)
+    d_mean = d_logprob.unsqueeze(-1) * diff / var  # [S, M, A]
+    d_logstd = (d_logprob.unsqueeze(-1) * (diff * diff / var - 1.0)).sum(1, keepdim=True) - ent_coef  # [S, 1, A]
+    if clip_vloss:
+        w1 = first(v_loss_unclipped, v_loss_clipped)
+        d_value = (vf_coef / M) * (w1 * (newvalue - returns) + (1 - w1) * (v_clipped - returns)
+                                   * inside(newvalue - old_values, -clip_coef, clip_coef))
+    else:
+        d_value = (vf_coef / M) * (newvalue - returns)
+    ac.actor_logstd.grad.add_(d_logstd)
+    _mlp_backward(ac.actor_mean, actor_acts, d_mean, False)
+    _mlp_backward(ac.critic, critic_acts, d_value.unsqueeze(-1), False)
+    return PPOTerms(pg_loss, v_loss, entropy.mean(1), old_approx_kl, approx_kl, clipfrac)

@@ -29,7 +29,7 @@ from kippo.atomic import write_json
 from kippo.config import ConfigError, TrainConfig
 from kippo.envs import check_env_id, control_dt
 from kippo.inference import NumpyPolicy, draw_action_noise
-from kippo.losses import koopman_losses_backward, ppo_loss
+from kippo.losses import koopman_losses_backward, ppo_loss_backward
 from kippo.metrics import RunWriter, cte, explained_variance, step_errors
 from kippo.rollout import RolloutStorage, build_windows, compute_gae
 from kippo.state import TrainState, build_state
@@ -283,15 +283,15 @@ def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, r
             for start in range(0, T, M):
                 mb = perm[:, start:start + M]  # [S, M]
                 x_mb = rep.next_features(mb) if rep is not None else obs[ar_(S, dev), mb]
-                pt = ppo_loss(state.ac, x_mb, *(b[ar_(S, dev), mb] for b in (actions, logprobs, adv, rets, values)),
-                              clip_coef=cfg.clip_coef, norm_adv=cfg.norm_adv, clip_vloss=cfg.clip_vloss,
-                              rpo_noise=rpo[:, epoch, start:start + M] if rpo is not None else None)
-                state.opt_ac.zero_grad()
-                pt.total(cfg.ent_coef, cfg.vf_coef).sum().backward()  # [S] -> the actor-critic's gradients
+                state.opt_ac.zero_grad()  # the loss and its gradients, written into opt_ac's buffer
+                pt = ppo_loss_backward(state.ac, x_mb, *(b[ar_(S, dev), mb] for b in (actions, logprobs, adv, rets,
+                                                                                      values)),
+                                       clip_coef=cfg.clip_coef, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
+                                       norm_adv=cfg.norm_adv, clip_vloss=cfg.clip_vloss,
+                                       rpo_noise=rpo[:, epoch, start:start + M] if rpo is not None else None)
                 state.opt_ac.clip_grad_norm_per_trial_(cfg.max_grad_norm)
                 state.opt_ac.step()
-                with torch.no_grad():
-                    sums += torch.stack([pt.clipfrac, pt.pg_loss.detach(), pt.v_loss.detach()])
+                sums += torch.stack([pt.clipfrac, pt.pg_loss, pt.v_loss])
                 n_mb += 1
             if cfg.target_kl is not None and float(pt.approx_kl[0]) > cfg.target_kl:
                 break  # as CleanRL: the policy moved far enough this iteration (one trial, S == 1)

@@ -264,3 +264,45 @@ def test_hand_written_koopman_gradients_equal_autograd(hidden_layers, horizon, w
         expected = p_ref.grad if p_ref.grad is not None else torch.zeros_like(p)  # unused: no gradient
         torch.testing.assert_close(p.grad, expected, rtol=1e-4, atol=1e-6, msg=name)
     assert float(ours.encoder.layers[0].weight.grad.abs().max()) > 0
+
+
+@pytest.mark.parametrize("norm_adv, clip_vloss, rpo, ent_coef", [
+    (True, True, False, 0.0), (False, True, True, 0.01), (True, False, False, 0.0), (False, False, True, 0.1)])
+def test_hand_written_ppo_gradients_equal_autograd(norm_adv, clip_vloss, rpo, ent_coef):
+    """ppo_loss_backward's terms equal ppo_loss', and its gradients equal autograd's, with ratios
+    and values on both sides of the clip range (and exactly at the clip's edge)."""
+    from kippo.losses import ppo_loss_backward
+
+    S, M, d, A = 2, 16, 5, 3
+    ref = ActorCritic(S, d, A, trial_generators([5, 6]))
+    ours = ActorCritic(S, d, A)
+    ours.load_state_dict(ref.state_dict())
+    with torch.no_grad():
+        for m in (ref, ours):
+            m.actor_logstd.copy_(torch.tensor([-0.3, 0.1, 0.4]).expand_as(m.actor_logstd))
+            for layer in m.actor_mean.layers:  # CleanRL's 0.01 head gain makes ratios ~1: spread them
+                layer.weight.mul_(3.0)
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(S, M, d, generator=g)
+    actions = torch.randn(S, M, A, generator=g)
+    with torch.no_grad():
+        mean, logstd = ref.dist_params(x)
+        lp = ref.log_prob(actions, mean, logstd)
+        v = ref.get_value(x)
+    old_lp = lp + 0.4 * torch.randn(S, M, generator=g)  # ratios from ~0.5 to ~2: clipped and not
+    old_lp[0, 0] = lp[0, 0] - torch.log(torch.tensor(1.2))  # a ratio on the clip's edge (up to rounding)
+    adv = torch.randn(S, M, generator=g) + 0.3
+    rets = v + torch.randn(S, M, generator=g)
+    old_v = v + 0.3 * torch.randn(S, M, generator=g)
+    noise = 0.5 * torch.rand(S, M, A, generator=g) - 0.25 if rpo else None
+    kw = dict(clip_coef=0.2, norm_adv=norm_adv, clip_vloss=clip_vloss, rpo_noise=noise)
+    t_ref = ppo_loss(ref, x, actions, old_lp, adv, rets, old_v, **kw)
+    t_ref.total(ent_coef, 0.5).sum().backward()
+    for p in ours.parameters():
+        p.grad = torch.zeros_like(p)
+    t_ours = ppo_loss_backward(ours, x, actions, old_lp, adv, rets, old_v, ent_coef=ent_coef, vf_coef=0.5, **kw)
+    assert 0.0 < float(t_ref.clipfrac.mean()) < 1.0
+    for name in ("pg_loss", "v_loss", "entropy", "old_approx_kl", "approx_kl", "clipfrac"):
+        torch.testing.assert_close(getattr(t_ours, name), getattr(t_ref, name).detach(), rtol=1e-5, atol=1e-6)
+    for (name, p_ref), p in zip(ref.named_parameters(), ours.parameters()):
+        torch.testing.assert_close(p.grad, p_ref.grad, rtol=1e-4, atol=1e-6, msg=lambda m: f"{name}: {m}")
