@@ -36,21 +36,36 @@ def _train(argv: list[str]) -> int:
 
 
 def _print_summary(results) -> None:
+    """The table, then the full checkpoint paths (never cut to the terminal's width) and the
+    commands a user runs next on them."""
+    import shlex
+
     from rich.console import Console
     from rich.table import Table
 
     table = Table(title="kippo train: summary")
-    for col in ("seed", "steps", "episodes", "final EWMA", "CTE", "SPS", "wall s", "checkpoint"):
+    for col in ("seed", "steps", "episodes", "final EWMA", "CTE", "SPS", "wall s"):
         table.add_column(col)
     for r in results:
         table.add_row(str(r.seed), str(r.global_step), str(r.episodes),
                       "-" if r.final_ewma is None else f"{r.final_ewma:.2f}",
-                      "-" if r.cte is None else f"{r.cte:.4f}", f"{r.sps:.0f}", f"{r.wall_s:.0f}", r.checkpoint)
+                      "-" if r.cte is None else f"{r.cte:.4f}", f"{r.sps:.0f}", f"{r.wall_s:.0f}")
     console = Console()
     console.print(table)
+    import os
+
+    dirs = [os.path.abspath(r.run_dir) for r in results]
+    print("checkpoints:")
+    for r in results:
+        print(f"  seed {r.seed}: {os.path.abspath(r.checkpoint)}")
     if any(r.interrupted for r in results):
-        console.print("[yellow]interrupted: checkpoint saved at the last completed iteration; "
-                      f"continue with: kippo train --resume {' '.join(r.run_dir for r in results)}")
+        print("interrupted: checkpoints saved at the last completed iteration; continue with:\n"
+              f"  kippo train --resume {' '.join(shlex.quote(d) for d in dirs)}")
+    first = shlex.quote(dirs[0])
+    print("next:\n"
+          f"  kippo eval {first} --episodes 10\n"
+          f"  kippo inspect {first}\n"
+          f"  kippo view {first}")
 
 
 def _eval(argv: list[str]) -> int:
@@ -75,11 +90,34 @@ def _experiment_commands() -> dict:
     return COMMANDS
 
 
+# Warnings a user of the command line cannot act on (the library API leaves warnings alone):
+# (category, module regex, message regex)
+THIRD_PARTY_NOISE = (
+    (DeprecationWarning, "", ""),  # pkg_resources via pykoopman, gymnasium's "v4 is out of date", swig, ...
+    (UserWarning, r"(pkg_resources|lightning|torch|pydmd|pykoopman|gymnasium|pygame)(\.|$)", ""),
+    (FutureWarning, r"(sklearn|pykoopman|pydmd|torch)(\.|$)", ""),
+)
+
+
+def quiet_third_party_warnings() -> None:
+    """Filter THIRD_PARTY_NOISE, keeping kippo's own warnings. Also for child processes (workers,
+    Ray), through PYTHONWARNINGS (category-level only: that syntax takes no module regex)."""
+    import os
+    import warnings
+
+    import gymnasium  # noqa: F401 - its import puts a DeprecationWarning filter first: import it before ours
+    for category, module, message in THIRD_PARTY_NOISE:
+        warnings.filterwarnings("ignore", message=message, category=category, module=module)
+    warnings.filterwarnings("default", module=r"kippo|koopman_tools|viz")
+    os.environ.setdefault("PYTHONWARNINGS", "ignore::DeprecationWarning")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(USAGE)
         return 0
+    quiet_third_party_warnings()
     cmd, rest = argv[0], argv[1:]
     handlers = {"train": _train, "eval": _eval, "bench": _bench}
     handlers.update(_experiment_commands())

@@ -5,8 +5,10 @@ facts live."""
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
-from typing import Optional
+from dataclasses import dataclass
+from typing import Annotated, Optional
+
+import tyro
 
 from kippo.algorithms import ALGO_NAMES, ALGORITHMS, AlgoName
 
@@ -39,7 +41,7 @@ class TrainConfig:
     seed: int = 1
     """seed of a single run (ignored when --seeds is given)"""
     seeds: Optional[list[int]] = None
-    """train several trials (one per seed) in one process, batched; one run directory each"""
+    """train several trials (one per seed) at once, on every core (see --workers); one run directory each"""
     total_timesteps: Optional[int] = None
     """environment steps per trial (default 1,000,000; with --resume: the saved run's)"""
     device: str = "cpu"
@@ -62,20 +64,31 @@ class TrainConfig:
     """processes to split --seeds over (default: one per CPU core, at most one per seed); each
     trains its share batched. The numbers of a seed do not depend on it"""
 
-    # ---- PPO (CleanRL ppo_continuous_action.py defaults; thesis Table 4.2) ----
+    # PPO: CleanRL ppo_continuous_action.py's defaults (thesis Table 4.2)
     learning_rate: float = 3e-4
+    """Adam learning rate of the actor-critic (PPO, CleanRL)"""
     num_steps: int = 2048
     """steps per rollout per trial"""
     anneal_lr: bool = True
+    """anneal the learning rates linearly to 0 over the run"""
     gamma: float = 0.99
+    """discount factor"""
     gae_lambda: float = 0.95
+    """GAE lambda"""
     num_minibatches: int = 32
+    """minibatches per epoch (must divide --num-steps)"""
     update_epochs: int = 10
+    """epochs over each rollout"""
     norm_adv: bool = True
+    """normalise the advantages per minibatch"""
     clip_coef: float = 0.2
+    """PPO's ratio clip (and the value clip)"""
     clip_vloss: bool = True
+    """clip the value loss as CleanRL does"""
     ent_coef: float = 0.0
+    """entropy bonus coefficient"""
     vf_coef: float = 0.5
+    """value loss coefficient"""
     max_grad_norm: float = 0.5
     """gradient-norm clip of the actor-critic (as CleanRL)"""
     target_kl: Optional[float] = None
@@ -84,7 +97,7 @@ class TrainConfig:
     rpo_alpha: float = 0.5
     """RPO: the action mean is perturbed by U(-alpha, alpha) in the update (rpo / kirpo only)"""
 
-    # ---- KIPPO representation (thesis Ch. 3; Table 4.4) ----
+    # KIPPO's representation (thesis Ch. 3; Table 4.4)
     latent_dim: Optional[int] = None
     """latent dimension (default: per-environment, Tables 4.5/4.6; generic 48)"""
     latent_action_dim: Optional[int] = None
@@ -106,10 +119,10 @@ class TrainConfig:
     koopman_max_grad_norm: float = 0.5
     """gradient-norm clip of the representation, separate from the actor-critic's (<=0: off)"""
 
-    # ---- derived (filled by resolve(); shown in config.json) ----
-    batch_size: int = field(default=0, init=True)
-    minibatch_size: int = field(default=0, init=True)
-    num_iterations: int = field(default=0, init=True)
+    # derived by resolve() from the above: in config.json, not command-line options
+    batch_size: Annotated[int, tyro.conf.Suppress] = 0
+    minibatch_size: Annotated[int, tyro.conf.Suppress] = 0
+    num_iterations: Annotated[int, tyro.conf.Suppress] = 0
 
     @property
     def uses_koopman(self) -> bool:
