@@ -42,8 +42,9 @@ class BenchConfig:
     cleanrl_script: Optional[str] = None
     """a local copy of CleanRL's ppo_continuous_action.py (ported to gymnasium 1.x) to time beside
     kippo's PPO; kippo ships none of CleanRL's code"""
-    against: Optional[str] = None
-    """a git revision (e.g. main, HEAD~3) to measure beside this checkout in the same run"""
+    against: tuple[str, ...] = ()
+    """git revisions (e.g. main, HEAD~3) to measure beside this checkout in the same run, each
+    from a temporary worktree, measurement by measurement"""
 
 
 def env_only(env_id: str, steps: int, mode: str) -> float:
@@ -85,8 +86,12 @@ def _one(env_id: str, algo: str, seeds: int, iterations: int) -> dict:
     of the workers' (each row's sps is its own process's) and the peak RSS this process's plus
     the workers' (each worker counted at the largest worker's peak)."""
     from kippo.config import TrainConfig
-    from kippo.trainer import n_workers, train
-    from kippo.workers import split
+    from kippo.trainer import train
+    try:  # this function also measures older checkouts (bench --against), whose trainer had no workers
+        from kippo.trainer import n_workers
+        from kippo.workers import split
+    except ImportError:
+        n_workers, split = (lambda cfg: 1), None
 
     with tempfile.TemporaryDirectory() as d:
         cfg = TrainConfig(env_id=env_id, algo=algo, total_timesteps=2048 * iterations, run_dir=os.path.join(d, "r"),
@@ -102,7 +107,8 @@ def _one(env_id: str, algo: str, seeds: int, iterations: int) -> dict:
     if workers > 1:  # every worker counted at the largest one's peak; shared pages counted in each
         rss += workers * resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
     return {"sps": sum(med(g[0], "sps") for g in groups), "wall_s": wall, "rollout_s": med(0, "rollout_s"),
-            "update_s": med(0, "update_s"), "peak_rss_mb": rss, "pss_mb": res[0].memory_mb, "workers": workers}
+            "update_s": med(0, "update_s"), "peak_rss_mb": rss, "pss_mb": getattr(res[0], "memory_mb", float("nan")),
+            "workers": workers}
 
 
 def training(env_id: str, algo: str, seeds: int, iterations: int, root: Optional[str] = None) -> dict:
@@ -110,7 +116,9 @@ def training(env_id: str, algo: str, seeds: int, iterations: int, root: Optional
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     if root is not None:  # the other checkout's packages first on the path
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    cmd = [sys.executable, "-m", "kippo.bench", "--one", env_id, algo, str(seeds), str(iterations)]
+    # this file's measuring code, run on the other checkout's packages (PYTHONPATH): every checkout
+    # is measured the same way, whatever its own bench did
+    cmd = [sys.executable, os.path.abspath(__file__), "--one", env_id, algo, str(seeds), str(iterations)]
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=root)
     if out.returncode != 0:
         raise RuntimeError(f"benchmark child failed: {' '.join(cmd)} (in {root or 'this checkout'})\n{out.stderr[-2000:]}")
@@ -219,8 +227,9 @@ def run(cfg: BenchConfig) -> str:
     lines = []
     started = time.strftime("%Y-%m-%d %H:%M")
     with contextlib.ExitStack() as stack:
-        other = stack.enter_context(Worktree(cfg.against)) if cfg.against else None
-        sides = [("this checkout", None)] + ([(f"{other.rev} ({other.sha})", other.path)] if other else [])
+        others = [stack.enter_context(Worktree(rev)) for rev in cfg.against]
+        sides = [("this checkout", None)] + [(o.rev if o.rev == o.sha else f"{o.rev} ({o.sha})", o.path)
+                                             for o in others]
         cleanrl_sps = None
         for env_id in cfg.envs:
             r: dict[str, dict] = {name: {} for name, _ in sides}
@@ -281,10 +290,10 @@ def _env_block(env_id: str, env: dict, r: dict, sides: list, seeds: int) -> list
         ratio["PPO 1 seed / CleanRL's script"] = lambda x: x["ppo_x1"]["sps"] / env["cleanrl"]
     for what, f in ratio.items():
         rows.append(f"| {what} | " + " | ".join(f"{f(r[n]):.2f}x" for n in names) + " |")
-    if len(names) > 1:
-        rows += ["", f"Speed-up of this checkout over {names[1]} (same run):", ""]
-        rows += [", ".join(f"{k.replace('_x', ' x')} {r[names[0]][k]['sps'] / r[names[1]][k]['sps']:.2f}x"
-                           for k in r[names[0]]) + "."]
+    for other in names[1:]:
+        rows += ["", f"Speed-up of this checkout over {other} (same run): "
+                 + ", ".join(f"{k.replace('_x', ' x')} {r[names[0]][k]['sps'] / r[other][k]['sps']:.2f}x"
+                             for k in r[names[0]]) + "."]
     rows += ["", "Memory (MB: PSS summed over the processes at the end / peak RSS summed, shared pages counted in "
              "each process) and where an iteration's time goes (median seconds; rollout = env steps + policy "
              "forward, update = GAE, windows, 10 epochs x 32 minibatches; several seeds: one worker's):", "",
@@ -323,6 +332,8 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
+    if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
+        sys.path.pop(0)  # run as a file (bench --against): kippo's modules are not top-level modules
     if sys.argv[1:2] == ["--one"]:
         env_id, algo, seeds, iterations = sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
         import warnings
