@@ -45,7 +45,6 @@ class TrainState:
     elapsed0: list[float] = field(default_factory=list)  # wall seconds before this process (resume)
     t_start: float = field(default_factory=time.time)
     last_cte: list[Optional[float]] = field(default_factory=list)
-    spare_core: bool = False  # this process has a second core: the representation updates in a thread
 
     @property
     def S(self) -> int:

@@ -72,7 +72,7 @@ def train(cfg: TrainConfig, callback: Optional[Callback] = None) -> list[TrialRe
     workers = n_workers(cfg)
     if workers > 1:
         from kippo.workers import train_on_workers
-        return train_on_workers(cfg, run_dirs, resume, workers, callback, spare_core=cores() >= 2 * workers)
+        return train_on_workers(cfg, run_dirs, resume, workers, callback)
     ckpts = [ckpt_mod.load(p) for p in resume] if resume else None
     return train_group(cfg, run_dirs, ckpts, callback)
 
@@ -136,15 +136,12 @@ def cores() -> int:
 
 
 def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict]] = None,
-                callback: Optional[Callback] = None, spare_core: Optional[bool] = None) -> list[TrialResult]:
-    """Train cfg.trial_seeds batched in this process (cfg resolved; ckpts: resume from these).
-    spare_core: whether this process has a second core for the representation's updates
-    (default: whether the machine has two)."""
+                callback: Optional[Callback] = None) -> list[TrialResult]:
+    """Train cfg.trial_seeds batched in this process (cfg resolved; ckpts: resume from these)."""
     torch.set_num_threads(cfg.torch_threads)
     probe = check_env_id(cfg.env_id)
     state = build_state(cfg, run_dirs, control_dt(probe))
     probe.close()
-    state.spare_core = cores() >= 2 if spare_core is None else spare_core
     if ckpts:
         ckpt_mod.restore(state, ckpts)
     for s, d in enumerate(run_dirs):
@@ -252,12 +249,9 @@ _KM_SUMMED = ("rec_loss", "pred_latent_loss", "pred_state_loss")
 
 def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, returns: np.ndarray) -> UpdateStats:
     """CleanRL's update epochs over shuffled minibatches, per trial, with the representation's
-    losses (thesis Eq. 3.3-3.7) and its own optimiser beside the policy's.
-
-    The representation's updates never depend on the policy's (PPO reads phi_x(x) of each
-    minibatch, with the stop-gradient), so with a spare core they run in a thread of their own
-    (`RepresentationUpdates`), handing each minibatch's phi_x(x) to the policy's loop as it goes:
-    the same ops on the same tensors in the same order, so the same numbers."""
+    losses (thesis Eq. 3.3-3.7) and its own optimiser beside the policy's: on each minibatch the
+    representation steps first and hands PPO its phi_x(x) (computed before its step, with the
+    stop-gradient: PPO never updates the representation)."""
     cfg, km, S, T = state.cfg, state.km, state.S, state.cfg.num_steps
     dev = state.device
     t = lambda a: torch.from_numpy(a).to(dev)
@@ -267,38 +261,31 @@ def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, r
     if cfg.uses_rpo:  # [S, epochs, T, A]: one draw per trial per iteration
         rpo = torch.stack([torch.empty(cfg.update_epochs, T, state.envs.act_dim).uniform_(
             -cfg.rpo_alpha, cfg.rpo_alpha, generator=g) for g in state.gens]).to(dev)
-    draw = lambda: torch.from_numpy(np.stack([r.permutation(T) for r in state.np_rngs])).to(dev)  # [S, T]
-    rep = None
+    windows = None
     if km is not None:  # the representation learns the dynamics of the actions the env executed (clipped)
         windows = build_windows(obs, t(storage.next_obs), t(storage.applied), t(storage.ended), cfg.horizon)
-        threaded = state.spare_core and cfg.target_kl is None  # target_kl decides epoch by epoch
-        perms = [draw() for _ in range(cfg.update_epochs)] if threaded else None
-        rep = RepresentationUpdates(state, windows, perms)
     sums = torch.zeros(len(_PPO_SUMMED), S, device=dev)
+    km_sums = torch.zeros(len(_KM_SUMMED), S, device=dev)
     n_mb = 0
     M = cfg.minibatch_size
-    try:
-        for epoch in range(cfg.update_epochs):
-            perm = rep.perms[epoch] if rep is not None and rep.perms is not None else draw()
-            for start in range(0, T, M):
-                mb = perm[:, start:start + M]  # [S, M]
-                x_mb = rep.next_features(mb) if rep is not None else obs[ar_(S, dev), mb]
-                state.opt_ac.zero_grad()  # the loss and its gradients, written into opt_ac's buffer
-                pt = ppo_loss_backward(state.ac, x_mb, *(b[ar_(S, dev), mb] for b in (actions, logprobs, adv, rets,
-                                                                                      values)),
-                                       clip_coef=cfg.clip_coef, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
-                                       norm_adv=cfg.norm_adv, clip_vloss=cfg.clip_vloss,
-                                       rpo_noise=rpo[:, epoch, start:start + M] if rpo is not None else None)
-                state.opt_ac.clip_grad_norm_per_trial_(cfg.max_grad_norm)
-                state.opt_ac.step()
-                sums += torch.stack([pt.clipfrac, pt.pg_loss, pt.v_loss])
-                n_mb += 1
-            if cfg.target_kl is not None and float(pt.approx_kl[0]) > cfg.target_kl:
-                break  # as CleanRL: the policy moved far enough this iteration (one trial, S == 1)
-        km_sums = rep.finish() if rep is not None else np.full((len(_KM_SUMMED), S), np.nan)
-    finally:
-        if rep is not None:
-            rep.stop()
+    for epoch in range(cfg.update_epochs):
+        perm = torch.from_numpy(np.stack([r.permutation(T) for r in state.np_rngs])).to(dev)  # [S, T]
+        for start in range(0, T, M):
+            mb = perm[:, start:start + M]  # [S, M]
+            x_mb = representation_step(state, windows, mb, km_sums) if km is not None else obs[ar_(S, dev), mb]
+            state.opt_ac.zero_grad()  # the loss and its gradients, written into opt_ac's buffer
+            pt = ppo_loss_backward(state.ac, x_mb, *(b[ar_(S, dev), mb] for b in (actions, logprobs, adv, rets,
+                                                                                  values)),
+                                   clip_coef=cfg.clip_coef, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
+                                   norm_adv=cfg.norm_adv, clip_vloss=cfg.clip_vloss,
+                                   rpo_noise=rpo[:, epoch, start:start + M] if rpo is not None else None)
+            state.opt_ac.clip_grad_norm_per_trial_(cfg.max_grad_norm)
+            state.opt_ac.step()
+            sums += torch.stack([pt.clipfrac, pt.pg_loss, pt.v_loss])
+            n_mb += 1
+        if cfg.target_kl is not None and float(pt.approx_kl[0]) > cfg.target_kl:
+            break  # as CleanRL: the policy moved far enough this iteration (one trial, S == 1)
+    km_sums = km_sums.cpu().numpy() if km is not None else np.full((len(_KM_SUMMED), S), np.nan)
     means = {k: v / n_mb for k, v in zip(_PPO_SUMMED + _KM_SUMMED, np.concatenate([sums.cpu().numpy(), km_sums]))}
     bad = [(k, s) for k in ("pg_loss", "value_loss", *(_KM_SUMMED if km is not None else ())) for s in range(S)
            if not np.isfinite(means[k][s])]
@@ -317,71 +304,21 @@ def ar_(S: int, device) -> torch.Tensor:
     return torch.arange(S, device=device)[:, None]
 
 
-class RepresentationUpdates:
-    """The representation's minibatch updates (losses, hand-written gradients, clip, Adam) in the
-    order the policy's loop visits the minibatches, giving it each minibatch's phi_x(x).
-
-    With `perms` (all epochs' shuffles, drawn up front) they run in a thread on the spare core
-    and the policy's loop takes the features as they come; without, each runs when asked.
-    torch releases the GIL inside its ops, so the two loops overlap."""
-
-    def __init__(self, state: TrainState, windows, perms: Optional[list[torch.Tensor]]):
-        self.state, self.windows, self.perms = state, windows, perms
-        self.sums = torch.zeros(len(_KM_SUMMED), state.S, device=state.device)
-        self.n = 0
-        self.thread = None
-        if perms is not None:
-            import queue
-            import threading
-            self.q: queue.Queue = queue.Queue()
-            self._halt = threading.Event()
-            self.thread = threading.Thread(target=self._run, name="kippo-representation", daemon=True)
-            self.thread.start()
-
-    def step(self, mb: torch.Tensor) -> torch.Tensor:
-        """One minibatch's update; returns phi_x(x_t) of its window starts [S, M, L] (before it)."""
-        st, cfg = self.state, self.state.cfg
-        w_states, w_acts, w_mask = self.windows
-        ar = ar_(st.S, st.device)
-        st.opt_km.zero_grad()
-        kt = koopman_losses_backward(st.km, w_states[ar, mb], w_acts[ar, mb], w_mask[ar, mb],
-                                     cfg.w_rec, cfg.w_pred_latent, cfg.w_pred_state)
-        if cfg.koopman_max_grad_norm > 0:
-            st.opt_km.clip_grad_norm_per_trial_(cfg.koopman_max_grad_norm)
-        st.opt_km.step()
-        self.sums += torch.stack([kt.rec, kt.pred_latent, kt.pred_state])
-        self.n += 1
-        return kt.y0  # no gradient flows back: PPO never updates the representation
-
-    def _run(self) -> None:
-        M = self.state.cfg.minibatch_size
-        try:
-            for perm in self.perms:
-                for start in range(0, perm.shape[1], M):
-                    if self._halt.is_set():
-                        return
-                    self.q.put(self.step(perm[:, start:start + M]))
-        except BaseException as e:  # noqa: BLE001 - raised in the policy's loop
-            self.q.put(e)
-
-    def next_features(self, mb: torch.Tensor) -> torch.Tensor:
-        if self.thread is None:
-            return self.step(mb)
-        item = self.q.get()
-        if isinstance(item, BaseException):
-            raise item
-        return item
-
-    def finish(self) -> np.ndarray:
-        """Wait for the updates to end; the summed terms [3, S] (rec, pred_latent, pred_state)."""
-        if self.thread is not None:
-            self.thread.join()
-        return self.sums.cpu().numpy()
-
-    def stop(self) -> None:
-        if self.thread is not None and self.thread.is_alive():
-            self._halt.set()
-            self.thread.join()
+def representation_step(state: TrainState, windows, mb: torch.Tensor, sums: torch.Tensor) -> torch.Tensor:
+    """One minibatch's representation update (losses with hand-written gradients, per-trial clip,
+    Adam); adds its (rec, pred_latent, pred_state) terms to `sums` [3, S] and returns phi_x(x_t)
+    of the window starts [S, M, L], from before the update."""
+    cfg = state.cfg
+    w_states, w_acts, w_mask = windows
+    ar = ar_(state.S, state.device)
+    state.opt_km.zero_grad()
+    kt = koopman_losses_backward(state.km, w_states[ar, mb], w_acts[ar, mb], w_mask[ar, mb],
+                                 cfg.w_rec, cfg.w_pred_latent, cfg.w_pred_state)
+    if cfg.koopman_max_grad_norm > 0:
+        state.opt_km.clip_grad_norm_per_trial_(cfg.koopman_max_grad_norm)
+    state.opt_km.step()
+    sums += torch.stack([kt.rec, kt.pred_latent, kt.pred_state])
+    return kt.y0
 
 
 def rollout_cte(km, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor) -> list[float]:

@@ -40,7 +40,7 @@ def split(items: list, n: int) -> list[list]:
     return [[items[i] for i in g] for g in idx if len(g)]
 
 
-def _worker(j: int, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]], spare_core: bool, q,
+def _worker(j: int, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]], q,
             acks=None) -> None:
     import warnings
 
@@ -64,7 +64,7 @@ def _worker(j: int, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list
             if acks is not None and acks.get() == "stop":  # in step with the parent's callback
                 raise KeyboardInterrupt
 
-        res = train_group(cfg, run_dirs, ckpts, callback=report, spare_core=spare_core)
+        res = train_group(cfg, run_dirs, ckpts, callback=report)
         q.put(("done", j, res, memory_mb()))
     except KeyboardInterrupt:  # before the loop started: nothing to save
         q.put(("interrupted", j, None))
@@ -79,7 +79,7 @@ def _worker(j: int, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list
 
 
 def train_on_workers(cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]], workers: int,
-                     callback=None, spare_core: bool = False) -> list:
+                     callback=None) -> list:
     """Train cfg.trial_seeds (resolved cfg) on `workers` processes; TrialResults in seed order."""
     from kippo.trainer import Progress, TrialResult
 
@@ -95,7 +95,7 @@ def train_on_workers(cfg: TrainConfig, run_dirs: list[str], resume: Optional[lis
     ctx = mp.get_context("fork" if sys.platform == "linux" else "spawn")
     q = ctx.Queue()
     acks = [ctx.Queue() for _ in jobs] if callback is not None else [None] * len(jobs)
-    procs = [ctx.Process(target=_worker, args=(j, *job, spare_core, q, acks[j]), name=f"kippo-worker{j}")
+    procs = [ctx.Process(target=_worker, args=(j, *job, q, acks[j]), name=f"kippo-worker{j}")
              for j, job in enumerate(jobs)]
     start_it = 0
     if resume:
