@@ -27,6 +27,14 @@ checkpoint from elsewhere cannot run code. Layout (FORMAT_VERSION = 1):
     train_state       {"next_obs" [d] f32, "next_done", "ewma", "episodes", "elapsed_s"}
 
 Files: <run_dir>/checkpoints/latest.pt, written atomically (temp file + rename).
+
+Exports (`kippo export RUN --out FILE`, the agents in kippo/zoo/): the same format without what
+only resuming needs (`optim`, `rng`, `env_state`, `train_state`), plus
+
+    export            {"created", "source" (the run's checkpoint path), "commit" (git, or "")}
+
+Every reader (eval, inspect, view, koopman_tools.load) takes an export; `--resume` refuses one.
+Names: a path, a run directory (-> checkpoints/latest.pt), or `zoo:ENV[/ALGO]` (kippo.zoo).
 """
 
 from __future__ import annotations
@@ -98,7 +106,11 @@ def save(payload: dict, path: str) -> None:
 
 
 def resolve_path(path: str) -> str:
-    """A checkpoint file, or a run directory (-> its checkpoints/latest.pt)."""
+    """A checkpoint file, a run directory (-> its checkpoints/latest.pt) or a shipped agent's
+    name (`zoo:Hopper-v4`, `zoo:Hopper-v4/ppo`)."""
+    from kippo import zoo
+    if zoo.is_name(path):
+        return zoo.resolve(path)
     if os.path.isdir(path):
         p = checkpoint_path(path)
         if not os.path.exists(p):
@@ -134,6 +146,22 @@ def load(path: str, map_location: str = "cpu") -> dict:
         raise CheckpointError(f"{p!r} has checkpoint format version {v}; this kippo reads version "
                               f"{FORMAT_VERSION}. Use the kippo version that wrote it, or retrain.")
     return ckpt
+
+
+# ---- exports: what reading needs, not resuming -------------------------------------------------
+
+RESUME_ONLY = ("optim", "rng", "env_state", "train_state")
+
+
+def export(ckpt: dict, source: str = "", commit: str = "") -> dict:
+    """The checkpoint without its resume-only parts (a few hundred kB instead of ~1 MB)."""
+    out = {k: v for k, v in ckpt.items() if k not in RESUME_ONLY}
+    out["export"] = {"created": now(), "source": source, "commit": commit}
+    return out
+
+
+def is_export(ckpt: dict) -> bool:
+    return "export" in ckpt
 
 
 # ---- TrainState <-> checkpoints: one pair, the same keys both ways ---------------------------

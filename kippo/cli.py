@@ -3,14 +3,22 @@ config with tyro and calls a function a notebook could call too."""
 
 from __future__ import annotations
 
+import os
 import sys
+from dataclasses import dataclass
 from importlib.metadata import entry_points
+
+import tyro
+
+from kippo.config import ConfigError
 
 USAGE = """usage: kippo <command> [options]
 
 commands:
   train     train PPO / RPO / KIPPO (one seed, or several batched with --seeds)
   eval      evaluate a checkpoint with its frozen observation statistics
+  export    a run's checkpoint without its resume-only state (small; read by eval/inspect/view)
+  zoo       list the trained agents that ship with kippo (zoo:ENV[/ALGO] names them)
   inspect   audit a checkpoint's latent dynamics (report.html, summary.json)
   view      watch rollouts and latent dynamics in the browser (viser)
   bench     measure steps per second (writes docs/benchmarks.md)
@@ -24,8 +32,6 @@ commands:
 
 
 def _train(argv: list[str]) -> int:
-    import tyro
-
     from kippo.config import TrainConfig
     from kippo.trainer import train
 
@@ -52,8 +58,6 @@ def _print_summary(results) -> None:
                       "-" if r.cte is None else f"{r.cte:.4f}", f"{r.sps:.0f}", f"{r.wall_s:.0f}")
     console = Console()
     console.print(table)
-    import os
-
     dirs = [os.path.abspath(r.run_dir) for r in results]
     print("checkpoints:")
     for r in results:
@@ -69,14 +73,72 @@ def _print_summary(results) -> None:
 
 
 def _eval(argv: list[str]) -> int:
-    import tyro
-
     from kippo.evaluate import EvalConfig, evaluate
 
     cfg = tyro.cli(EvalConfig, args=argv, prog="kippo eval")
     rets = evaluate(cfg.checkpoint, cfg.episodes, cfg.seed, cfg.stochastic, cfg.device)
     mode = "stochastic" if cfg.stochastic else "deterministic"
     print(f"{cfg.checkpoint}: {len(rets)} episodes ({mode}), return mean {rets.mean():.2f} std {rets.std():.2f}")
+    return 0
+
+
+@dataclass
+class ExportConfig:
+    """Write a run's checkpoint as an export: the weights, statistics and config that eval,
+    inspect, view and koopman_tools.load read, without the optimiser and RNG state (so it cannot
+    be resumed)."""
+
+    run: tyro.conf.Positional[str]
+    """run directory or checkpoint file"""
+    out: str
+    """the export's path (.pt)"""
+
+
+def _export(argv: list[str]) -> int:
+    from kippo import zoo
+
+    cfg = tyro.cli(ExportConfig, args=argv, prog="kippo export")
+    if os.path.isdir(cfg.out):
+        raise ConfigError(f"--out {cfg.out!r} is a directory; give a file name, e.g. {os.path.join(cfg.out, 'agent.pt')}")
+    zoo.export_run(cfg.run, cfg.out)
+    print(f"wrote {os.path.abspath(cfg.out)} ({os.path.getsize(cfg.out) / 1024:.0f} kB)")
+    return 0
+
+
+@dataclass
+class ZooConfig:
+    """List the trained agents that ship with kippo (`kippo view zoo:Hopper-v4`,
+    `koopman_tools.load("zoo:Hopper-v4/ppo")`)."""
+
+    add: tuple[str, ...] = ()
+    """(maintainers) export these run directories into the zoo, evaluate them, update the index"""
+    episodes: int = 10
+    """evaluation episodes per added agent (frozen statistics, deterministic)"""
+
+
+def _zoo(argv: list[str]) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from kippo import zoo
+
+    cfg = tyro.cli(ZooConfig, args=argv, prog="kippo zoo")
+    if cfg.episodes < 1:
+        raise ConfigError(f"--episodes {cfg.episodes}: evaluate at least 1 episode")
+    if cfg.add:
+        zoo.add(list(cfg.add), episodes=cfg.episodes)
+    table = Table(title=f"kippo zoo ({zoo.HERE})")
+    for col in ("name", "steps", "final EWMA", "eval return", "kB", "commit"):
+        table.add_column(col)
+    for a in zoo.index():
+        ev = a["eval"]
+        table.add_row(f"zoo:{a['env']}/{a['algo']}", str(a["steps"]),
+                      "-" if a["final_ewma"] is None else f"{a['final_ewma']:.1f}",
+                      f"{ev['mean']:.1f} ± {ev['std']:.1f} ({ev['episodes']} ep.)", f"{a['bytes'] / 1024:.0f}",
+                      a["commit"])
+    Console().print(table)
+    if not zoo.index():
+        print("no agents ship with this checkout")
     return 0
 
 
@@ -119,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     quiet_third_party_warnings()
     cmd, rest = argv[0], argv[1:]
-    handlers = {"train": _train, "eval": _eval, "bench": _bench}
+    handlers = {"train": _train, "eval": _eval, "export": _export, "zoo": _zoo, "bench": _bench}
     handlers.update(_experiment_commands())
     for ep in entry_points(group="kippo.commands"):  # inspect (koopman_tools), view (viz)
         handlers.setdefault(ep.name, ep)
@@ -127,7 +189,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"kippo: unknown command {cmd!r}\n\n{USAGE}", file=sys.stderr)
         return 2
     from kippo.checkpoint import CheckpointError
-    from kippo.config import ConfigError
     from kippo.envs import EnvError
     from kippo.trainer import DivergenceError
 

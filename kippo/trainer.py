@@ -107,7 +107,12 @@ def _prepare(cfg: TrainConfig) -> tuple[TrainConfig, list[str], Optional[list[st
                                   "or choose another --run-dir")
         return new, run_dirs, None
     paths = [ckpt_mod.resolve_path(d) for d in cfg.resume]
-    saved = [ckpt_mod.load(p)["config"] for p in paths]
+    loaded = [ckpt_mod.load(p) for p in paths]
+    for d, ck in zip(cfg.resume, loaded):
+        if ckpt_mod.is_export(ck):
+            raise ConfigError(f"--resume {d}: an exported checkpoint (no optimiser or RNG state) cannot be resumed; "
+                              "resume the run directory it was exported from, or train anew with its options")
+    saved = [ck["config"] for ck in loaded]
     base = {k: v for k, v in saved[0].items() if k not in _NOT_CONFIG}
     for d, sv in zip(cfg.resume[1:], saved[1:]):
         if {k: v for k, v in sv.items() if k not in _NOT_CONFIG} != base:
