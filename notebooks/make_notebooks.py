@@ -84,21 +84,23 @@ This notebook audits that model with `koopman_tools`, in the order a reviewer wo
 3. **Multi-step prediction**: error vs horizon of the learned model against DMDc / EDMDc baselines.
 4. **Control**: is $(K, B)$ controllable, and does an LQR designed on it balance the real system?
 
-`CHECKPOINT` is the one input: a KIPPO / KIRPO run directory or its `checkpoints/latest.pt` (a PPO
-checkpoint has no latent model to audit). If it does not exist, the notebook first trains a short
-KIPPO run on `InvertedPendulum-v4` there (32k steps: 2-4 minutes on 2 CPU cores; the rest of the
-notebook takes under a minute). `kippo inspect CHECKPOINT --out DIR` writes the same analyses as an
-HTML report; this notebook shows the steps one by one."""),
+`CHECKPOINT` is the one input. By default it is `zoo:InvertedPendulum-v4`, the KIPPO agent that
+ships with kippo (1M steps, seed 1; `kippo zoo` lists the others), so the notebook runs in about a
+minute. Give your own KIPPO / KIRPO run directory or checkpoint file instead (a PPO checkpoint has
+no latent model to audit); a run directory that does not exist yet is first trained there (a short
+KIPPO run on `InvertedPendulum-v4`, `TRAIN_STEPS` steps: 2-4 minutes on 2 CPU cores at 32k).
+`kippo inspect CHECKPOINT --out DIR` writes the same analyses as an HTML report; this notebook shows
+the steps one by one."""),
     ("code", """import os
-CHECKPOINT = os.environ.get("KIPPO_NB_CHECKPOINT", "runs/notebook_audit")
-TRAIN_STEPS = int(os.environ.get("KIPPO_NB_STEPS", "32768"))  # only used to train a missing CHECKPOINT
+CHECKPOINT = os.environ.get("KIPPO_NB_CHECKPOINT", "zoo:InvertedPendulum-v4")
+TRAIN_STEPS = int(os.environ.get("KIPPO_NB_STEPS", "32768"))  # only used to train a missing run directory
 EPISODES = int(os.environ.get("KIPPO_NB_EPISODES", "10"))      # rollouts for the analyses and for control
 H_MAX = int(os.environ.get("KIPPO_NB_H_MAX", "20"))            # longest prediction horizon, in agent steps"""),
     ("code", """%matplotlib inline
 import tempfile
 import warnings
 from IPython.display import Image, display
-from kippo import checkpoint
+from kippo import checkpoint, zoo
 
 import gymnasium  # noqa: F401  (first: importing it installs gymnasium's own warning filters)
 warnings.filterwarnings("ignore", message=".*is out of date.*")  # the -v4 MuJoCo envs have a v5
@@ -106,13 +108,14 @@ warnings.filterwarnings("ignore", message="pkg_resources is deprecated")  # pyko
 figures = tempfile.TemporaryDirectory(prefix="kippo_audit_")  # koopman_tools' plots write PNGs (for kippo inspect)
 FIG_DIR = figures.name  # displayed inline below; removed when the kernel stops
 
-ckpt_file = CHECKPOINT if CHECKPOINT.endswith(".pt") else checkpoint.checkpoint_path(CHECKPOINT)
+if zoo.is_name(CHECKPOINT) or CHECKPOINT.endswith(".pt"):
+    ckpt_file = checkpoint.resolve_path(CHECKPOINT)  # a clear error if there is no such agent or file
+else:
+    ckpt_file = checkpoint.checkpoint_path(CHECKPOINT)
 if not os.path.exists(ckpt_file):
-    if CHECKPOINT.endswith(".pt"):
-        raise FileNotFoundError(f"{CHECKPOINT}: no such checkpoint; give a run directory to train one here")
     from kippo.config import TrainConfig
     from kippo.trainer import train
-    small = TRAIN_STEPS < 2048  # the test suite runs this notebook on a tiny budget
+    small = TRAIN_STEPS < 2048  # a tiny budget, for a quick try
     cfg = TrainConfig(env_id="InvertedPendulum-v4", algo="kippo", total_timesteps=TRAIN_STEPS,
                       run_dir=CHECKPOINT, progress=False,
                       **(dict(num_steps=64, num_minibatches=4, update_epochs=2, hidden_size=32, latent_dim=8,

@@ -79,21 +79,18 @@ def test_quickstart_notebook_runs(tmp_path):
 
 
 def test_audit_notebook_runs_and_prints_the_spectral_radius(tmp_path):
-    """02 with a missing CHECKPOINT trains a tiny run itself, then audits it; the printed spectral
-    radius is exactly koopman_tools' for the same checkpoint."""
+    """02 with its default CHECKPOINT audits the shipped InvertedPendulum KIPPO agent; the printed
+    spectral radius is exactly koopman_tools' for the same checkpoint."""
     import koopman_tools as kt
 
-    run_dir = tmp_path / "audit_run"
     t0 = time.perf_counter()
-    nb = execute("02_audit_latent_dynamics.ipynb", tmp_path, {
-        "KIPPO_NB_CHECKPOINT": str(run_dir), "KIPPO_NB_STEPS": "128", "KIPPO_NB_EPISODES": "3", "KIPPO_NB_H_MAX": "5"})
+    nb = execute("02_audit_latent_dynamics.ipynb", tmp_path, {"KIPPO_NB_EPISODES": "3", "KIPPO_NB_H_MAX": "5"})
     print(f"02_audit_latent_dynamics.ipynb: {time.perf_counter() - t0:.1f} s")
     text = outputs_text(nb)
-    ckpt = run_dir / "checkpoints" / "latest.pt"
-    assert ckpt.exists()
+    assert "zoo/InvertedPendulum-v4__kippo.pt" in text
     found = SPECTRAL_RADIUS_LINE.findall(text)
     assert len(found) == 1, text
-    assert float(found[0]) == kt.spectrum(kt.load(str(ckpt))).spectral_radius
+    assert float(found[0]) == kt.spectrum(kt.load("zoo:InvertedPendulum-v4")).spectral_radius
     assert "controllability rank" in text and ("LQR on (K, B)" in text or "no LQR" in text)
     assert "latent LQR (design=" in text or "not stabilisable" in text
     # spectrum, latent trajectories (matplotlib without plotly), prediction errors, control
