@@ -127,16 +127,18 @@ def _zoo(argv: list[str]) -> int:
         raise ConfigError(f"--episodes {cfg.episodes}: evaluate at least 1 episode")
     if cfg.add:
         zoo.add(list(cfg.add), episodes=cfg.episodes)
-    table = Table(title="kippo zoo: shipped agents (eval: deterministic episodes, frozen statistics)")
+    agents = zoo.index()
+    n = sorted({a["eval"]["episodes"] for a in agents})
+    table = Table(title=f"kippo zoo: shipped agents (EWMA: end of training; eval: {'/'.join(map(str, n))} "
+                  "deterministic episodes, frozen statistics)")
     table.add_column("name", no_wrap=True)  # what the user types next: never cut
-    for col in ("steps", "final EWMA", "eval return", "kB", "commit"):
-        table.add_column(col)
-    for a in zoo.index():
+    for col in ("steps", "EWMA", "eval return", "kB"):
+        table.add_column(col, justify="right", no_wrap=True)
+    for a in agents:
         ev = a["eval"]
-        table.add_row(f"zoo:{a['env']}/{a['algo']}", str(a["steps"]),
+        table.add_row(f"zoo:{a['env']}/{a['algo']}", f"{a['steps']:,}",
                       "-" if a["final_ewma"] is None else f"{a['final_ewma']:.1f}",
-                      f"{ev['mean']:.1f} ± {ev['std']:.1f} / {ev['episodes']}", f"{a['bytes'] / 1024:.0f}",
-                      a["commit"])
+                      f"{ev['mean']:.1f} ± {ev['std']:.1f}", f"{a['bytes'] / 1024:.0f}")
     Console().print(table)
     print(f"files: {zoo.HERE}")
     if not zoo.index():
