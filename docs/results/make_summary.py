@@ -57,7 +57,7 @@ def table() -> str:
         tpm, tps, tkm, tks = (float(tp["final_ewma_mean"]), float(tp["final_ewma_std"]),
                               float(tk["final_ewma_mean"]), float(tk["final_ewma_std"]))
         thesis_cells = (f"{tpm:.1f} ± {tps:.1f} | {tkm:.1f} ± {tks:.1f} | {pct(tkm, tpm)} / {pct(tks, tps)} | "
-                        f"{float(tk["cte_mean"]):.3g}")
+                        f"{float(tk['cte_mean']):.3g}")
         o = ours(env)
         if o is None:
             rows.append(f"| {env} | not yet reproduced | | | | {thesis_cells} | |")
