@@ -35,6 +35,25 @@ only resuming needs (`optim`, `rng`, `env_state`, `train_state`), plus
 
 Every reader (eval, inspect, view, koopman_tools.load) takes an export; `--resume` refuses one.
 Names: a path, a run directory (-> checkpoints/latest.pt), or `zoo:ENV[/ALGO]` (kippo.zoo).
+
+Beside the checkpoint, <run_dir>/latent_history.npz (kippo.latent_history; numpy .npz, read with
+allow_pickle=False): the latent model at every iteration up to the checkpoint's, rewritten
+atomically just before each checkpoint. N records (one per iteration, oldest first), L = the
+latent dimension (0 for PPO / RPO):
+
+    format            "kippo-latent-history" (0-d str array)
+    format_version    1
+    iteration         [N] int64
+    global_step       [N] int64
+    eigenvalues       [N, L] complex64: K's eigenvalues, sorted by |lambda| descending, then Im
+                      descending (as koopman_tools.spectrum); not tracked across records
+    spectral_radius   [N] float64 (NaN without a latent model)
+    unstable          [N] int64: eigenvalues with |lambda| > 1 + 1e-9
+    cte               [N] float64: the iteration's CTE (NaN without a latent model)
+    ewma              [N] float64: EWMA of the episodic return (NaN before the first episode)
+
+A resume drops the records past the checkpoint's iteration, so no iteration appears twice; a run
+resumed from a checkpoint older than the history starts it at the resumed iteration.
 """
 
 from __future__ import annotations
@@ -120,6 +139,15 @@ def resolve_path(path: str) -> str:
     if not os.path.exists(path):
         raise CheckpointError(f"no such checkpoint or run directory: {path!r}")
     return path
+
+
+def run_dir_of(path: str) -> Optional[str]:
+    """The run directory a checkpoint path (file or run directory) belongs to, or None for a file
+    outside a run's checkpoints/ (where no latent_history.npz is to be found)."""
+    if os.path.isdir(path):
+        return os.path.abspath(path)
+    parent = os.path.dirname(os.path.abspath(path))
+    return os.path.dirname(parent) if os.path.basename(parent) == "checkpoints" else None
 
 
 def load(path: str, map_location: str = "cpu") -> dict:

@@ -73,6 +73,8 @@ TB_TAGS = {
     "explained_variance": "losses/explained_variance", "rec_loss": "koopman/rec_loss",
     "pred_latent_loss": "koopman/pred_latent_loss", "pred_state_loss": "koopman/pred_state_loss",
     "cte": "koopman/cte",
+    # from K's eigenvalues (kippo.latent_history), not in metrics.csv: old runs' columns stay as they are
+    "spectral_radius": "koopman/spectral_radius", "unstable_eigenvalues": "koopman/unstable_eigenvalues",
 }
 
 

@@ -29,6 +29,7 @@ from kippo.atomic import write_json
 from kippo.config import ConfigError, TrainConfig
 from kippo.envs import check_env_id, control_dt
 from kippo.inference import NumpyPolicy, draw_action_noise
+from kippo.latent_history import HistoryWriter
 from kippo.losses import koopman_losses_backward, ppo_loss_backward
 from kippo.metrics import RunWriter, cte, explained_variance, step_errors
 from kippo.rollout import RolloutStorage, build_windows, compute_gae
@@ -153,6 +154,7 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
         os.makedirs(os.path.join(d, "checkpoints"), exist_ok=True)
         write_json(os.path.join(d, "config.json"), ckpt_mod.snapshot_config(state, s))
     writers = [RunWriter(d, cfg.track_tensorboard, resume_iteration=state.iteration) for d in run_dirs]
+    latent = [HistoryWriter(d, resume_iteration=state.iteration) for d in run_dirs]  # latent_history.npz
     storage = RolloutStorage(state.S, cfg.num_steps, state.envs.obs_dim, state.envs.act_dim)
     policy = NumpyPolicy(state.ac, state.km)
     history: list[list[dict]] = [[] for _ in run_dirs]
@@ -174,12 +176,14 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
             timing = {"sps": cfg.num_steps * state.S / (time.time() - t0), "rollout_s": t_rollout,
                       "update_s": time.time() - t0 - t_rollout, "learning_rate": lr}
             rows = metric_rows(state, storage, returns, episodes, stats, timing)
+            Ks = state.km.K.detach().cpu().numpy() if state.km is not None else [None] * state.S
             for s, row in enumerate(rows):
+                row.update(latent[s].record(row, Ks[s]))  # + spectral_radius, unstable_eigenvalues (TensorBoard)
                 history[s].append(row)
                 writers[s].write(row, episodes[s])
             snapshots = [ckpt_mod.snapshot(state, s) for s in range(state.S)]
             if state.iteration % cfg.checkpoint_every == 0 or state.iteration == cfg.num_iterations:
-                save_checkpoints(state, snapshots)
+                save_checkpoints(state, snapshots, latent)
             completed += 1
             if progress is not None:
                 progress.update(state.global_step, rows)
@@ -188,10 +192,10 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
     except KeyboardInterrupt:
         interrupted = True
         if snapshots is not None:
-            save_checkpoints(state, snapshots)  # the last completed iteration: resumes exactly
+            save_checkpoints(state, snapshots, latent)  # the last completed iteration: resumes exactly
     except DivergenceError as e:
         if snapshots is not None:
-            save_checkpoints(state, snapshots)
+            save_checkpoints(state, snapshots, latent)
         kept = ("the checkpoint of the last completed iteration is kept" if snapshots is not None
                 else "no iteration had completed, so there is no checkpoint")
         raise DivergenceError(f"{e}; {kept}. Lower --learning-rate or the loss weights and retry.") from None
@@ -365,8 +369,11 @@ def metric_rows(state: TrainState, storage: RolloutStorage, returns: np.ndarray,
     return rows
 
 
-def save_checkpoints(state: TrainState, snapshots: list[dict]) -> None:
+def save_checkpoints(state: TrainState, snapshots: list[dict], latent: list[HistoryWriter]) -> None:
+    """Each trial's latent history up to the snapshot's iteration, then its checkpoint: a reader
+    that sees a new checkpoint finds the history already reaching it."""
     for s, d in enumerate(state.run_dirs):
+        latent[s].save(snapshots[s]["iteration"])
         ckpt_mod.save(snapshots[s], ckpt_mod.checkpoint_path(d))
 
 

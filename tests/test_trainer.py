@@ -2,6 +2,7 @@
 uninterrupted, batched seeds == separate runs, checkpoints, and clear errors."""
 
 import csv
+import dataclasses
 import os
 
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 import torch
 
 from kippo import checkpoint as ckpt_mod
+from kippo import latent_history
 from kippo.cli import main as cli_main
 from kippo.config import ConfigError
 from kippo.envs import EnvError
@@ -46,6 +48,38 @@ def test_short_kippo_run_on_each_environment(tiny, env_id):
     assert tuple(ck["model"]["koopman"]["K"].shape) == (latent, latent)
 
 
+def test_latent_history_has_every_iteration_and_tensorboard_the_spectrum(tiny):
+    """latent_history.npz: one record per iteration up to the checkpoint, whose K it matches; the
+    CTE and EWMA are metrics.csv's; TensorBoard gets koopman/spectral_radius and
+    koopman/unstable_eigenvalues. A PPO run records no eigenvalues."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    (res,) = train(tiny(total_timesteps=64 * 3, checkpoint_every=2, track_tensorboard=True))
+    h = latent_history.read(res.run_dir)
+    ck = ckpt_mod.load(res.run_dir)
+    assert list(h.iteration) == [1, 2, 3] and list(h.global_step) == [64, 128, 192] and ck["iteration"] == 3
+    lam = np.linalg.eigvals(ck["model"]["koopman"]["K"].double().numpy())
+    assert h.eigenvalues.shape == (3, ck["config"]["latent_dim"]) and h.eigenvalues.dtype == np.complex64
+    np.testing.assert_allclose(np.sort_complex(h.eigenvalues[-1]), np.sort_complex(lam), atol=1e-6)
+    np.testing.assert_allclose(h.spectral_radius[-1], np.abs(lam).max(), rtol=1e-12)
+    assert h.unstable[-1] == int((np.abs(lam) > 1 + 1e-9).sum())
+    assert not np.array_equal(h.eigenvalues[0], h.eigenvalues[-1])  # K learned between the records
+    m = as_floats(rows(res.run_dir))
+    keys = list(rows(res.run_dir)[0])
+    np.testing.assert_array_equal(h.cte, m[:, keys.index("cte")])
+    np.testing.assert_array_equal(h.ewma, m[:, keys.index("ewma_return")])
+    ea = EventAccumulator(os.path.join(res.run_dir, "tb"))
+    ea.Reload()
+    radius = ea.Scalars("koopman/spectral_radius")
+    assert [e.step for e in radius] == [64, 128, 192]
+    np.testing.assert_allclose([e.value for e in radius], h.spectral_radius, rtol=1e-6)
+    assert [e.value for e in ea.Scalars("koopman/unstable_eigenvalues")] == list(h.unstable.astype(float))
+
+    (ppo,) = train(tiny(run_dir=res.run_dir + "_ppo", algo="ppo"))
+    hp = latent_history.read(ppo.run_dir)
+    assert list(hp.iteration) == [1, 2] and hp.eigenvalues.shape == (2, 0) and np.isnan(hp.spectral_radius).all()
+
+
 def test_any_box_action_env_trains_with_generic_defaults(tiny):
     (res,) = train(tiny(env_id="Pendulum-v1"))
     ck = ckpt_mod.load(res.run_dir)
@@ -72,11 +106,20 @@ def test_interrupt_then_resume_equals_uninterrupted(tiny, tmp_path, algo):
     part = train(tiny(run_dir=str(tmp_path / "part"), **kw), callback=stop_after_two)[0]
     assert part.interrupted and ckpt_mod.load(part.run_dir)["iteration"] == 2
     assert len(rows(part.run_dir)) == 2
+    # a crash between the latent history's write and the checkpoint's leaves records past the
+    # checkpoint: give the interrupted run such records (with other values), the resume must drop them
+    h = latent_history.read(full.run_dir)
+    h.ewma[:] = -999.0
+    latent_history.write(part.run_dir, h)
     cfg = tiny(run_dir=None, total_timesteps=None)  # None: the saved run's budget
     cfg.resume = [part.run_dir]
     resumed = train(cfg)[0]
     assert resumed.global_step == 64 * 4
     assert rows(part.run_dir) == rows(full.run_dir)
+    hp, hf = latent_history.read(part.run_dir), latent_history.read(full.run_dir)
+    assert list(hp.iteration) == list(hf.iteration) == [1, 2, 3, 4]
+    for f in dataclasses.fields(hf):
+        np.testing.assert_array_equal(getattr(hp, f.name), getattr(hf, f.name), err_msg=f.name)
 
 
 @pytest.mark.parametrize("algo", ["ppo", "kippo"])
@@ -100,6 +143,12 @@ def test_batched_and_split_seeds_equal_separate_runs_bit_for_bit(tiny, tmp_path,
             for name, t in ka["model"][part].items():
                 assert torch.equal(kb["model"][part][name], t) and torch.equal(kp["model"][part][name], t), name
         assert kb["config"]["seed"] == seed and kb["config"]["seeds"] is None
+        ha, hb, hp = (latent_history.read(r.run_dir) for r in (alone, b, p))  # one history per run dir
+        assert list(ha.iteration) == list(range(1, 11))
+        for f in dataclasses.fields(ha):
+            a = getattr(ha, f.name)
+            np.testing.assert_array_equal(getattr(hb, f.name), a, err_msg=f.name)
+            np.testing.assert_array_equal(getattr(hp, f.name), a, err_msg=f.name)
     assert rows(batched[0].run_dir) != rows(batched[1].run_dir)
 
 
