@@ -109,7 +109,8 @@ def test_interrupt_then_resume_equals_uninterrupted(tiny, tmp_path, algo):
     # a crash between the latent history's write and the checkpoint's leaves records past the
     # checkpoint: give the interrupted run such records (with other values), the resume must drop them
     h = latent_history.read(full.run_dir)
-    h.ewma[:] = -999.0
+    assert list(latent_history.read(part.run_dir).iteration) == [1, 2]
+    h.ewma[h.iteration > 2] = -999.0
     latent_history.write(part.run_dir, h)
     cfg = tiny(run_dir=None, total_timesteps=None)  # None: the saved run's budget
     cfg.resume = [part.run_dir]

@@ -290,16 +290,16 @@ def test_ppo_checkpoint_plays_without_latent_parts(runs):
         v.stop()
 
 
-def test_hopper_follow_and_ghost(runs):
-    """Locomotion: the scene follows the torso; obs = [qpos[1:], clipped qvel] is recognised, so
+def test_hopper_centred_and_ghost(runs):
+    """Locomotion: the scene keeps the torso centred (--center-agent); obs = [qpos[1:], clipped qvel] is recognised, so
     the predicted state is drawn as a ghost with the actual frame's root x."""
     v = _viewer(runs["hop"], episodes=1, baselines=False)
     try:
-        assert v.follow_body is not None and v.skip == 1 and v.ghost is not None
+        assert v.center_body is not None and v.skip == 1 and v.ghost is not None
         last = v.timeline.length - 1
         v.timeline.set_frame(last)
         _wait_frame(v, 0, last)
-        torso = v.robot.data.xpos[v.follow_body]
+        torso = v.robot.data.xpos[v.center_body]
         np.testing.assert_allclose(v.scene_root.position, [-torso[0], -torso[1], 0.0], atol=1e-9)
         v.timeline.set_frame(0)
         _wait_frame(v, 0, 0)
@@ -323,9 +323,10 @@ def test_saved_trajectories_and_analysis_panels(runs, tmp_path):
     v = _viewer(runs["ip"], trajectories=path, baselines=False)
     try:
         assert len(v.episodes) == 3 and v.episodes[0].seed == 7
-        _wait(lambda: v.analysis_done or v.errors, 60, "the analysis panels")
+        panel = v.panel("Latent dynamics")
+        _wait(lambda: panel.done or v.errors, 60, "the analysis panels")
         assert not v.errors, v.errors[0]
-        assert "spectral radius" in v.analysis_md.content
+        assert "spectral radius" in panel.md.content
     finally:
         v.stop()
 
@@ -488,3 +489,142 @@ def test_viewer_errors_equal_evaluate_predictions_on_the_same_window(runs, tmp_p
 def vdata_predict(v, e, t, H):
     from viz import data as vdata
     return vdata.predict_from(v.predictor, v.model, v.episodes[e], t, H)
+
+
+# ---- a live training: kippo view --follow and the training panel ---------------------------------
+
+LIVE_ITERS, LIVE_LATENT = 40, 8
+
+
+def test_follow_a_live_training_in_browser(browser, tmp_path):
+    """`kippo train` in the background (a checkpoint every 4 iterations of 64 steps), `--follow`
+    attached to it and a Chromium page on it: the page moves on to newer checkpoints without the
+    browser reconnecting, the timeline keeps its place, and at the end the training panel's
+    eigenvalue plot (in the browser's own plotly data) holds one point per recorded iteration and
+    eigenvalue, coloured by iteration."""
+    run = tmp_path / "live"
+    # the real `kippo train`, held (SIGSTOP) once its first checkpoint lands until the page is up:
+    # on a fast machine it would otherwise finish before the viewer attaches
+    train = subprocess.Popen(
+        [sys.executable, "-m", "kippo.cli", "train", "--env-id", "InvertedPendulum-v4", "--run-dir", str(run),
+         "--total-timesteps", str(64 * LIVE_ITERS), "--num-steps", "64", "--num-minibatches", "2",
+         "--update-epochs", "1", "--checkpoint-every", "4", "--latent-dim", str(LIVE_LATENT), "--hidden-size", "32",
+         "--koopman-lr", "0.005",  # K moves visibly within 40 short iterations
+         "--no-progress", "--no-track-tensorboard"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    v = None
+    try:
+        ckpt = run / "checkpoints" / "latest.pt"
+        _wait(lambda: ckpt.exists() or train.poll() is not None, 120, "the training's first checkpoint")
+        train.send_signal(signal.SIGSTOP)
+        assert train.poll() is None, train.stdout.read()
+        v = _viewer(str(run), follow=True, poll=0.25, episodes=1)
+        first = int(v.model.ckpt["iteration"])
+        assert first < LIVE_ITERS
+        page, external = _open(browser, v.url)
+        _wait(lambda: v.server.get_clients(), 30, "the browser to connect")
+        clients = set(v.server.get_clients())
+        _wait_rendered(page, "follow_first.png")
+
+        def shown() -> int:  # the checkpoint iteration the page's Run panel says it shows
+            m = re.search(r"iteration (\d+), step", page.locator("body").inner_text())
+            return int(m.group(1)) if m else -1
+
+        _wait(lambda: shown() == first, 20, "the page's Run panel")
+        v.timeline.set_frame(3)
+        place = (v.timeline.episode, v.timeline.frame)
+        train.send_signal(signal.SIGCONT)
+        _wait(lambda: shown() > first, 90, "the page to show a newer checkpoint")
+        assert v.reloads >= 1 and set(v.server.get_clients()) == clients, "the browser was reconnected"
+        assert (v.timeline.episode, v.timeline.frame) == (place[0], min(place[1], v.timeline.length - 1))
+
+        assert train.wait(timeout=180) == 0, train.stdout.read()
+        _wait(lambda: shown() == LIVE_ITERS, 60, "the page to show the last checkpoint")
+        panel = v.panel("Training")
+        _wait(lambda: panel.history is not None and len(panel.history) == LIVE_ITERS and panel.drawn is not None
+              and panel.drawn.iterations.max() == LIVE_ITERS, 30, "the training panel to draw the last history")
+        _wait(lambda: f"{LIVE_ITERS} iterations recorded" in page.locator("body").inner_text(), 20, "the panel's text")
+        fig = {t.name: t for t in panel.eig_plot.figure.data}
+        eig = fig["eigenvalues"]
+        assert len(eig.x) == LIVE_ITERS * LIVE_LATENT
+        colors = np.asarray(eig.marker.color)
+        assert sorted(set(colors.tolist())) == list(range(1, LIVE_ITERS + 1))
+        assert (np.bincount(colors)[1:] == LIVE_LATENT).all()  # every iteration: all its eigenvalues
+        # what the browser's plotly holds: the same count
+        counts = _wait(lambda: page.evaluate(
+            "() => [...document.querySelectorAll('.js-plotly-plot')].flatMap(d => (d._fullData || [])"
+            ".filter(t => t.name === 'eigenvalues').map(t => t.x.length))"), 20, "plotly in the page")
+        assert counts == [LIVE_ITERS * LIVE_LATENT], counts
+        # scrubbing moves the ring and the text to that iteration
+        panel.slider.value = 10
+        _wait(lambda: "iteration **10**" in panel.md.content, 10, "the slider's iteration")
+        ring = {t.name: t for t in panel.eig_plot.figure.data}["iteration 10"]
+        np.testing.assert_allclose(np.asarray(ring.x), panel.history.eigenvalues[9].real, rtol=1e-6)
+        # the picture for docs/screenshots: a taller page, the training panel at the top of the controls
+        page.set_viewport_size({"width": 1200, "height": 1150})
+        page.get_by_text("iterations recorded").first.evaluate("e => e.scrollIntoView({block: 'start'})")
+        page.mouse.wheel(0, -60)  # the folder's title too
+        time.sleep(1.5)
+        page.screenshot(path=str(ARTIFACTS / "training_panel.png"))
+        assert not external, external[:5]
+        assert not v.errors, v.errors[0]
+        page.close()
+    finally:
+        if v is not None:
+            v.stop()
+        if train.poll() is None:
+            train.send_signal(signal.SIGCONT)
+            train.kill()
+            train.wait()
+
+
+def test_training_panel_figures_from_a_history():
+    """The eigenvalue-path figure from a synthetic history: one marker per record and eigenvalue,
+    paths that follow an eigenvalue when two magnitudes cross (the file sorts them by magnitude),
+    and every k-th record past MAX_POINTS."""
+    from kippo.latent_history import HistoryWriter, LatentHistory
+    from viz import training_plots as tp
+
+    w = HistoryWriter.__new__(HistoryWriter)
+    w.run_dir, w.records = "synthetic", []
+    for i in range(1, 6):  # two real eigenvalues that cross: 0.5 -> 0.9 and 0.9 -> 0.5
+        a = 0.5 + 0.1 * (i - 1)
+        w.record({"iteration": i, "global_step": 64 * i, "cte": 0.1 / i, "ewma_return": 10.0 * i},
+                 np.diag([a, 1.4 - a]))
+    h = LatentHistory.from_records(w.records)
+    assert h.eigenvalues.shape == (5, 2) and h.unstable.tolist() == [0] * 5
+    paths = tp.track(h.eigenvalues)
+    np.testing.assert_allclose(paths[:, 0].real, [0.9, 0.8, 0.7, 0.6, 0.5], atol=1e-6)  # one eigenvalue's path
+    fig, drawn = tp.eigenvalue_figure(h, selected=2)
+    tr = {t.name: t for t in fig.data}
+    assert len(tr["eigenvalues"].x) == 10 and drawn.points == 10 and drawn.stride == 1
+    assert np.asarray(tr["eigenvalues"].marker.color).tolist() == [1, 1, 2, 2, 3, 3, 4, 4, 5, 5]
+    assert len(tr["iteration 3"].x) == 2
+    curves = tp.curves_figure(h, selected=2, checkpoint_iteration=5)
+    marks = [t for t in curves.data if t.name == "checkpoint on screen"]
+    assert [float(m.x[0]) for m in marks] == [5.0, 5.0]
+    idx, stride = tp.drawn_records(1000, 48, selected=7)
+    assert stride == 3 and 7 in idx and 999 in idx and len(idx) * 48 <= tp.MAX_POINTS + 2 * 48
+
+
+def test_viewing_never_imports_pykoopman(runs):
+    """`kippo view` with its defaults, first frame and every panel drawn included, imports neither
+    pykoopman (5-20 s of CPU on 2 cores; only --baselines' EDMDc needs it) nor python-control, in
+    a fresh interpreter (this test process has imported both long ago)."""
+    code = f"""
+import json, sys, time
+from viz.cli import ViewConfig, build_viewer
+v = build_viewer(ViewConfig(checkpoint={runs['ip']!r}, port={_free_port()}, episodes=1))
+t0 = time.monotonic()
+while not (v.panel("Latent dynamics").done and v.panel("Training").draws) and time.monotonic() - t0 < 120:
+    time.sleep(0.1)
+done = v.panel("Latent dynamics").done and v.panel("Training").draws > 0
+v.stop()
+print(json.dumps({{"done": bool(done), "errors": v.errors,
+                  "imported": [m for m in ("pykoopman", "control", "plotly") if m in sys.modules]}}))
+"""
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-3000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["done"] and not res["errors"], res
+    assert res["imported"] == ["plotly"], res  # plotly: the training panel's figures

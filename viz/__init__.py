@@ -1,7 +1,10 @@
 """viz: `kippo view`, a browser viewer (viser) for kippo checkpoints: rollouts (MuJoCo bodies or
-Box2D frames), the learned model's predictions (ghost body, curves, latent branch) and its
-latent dynamics (spectrum, error vs horizon). Data and analyses come from koopman_tools.
+Box2D frames), the learned model's predictions (ghost body, curves, latent branch), its latent
+dynamics (spectrum, error vs horizon) and how they emerged over the training (training panel;
+`--follow` on a run still training). Data and analyses come from koopman_tools.
 
-Modules: cli (the command), app (server and render loop), mujoco_scene / shapes (bodies from
-geoms), box2d_frames (replayed rgb frames), timeline, panels (charts), latent_view, data and
-analysis (the koopman_tools calls)."""
+Modules: cli (the command), app (server and render loop), follow (--follow's checkpoint poller),
+mujoco_scene / shapes (bodies from geoms), box2d_frames (replayed rgb frames), timeline,
+latent_view, panels/ (the side panels, one module each, listed in viz.panels.PANELS),
+training_plots (the training panel's figures), data and analysis (the koopman_tools calls),
+bench (start-up time, docs/benchmarks.md)."""

@@ -6,6 +6,11 @@ panels, and one render loop that draws whatever the timeline marks dirty.
     print(viewer.url)
     ...
     viewer.stop()           # stops the loop and the server, frees the port
+
+The side panels (reward, latent dynamics, training) are the list viz.panels.PANELS; the viewer
+builds, renders, reloads and stops each through viz.panels.base.Panel. `reload(model, traj)`
+swaps in a newer checkpoint of the same run (kippo view --follow, viz.follow) in the same server:
+the browser stays connected and the timeline keeps its episode and frame where they still exist.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ import numpy as np
 import viser
 
 from viz import data as vdata
-from viz.panels import PredictionChart, RewardChart, add_error_chart
+from viz.panels import PANELS, PredictionChart
 from viz.timeline import Timeline
 
 GHOST_TINT = (192, 38, 211)  # panels.PREDICTED
@@ -31,7 +36,7 @@ LOOP_HZ = 60.0
 
 class Viewer:
     def __init__(self, model, trajectories, host: str = "127.0.0.1", port: int = 8080, horizon: Optional[int] = None,
-                 follow: bool = True, analysis: bool = True, baseline: bool = True, env_map: bool = False):
+                 center_agent: bool = True, analysis: bool = True, baseline: bool = False, env_map: bool = False):
         self.model = model
         self.traj = trajectories
         self.episodes = vdata.split_episodes(trajectories)
@@ -42,6 +47,11 @@ class Viewer:
         self.predictor = vdata.make_predictor(model) if self.has_latent else None
         train_h = int((model.config or {}).get("horizon") or 3)
         self.horizon = int(horizon) if horizon else max(10, 4 * train_h)
+        self.analysis, self.baseline = analysis, baseline
+        self.reloads = 0  # newer checkpoints swapped in (--follow)
+        self.on_stop: list = []  # callables run first by stop() (e.g. viz.follow's poller)
+        self.follower = None  # viz.follow.CheckpointFollower under --follow
+        self.stage_times: dict[str, float] = {}  # seconds per start-up stage (viz.cli.build_viewer)
         self.rendered_frames = 0
         self.last_rendered: Optional[tuple[int, int]] = None
         self.first_frame_time: Optional[float] = None
@@ -54,13 +64,13 @@ class Viewer:
         with contextlib.redirect_stdout(io.StringIO()):  # viser's banner; the caller prints the URL
             self.server = viser.ViserServer(host=host, port=port, label="kippo view", verbose=False)
         try:
-            self._build(follow, analysis, baseline, env_map)
+            self._build(center_agent, env_map)
         except BaseException:
             self.server.stop()
             raise
 
     # ---- building ---------------------------------------------------------------------------
-    def _build(self, follow: bool, analysis: bool, baseline: bool, env_map: bool) -> None:
+    def _build(self, center_agent: bool, env_map: bool) -> None:
         s = self.server
         s.gui.configure_theme(control_width="large", show_share_button=False, dark_mode=False)
         s.scene.set_up_direction("+z")
@@ -88,36 +98,30 @@ class Viewer:
         self.scene_root = s.scene.add_frame("/world", show_axes=False)
         self.robot = self.ghost = self.frames = self.image = None
         self.skip: Optional[int] = None
-        self.follow_body: Optional[int] = None
+        self.center_body: Optional[int] = None
         dim_names = [f"obs[{i}]" for i in range(self.model.obs_dim)]
         self._latent_place = ((0.0, 0.0, 0.5), 0.5)
         if self.kind == "mujoco":
-            dim_names = self._build_mujoco(mj_model, follow)
+            dim_names = self._build_mujoco(mj_model, center_agent)
         elif self.kind == "frames":
             self._build_frames()
         else:
             self._latent_place = self._place_camera_and_latent(np.array([0.0, -0.5, 0.0]), np.array([1.0, 0.5, 1.0]))
 
         with s.gui.add_folder("Run"):
-            lines = [f"**{self.model.env_id}** · {self.model.algo.upper()} · step {self.model.ckpt.get('global_step')}",
-                     f"{len(self.episodes)} episodes, returns "
-                     + ", ".join(f"{float(ep.rewards.sum()):.1f}" for ep in self.episodes[:8])
-                     + (" …" if len(self.episodes) > 8 else "")]
-            if not self.has_latent:
-                lines.append(f"*This {self.model.algo.upper()} checkpoint has no latent model: no prediction, "
-                             "ghost, latent view or spectrum.*")
-            self.info = s.gui.add_markdown("  \n".join(lines))
+            self.info = s.gui.add_markdown(self._info_text())
+            self.follow_md = s.gui.add_markdown("")  # what --follow is doing (viz.follow)
 
         self.timeline = Timeline(s, [ep.length for ep in self.episodes], self.model.dt,
                                  returns=[float(ep.rewards.sum()) for ep in self.episodes],
                                  seeds=[ep.seed for ep in self.episodes] if ep0.seed is not None else None)
 
-        self.follow_checkbox = None
-        if self.follow_body is not None:
+        self.center_checkbox = None
+        if self.center_body is not None:
             with s.gui.add_folder("View"):
-                self.follow_checkbox = s.gui.add_checkbox("Follow agent", initial_value=True,
+                self.center_checkbox = s.gui.add_checkbox("Centre the agent", initial_value=True,
                                                           hint="keep the agent centred: the scene moves under the camera")
-                self.follow_checkbox.on_update(lambda _: self._force.set())
+                self.center_checkbox.on_update(lambda _: self._force.set())
         if self.kind == "none":
             s.gui.add_markdown(f"*{self.model.env_id} has no 3D scene here (neither MuJoCo nor Box2D): charts only.*")
 
@@ -144,22 +148,30 @@ class Viewer:
                 s.gui.add_markdown("No latent model in this checkpoint (a PPO/RPO baseline): nothing to predict.")
                 self.pred_chart = None
         if self.has_latent:
-            pca = vdata.latent_pca(np.concatenate([ep.latents for ep in self.episodes]), n=3)
             from viz.latent_view import LatentView
             pos, hs = self._latent_place
-            self.latent_view = LatentView(s, "/latent", pca, half_size=hs, position=pos)
+            self.latent_view = LatentView(s, "/latent", self._latent_pca(), half_size=hs, position=pos)
 
-        with s.gui.add_folder("Reward"):
-            self.reward_chart = RewardChart(s.gui)
-        self.analysis_done = False
-        self.analysis_folder = s.gui.add_folder("Latent dynamics", expand_by_default=True)
-        with self.analysis_folder:
-            self.analysis_md = s.gui.add_markdown("computing…" if (self.has_latent and analysis) else
-                                                  ("no latent model: no spectrum" if not self.has_latent else "off"))
-        self._analysis_thread = None
-        if self.has_latent and analysis:
-            self._analysis_thread = threading.Thread(target=self._analysis, args=(baseline,), daemon=True,
-                                                     name="kippo-view-analysis")
+        self.panels = [P(self) for P in PANELS]
+
+    def panel(self, title: str):
+        """The side panel with this title (viz.panels.PANELS)."""
+        return next(p for p in self.panels if p.title == title)
+
+    def _info_text(self) -> str:
+        m = self.model
+        lines = [f"**{m.env_id}** · {m.algo.upper()} · iteration {m.ckpt.get('iteration')}, step "
+                 f"{m.ckpt.get('global_step')}",
+                 f"{len(self.episodes)} episodes, returns "
+                 + ", ".join(f"{float(ep.rewards.sum()):.1f}" for ep in self.episodes[:8])
+                 + (" …" if len(self.episodes) > 8 else "")]
+        if not self.has_latent:
+            lines.append(f"*This {m.algo.upper()} checkpoint has no latent model: no prediction, "
+                         "ghost, latent view or spectrum.*")
+        return "  \n".join(lines)
+
+    def _latent_pca(self):
+        return vdata.latent_pca(np.concatenate([ep.latents for ep in self.episodes]), n=3)
 
     def _place_camera_and_latent(self, lo: np.ndarray, hi: np.ndarray) -> tuple[tuple, float]:
         """Initial camera for the agent's box [lo, hi] (scene coordinates) with the latent view
@@ -180,7 +192,7 @@ class Viewer:
         s.initial_camera.up = (0.0, 0.0, 1.0)
         return lat, hs
 
-    def _build_mujoco(self, mj_model, follow: bool):
+    def _build_mujoco(self, mj_model, center_agent: bool):
         from viz.mujoco_scene import (MujocoScene, joint_obs_names, obs_qpos_skip, root_joint_body, scene_bounds)
 
         s = self.server
@@ -194,25 +206,21 @@ class Viewer:
         else:
             s.scene.add_grid("/world/grid", width=40.0, height=40.0, cell_size=0.5, section_size=1.0,
                              position=(0.0, 0.0, 0.002), plane_opacity=0.0)
-        self.follow_body = root_joint_body(mj_model) if follow else None
+        self.center_body = root_joint_body(mj_model) if center_agent else None
         self.skip = obs_qpos_skip(mj_model, self.model.obs_dim, np.concatenate([e.obs_raw for e in self.episodes]),
                                   np.concatenate([e.qpos for e in self.episodes]),
                                   np.concatenate([e.qvel for e in self.episodes]))
         if self.has_latent and self.skip is not None:
             self.ghost = MujocoScene(s, mj_model, "/world/ghost", opacity=GHOST_OPACITY, tint=GHOST_TINT, static=False)
-        if self.follow_body is not None:  # the scene is shifted to keep the root body at x = y = 0
-            root = self.robot.forward(ep0.qpos[0]).xpos[self.follow_body]
+        if self.center_body is not None:  # the scene is shifted to keep the root body at x = y = 0
+            root = self.robot.forward(ep0.qpos[0]).xpos[self.center_body]
             lo, hi = lo - [root[0], root[1], 0.0], hi - [root[0], root[1], 0.0]
         self._latent_place = self._place_camera_and_latent(lo, hi)
         return joint_obs_names(mj_model, self.model.obs_dim, self.skip)
 
     def _build_frames(self) -> None:
-        from viz.box2d_frames import FrameReplayer
-
         s = self.server
-        self.frames = FrameReplayer(self.model.make_env, [ep.seed for ep in self.episodes],
-                                    [ep.actions for ep in self.episodes], [ep.states_raw for ep in self.episodes],
-                                    on_ready=lambda e: self._force.set())
+        self.frames = self._frame_replayer()
         self._image_w, self._image_h = 6.0, 4.0
         placeholder = np.full((40, 60, 3), 235, dtype=np.uint8)
         # viser draws an image in its local xy plane with the top row towards local -y, seen from
@@ -226,25 +234,11 @@ class Viewer:
         self._latent_place = self._place_camera_and_latent(np.array([-self._image_w / 2, 0.0, 0.0]),
                                                            np.array([self._image_w / 2, 0.0, self._image_h]))
 
-    def _analysis(self, baseline: bool) -> None:
-        """Spectrum and error-vs-horizon from koopman_tools, off the render thread."""
-        from viz import analysis
-        try:
-            res = analysis.compute(self.model, self.traj, max(self.horizon, 10), baseline=baseline)
-        except Exception as e:  # shown, not raised: the rest of the viewer still works
-            self.errors.append(traceback.format_exc())
-            self.analysis_md.content = f"analysis failed: {type(e).__name__}: {e}"
-            return
-        if self._stop.is_set():
-            return
-        gui = self.server.gui
-        self.analysis_md.content = res.summary + ("".join(f"  \n*{n}*" for n in res.notes))
-        with self.analysis_folder:
-            if res.spectrum_png is not None:
-                gui.add_image(res.spectrum_png, label="eigenvalues of K", format="png")
-            if res.errors and len(res.horizons):
-                add_error_chart(gui, res.horizons, res.errors, "mean |x̂ − x| (normalised)")
-        self.analysis_done = True
+    def _frame_replayer(self):
+        from viz.box2d_frames import FrameReplayer
+        return FrameReplayer(self.model.make_env, [ep.seed for ep in self.episodes],
+                             [ep.actions for ep in self.episodes], [ep.states_raw for ep in self.episodes],
+                             on_ready=lambda e: self._force.set())
 
     # ---- running ------------------------------------------------------------------------------
     @property
@@ -257,23 +251,58 @@ class Viewer:
         shown = "127.0.0.1" if host in ("0.0.0.0", "") else ("[" + host + "]" if ":" in host else host)
         return f"http://{shown}:{self.port}"
 
+    @property
+    def stopped(self) -> bool:
+        return self._stop.is_set()
+
     def start(self) -> "Viewer":
         self.render(0, 0)
         self._thread = threading.Thread(target=self._loop, name="kippo-view-render", daemon=True)
         self._thread.start()
-        if self._analysis_thread is not None:
-            self._analysis_thread.start()
+        for p in self.panels:
+            p.start()
         return self
 
     def stop(self) -> None:
+        for f in self.on_stop:
+            f()
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5)
         if self.frames is not None:
             self.frames.stop()
-        if self._analysis_thread is not None and self._analysis_thread.is_alive():
-            self._analysis_thread.join(timeout=2)  # a baseline fit may still run: it is a daemon thread
+        for p in self.panels:
+            p.stop()
         self.server.stop()
+
+    def reload(self, model, trajectories) -> None:
+        """Show a newer checkpoint of the same run: its rollouts, predictor, latent PCA and
+        panels, in the scene and GUI already on screen (the bodies and the controls stay; the
+        browser stays connected). The timeline keeps its episode, frame and playback where the
+        new episodes still have them."""
+        if (model.env_id, model.algo) != (self.model.env_id, self.model.algo):
+            raise vdata.ViewError(f"the checkpoint now holds {model.algo} on {model.env_id}, not "
+                                  f"{self.model.algo} on {self.model.env_id}: restart kippo view")
+        episodes = vdata.split_episodes(trajectories)
+        if not episodes:
+            raise vdata.ViewError("the newer checkpoint's rollout holds no complete step to show")
+        predictor = vdata.make_predictor(model) if self.has_latent else None
+        with self._render_lock:
+            self.model, self.traj, self.episodes, self.predictor = model, trajectories, episodes, predictor
+            with self.server.atomic():
+                self.info.content = self._info_text()
+                self.timeline.set_episodes([ep.length for ep in episodes], returns=[float(ep.rewards.sum()) for ep in episodes],
+                                           seeds=[ep.seed for ep in episodes] if episodes[0].seed is not None else None)
+                if self.latent_view is not None:
+                    self.latent_view.set_pca(self._latent_pca())
+                if self.frames is not None:
+                    self.frames.stop()
+                    self.frames = self._frame_replayer()
+                    self._image_key = None
+                for p in self.panels:
+                    p.reload()
+            self.reloads += 1
+        self._force.set()
 
     def wait(self) -> None:
         """Block until stop() (or KeyboardInterrupt)."""
@@ -320,7 +349,8 @@ class Viewer:
                         self._image_h = self._image_w * h / w
                         self.image.render_height = self._image_h
                         self.image.position = (0.0, 0.0, self._image_h / 2)
-                self.reward_chart.update(e, ep.rewards, t)
+                for p in self.panels:
+                    p.render(e, t, pred)
                 if self.pred_chart is not None:
                     self.pred_chart.update(pred)
                 if self.latent_view is not None:
@@ -336,10 +366,10 @@ class Viewer:
     def _pose_mujoco(self, ep, t: int, pred) -> None:
         T = ep.length
         self.robot.pose(ep.qpos[t], ep.qvel[t])
-        if self.follow_body is not None and self.follow_checkbox.value:
-            p = self.robot.data.xpos[self.follow_body]
+        if self.center_body is not None and self.center_checkbox.value:
+            p = self.robot.data.xpos[self.center_body]
             self.scene_root.position = (-float(p[0]), -float(p[1]), 0.0)
-        elif self.follow_body is not None:
+        elif self.center_body is not None:
             self.scene_root.position = (0.0, 0.0, 0.0)
         if self.ghost is None:
             return

@@ -4,6 +4,7 @@ entry point (view_main); COMMANDS maps the same function by name."""
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -32,10 +33,16 @@ class ViewConfig:
     """sample actions instead of taking the policy's mean"""
     horizon: Optional[int] = None
     """prediction horizon H shown from each frame (default: max(10, 4 x the training horizon))"""
-    follow: bool = True
+    follow: bool = False
+    """keep watching a run that is still training: reload when a newer checkpoint lands (waits
+    for the first one if the run has none yet)"""
+    poll: float = 1.0
+    """seconds between two looks at the checkpoint with --follow"""
+    center_agent: bool = True
     """keep a locomotion agent centred (the scene moves under the camera)"""
-    baselines: bool = True
-    """fit the EDMDc baseline for the error-vs-horizon panel"""
+    baselines: bool = False
+    """also fit the EDMDc (RBF) baseline for the error-vs-horizon panel (imports pykoopman: 5-20 s
+    of CPU on 2 cores; learned, persistence and affine DMDc are always shown)"""
     env_map: bool = False
     """image-based (HDRI) lighting: softer shading, but ~10 s more before the first frame in a
     browser without GPU acceleration"""
@@ -46,15 +53,39 @@ def build_viewer(cfg: ViewConfig):
     fails before any port is opened). Returns a started viz.app.Viewer."""
     from viz import data as vdata
 
-    model = vdata.load_model(cfg.checkpoint)  # CheckpointError for a missing / non-kippo path
     if cfg.horizon is not None and cfg.horizon < 1:
         raise vdata.ViewError(f"--horizon {cfg.horizon}: must be >= 1")
     if not 1 <= cfg.port <= 65535:
         raise vdata.ViewError(f"--port {cfg.port}: must be in 1..65535")
-    traj = vdata.get_trajectories(model, cfg.episodes, cfg.seed, cfg.trajectories, deterministic=not cfg.stochastic)
+    if cfg.follow and cfg.trajectories is not None:
+        raise vdata.ViewError("--follow rolls out each newer checkpoint; it cannot show saved --trajectories")
+    if cfg.follow and not cfg.poll > 0:
+        raise vdata.ViewError(f"--poll {cfg.poll}: must be > 0 seconds")
+    path = cfg.checkpoint
+    if cfg.follow and os.path.isdir(path) and os.path.exists(os.path.join(path, "config.json")):
+        from viz.follow import wait_for_checkpoint
+        path = wait_for_checkpoint(path, cfg.poll)  # a run started moments ago
+    stages = {}
+    t = time.monotonic()
+    model = vdata.load_model(path)  # CheckpointError for a missing / non-kippo path
+    stages["load"], t = time.monotonic() - t, time.monotonic()
+    rollout = lambda m: vdata.get_trajectories(m, cfg.episodes, cfg.seed, None, deterministic=not cfg.stochastic)
+    traj = (vdata.get_trajectories(model, cfg.episodes, cfg.seed, cfg.trajectories) if cfg.trajectories is not None
+            else rollout(model))
+    stages["rollout"], t = time.monotonic() - t, time.monotonic()
     from viz.app import Viewer
-    return Viewer(model, traj, host=cfg.host, port=cfg.port, horizon=cfg.horizon, follow=cfg.follow,
-                  baseline=cfg.baselines, env_map=cfg.env_map).start()
+    viewer = Viewer(model, traj, host=cfg.host, port=cfg.port, horizon=cfg.horizon, center_agent=cfg.center_agent,
+                    baseline=cfg.baselines, env_map=cfg.env_map)
+    stages["scene"], t = time.monotonic() - t, time.monotonic()
+    viewer.start()  # draws the first frame (server side) before it returns
+    stages["first frame"] = time.monotonic() - t
+    viewer.stage_times = stages
+    if cfg.follow:
+        from viz.follow import CheckpointFollower
+        follower = CheckpointFollower(viewer, path, rollout, interval=cfg.poll).start()
+        viewer.on_stop.append(follower.stop)
+        viewer.follower = follower
+    return viewer
 
 
 def view(argv: list[str]) -> int:
@@ -65,6 +96,8 @@ def view(argv: list[str]) -> int:
     from viz.data import ViewError
 
     try:
+        import viz.app  # noqa: F401 - timed as its own stage (viser, torch, gymnasium, koopman_tools)
+        t_imports = time.monotonic() - t0
         viewer = build_viewer(cfg)
     except (CheckpointError, ViewError, EnvError) as e:
         print(f"kippo view: error: {e}", file=sys.stderr)
@@ -73,8 +106,9 @@ def view(argv: list[str]) -> int:
         return 130
     moved = f" (port {cfg.port} was busy)" if viewer.port != cfg.port else ""
     n = len(viewer.episodes)
+    stages = {"imports": t_imports, **viewer.stage_times}
     print(f"kippo view: {viewer.model.env_id}, {n} episode{'s' * (n != 1)}, ready in "
-          f"{time.monotonic() - t0:.1f} s", flush=True)
+          f"{time.monotonic() - t0:.1f} s (" + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()) + ")", flush=True)
     print(f"kippo view: open {viewer.url}{moved}  (Ctrl+C to stop)", flush=True)
     try:
         viewer.wait()

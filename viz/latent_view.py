@@ -24,24 +24,16 @@ def _segments(p: np.ndarray) -> np.ndarray:
 class LatentView:
     def __init__(self, server: viser.ViserServer, root: str, pca, half_size: float = 0.6,
                  position: tuple = (0.0, 0.0, 0.0)):
-        self.pca = pca
-        coords = np.asarray(pca.coords, dtype=np.float64)
-        if coords.shape[1] < 3:  # fewer than 3 latent dimensions: pad
-            coords = np.pad(coords, ((0, 0), (0, 3 - coords.shape[1])))
-        self.center = coords.mean(0)
-        span = float(np.abs(coords - self.center).max()) or 1.0
-        self.scale = half_size / span
+        self.half_size = half_size
+        self._fit(pca)
         self.root = server.scene.add_frame(root, show_axes=False, position=position)
         hs = half_size
         corners = np.array([[x, y, z] for x in (-hs, hs) for y in (-hs, hs) for z in (-hs, hs)])
         edges = [(i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1]
         server.scene.add_line_segments(f"{root}/box", np.array([[corners[i], corners[j]] for i, j in edges], np.float32),
                                        colors=(190, 190, 190), thickness=0.004)
-        ratio = getattr(pca, "explained_variance_ratio", None)
-        txt = "latent PCA"
-        if ratio is not None and len(ratio):
-            txt += " (" + ", ".join(f"{100 * r:.0f}%" for r in ratio[:3]) + " var)"
-        server.scene.add_label(f"{root}/label", txt, position=(0.0, -hs, hs * 1.08), anchor="bottom-center")
+        self.label = server.scene.add_label(f"{root}/label", self._label_text(), position=(0.0, -hs, hs * 1.08),
+                                            anchor="bottom-center")
         self.track = server.scene.add_line_segments(f"{root}/track", np.zeros((1, 2, 3), np.float32),
                                                     colors=(90, 140, 230), thickness=0.012)
         self.branch = server.scene.add_line_segments(f"{root}/branch", np.zeros((1, 2, 3), np.float32),
@@ -50,6 +42,28 @@ class LatentView:
         self.branch_end = server.scene.add_icosphere(f"{root}/branch_end", radius=0.025, color=BRANCH)
         self._episode: Optional[int] = None
         self._track_pts: Optional[np.ndarray] = None
+
+    def _fit(self, pca) -> None:
+        self.pca = pca
+        coords = np.asarray(pca.coords, dtype=np.float64)
+        if coords.shape[1] < 3:  # fewer than 3 latent dimensions: pad
+            coords = np.pad(coords, ((0, 0), (0, 3 - coords.shape[1])))
+        self.center = coords.mean(0)
+        span = float(np.abs(coords - self.center).max()) or 1.0
+        self.scale = self.half_size / span
+
+    def _label_text(self) -> str:
+        ratio = getattr(self.pca, "explained_variance_ratio", None)
+        txt = "latent PCA"
+        if ratio is not None and len(ratio):
+            txt += " (" + ", ".join(f"{100 * r:.0f}%" for r in ratio[:3]) + " var)"
+        return txt
+
+    def set_pca(self, pca) -> None:
+        """Another checkpoint's latents (another encoder): a new projection, the track redrawn."""
+        self._fit(pca)
+        self.label.text = self._label_text()
+        self._episode = None
 
     def to_scene(self, y: np.ndarray) -> np.ndarray:
         c = np.asarray(self.pca.project(y), dtype=np.float64)

@@ -35,16 +35,8 @@ class Timeline:
         self._play_clock: Optional[float] = None  # wall time of the last advance while playing
         self._carry = 0.0  # fractional frames not yet shown
 
-        def ep_label(i: int) -> str:
-            s = f"episode {i}: {self.lengths[i]} steps"
-            if returns is not None:
-                s += f", return {returns[i]:.1f}"
-            if seeds is not None:
-                s += f" (seed {seeds[i]})"
-            return s
-
         gui = server.gui
-        self._ep_labels = [ep_label(i) for i in range(len(self.lengths))]
+        self._ep_labels = self._labels(returns, seeds)
         with gui.add_folder("Timeline"):
             self.label = gui.add_markdown(self._label_text())
             self.ep_dropdown = gui.add_dropdown("Episode", self._ep_labels, initial_value=self._ep_labels[0])
@@ -88,7 +80,35 @@ class Timeline:
             with self._lock:
                 self.loop = bool(self.loop_checkbox.value)
 
+    def _labels(self, returns: Optional[Sequence[float]], seeds: Optional[Sequence[int]]) -> list[str]:
+        def ep_label(i: int) -> str:
+            s = f"episode {i}: {self.lengths[i]} steps"
+            if returns is not None:
+                s += f", return {returns[i]:.1f}"
+            if seeds is not None:
+                s += f" (seed {seeds[i]})"
+            return s
+        return [ep_label(i) for i in range(len(self.lengths))]
+
     # ---- state changes (from callbacks, tests or the loop) -----------------------------------
+    def set_episodes(self, lengths: Sequence[int], returns: Optional[Sequence[float]] = None,
+                     seeds: Optional[Sequence[int]] = None) -> None:
+        """Other episodes (a newer checkpoint's rollouts): the episode and frame shown stay where
+        they exist (else the last ones that do), and so does playback."""
+        if not lengths or min(lengths) < 1:
+            raise ValueError("the timeline needs at least one episode with at least one step")
+        with self._lock:
+            self.lengths = [int(n) for n in lengths]
+            self._ep_labels = self._labels(returns, seeds)
+            self.episode = min(self.episode, len(self.lengths) - 1)
+            self.frame = min(self.frame, self.length - 1)
+            self._syncing = True
+            try:
+                self.ep_dropdown.options = self._ep_labels
+            finally:
+                self._syncing = False
+            self.dirty = True
+
     @property
     def length(self) -> int:
         return self.lengths[self.episode]

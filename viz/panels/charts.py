@@ -63,6 +63,10 @@ class RewardChart:
             aspect=1.6)
         self._key: Optional[tuple[int, int]] = None
 
+    def forget(self) -> None:
+        """The episodes changed (a newer checkpoint): redraw at the next update."""
+        self._key = None
+
     def update(self, episode: int, rewards: np.ndarray, frame: int) -> None:
         if self._key == (episode, frame):
             return
