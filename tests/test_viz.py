@@ -608,17 +608,18 @@ def test_training_panel_figures_from_a_history():
 
 
 def test_viewing_never_imports_pykoopman(runs):
-    """`kippo view` with its defaults, first frame and every panel drawn included, imports neither
-    pykoopman (5-20 s of CPU on 2 cores; only --baselines' EDMDc needs it) nor python-control, in
-    a fresh interpreter (this test process has imported both long ago)."""
+    """`kippo view` with its defaults, first frame and the latent-dynamics analysis included,
+    imports neither pykoopman (5-20 s of CPU on 2 cores; only --baselines' EDMDc needs it) nor
+    python-control, in a fresh interpreter (this test process has imported both long ago). The
+    training panel waits for a browser, and then imports plotly."""
     code = f"""
 import json, sys, time
 from viz.cli import ViewConfig, build_viewer
 v = build_viewer(ViewConfig(checkpoint={runs['ip']!r}, port={_free_port()}, episodes=1))
 t0 = time.monotonic()
-while not (v.panel("Latent dynamics").done and v.panel("Training").draws) and time.monotonic() - t0 < 120:
+while not v.panel("Latent dynamics").done and time.monotonic() - t0 < 120:
     time.sleep(0.1)
-done = v.panel("Latent dynamics").done and v.panel("Training").draws > 0
+done = v.panel("Latent dynamics").done and v.panel("Training").draws == 0
 v.stop()
 print(json.dumps({{"done": bool(done), "errors": v.errors,
                   "imported": [m for m in ("pykoopman", "control", "plotly") if m in sys.modules]}}))
@@ -627,4 +628,4 @@ print(json.dumps({{"done": bool(done), "errors": v.errors,
     assert out.returncode == 0, out.stderr[-3000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["done"] and not res["errors"], res
-    assert res["imported"] == ["plotly"], res  # plotly: the training panel's figures
+    assert res["imported"] == [], res

@@ -69,8 +69,11 @@ def time_view(checkpoint: str, episodes: int, env: dict, browser=None, timeout: 
     cmd = [sys.executable, "-m", "kippo.cli", "view", checkpoint, "--port", str(_free_port()),
            "--episodes", str(episodes)]
     t0 = time.perf_counter()
+    # SIGINT back to its default in the child: a bench started in the background (`... &`) has it
+    # ignored, and an ignored SIGINT would never reach `kippo view`'s Ctrl+C handling
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env={**env, "PYTHONUNBUFFERED": "1"})
+                            env={**env, "PYTHONUNBUFFERED": "1"},
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     out: list[str] = []
     try:
         stages: Optional[dict] = None

@@ -108,7 +108,7 @@ def view(argv: list[str]) -> int:
     n = len(viewer.episodes)
     stages = {"imports": t_imports, **viewer.stage_times}
     print(f"kippo view: {viewer.model.env_id}, {n} episode{'s' * (n != 1)}, ready in "
-          f"{time.monotonic() - t0:.1f} s (" + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()) + ")", flush=True)
+          f"{time.monotonic() - t0:.1f} s (" + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()) + ")", flush=True)
     print(f"kippo view: open {viewer.url}{moved}  (Ctrl+C to stop)", flush=True)
     try:
         viewer.wait()

@@ -7,7 +7,10 @@ iteration moves on with it.
 
 Figures are plotly (viser sends plotly.js once, from the plotly package: no network), built on a
 thread of the panel's own so that scrubbing never stalls the render loop; a burst of slider
-moves draws once, at the last position."""
+moves draws once, at the last position. They are first drawn once a browser has rendered the
+scene (asked through viser's get_render, a 16 x 16 picture): plotly.js is 3.5 MB of script, and a
+page that evaluates it while it builds its 3D scene draws its first frame ~2 s later on 2 cores
+(measured with viz.bench)."""
 
 from __future__ import annotations
 
@@ -18,6 +21,9 @@ from typing import Optional
 import numpy as np
 
 from viz.panels.base import Panel
+
+
+FIRST_FRAME_GRACE = 2.0  # seconds between a page's first render and plotly.js
 
 
 class TrainingPanel(Panel):
@@ -38,9 +44,12 @@ class TrainingPanel(Panel):
         self._stopped = threading.Event()
         self._syncing = False
         self._thread: Optional[threading.Thread] = None
+        self._camera = threading.Event()  # a page has reported its camera: its canvas is up
+        self.browser_ready = threading.Event()  # a page has rendered the scene (or could not be asked)
+        self._client = None
         self.folder = gui.add_folder(self.title, expand_by_default=True)
         with self.folder:
-            self.md = gui.add_markdown("reading the run's latent history…")
+            self.md = gui.add_markdown("drawn once the page has drawn its 3D scene…")
             self.slider = gui.add_slider("Iteration", min=0, max=1, step=1, initial_value=0, disabled=True,
                                          hint="scrub through the recorded iterations: their eigenvalues are ringed")
 
@@ -57,6 +66,14 @@ class TrainingPanel(Panel):
     # ---- the viewer's side ---------------------------------------------------------------------
     def start(self) -> None:
         self._load()
+
+        @self.viewer.server.on_client_connect
+        def _(client) -> None:
+            def seen(_) -> None:
+                self._client = self._client or client
+                self._camera.set()
+            client.camera.on_update(seen)
+
         self._thread = threading.Thread(target=self._run, daemon=True, name="kippo-view-training")
         self._thread.start()
 
@@ -97,7 +114,19 @@ class TrainingPanel(Panel):
                     self.selected = int(np.argmin(np.abs(h.iteration - int(old.iteration[sel]))))
         self._dirty.set()
 
+    def _wait_for_a_rendered_page(self) -> None:
+        while not self._camera.wait(timeout=0.5):
+            if self._stopped.is_set():
+                return
+        try:  # returns when the page has rendered its scene once (shaders compiled, meshes up)
+            self._client.camera.get_render(16, 16, timeout=30.0)
+        except Exception:  # noqa: BLE001 - a page that left or does not answer: draw anyway
+            pass
+        self._stopped.wait(FIRST_FRAME_GRACE)  # and has shown it: the page's main thread is free again
+        self.browser_ready.set()
+
     def _run(self) -> None:
+        self._wait_for_a_rendered_page()
         while not self._stopped.is_set():
             if not self._dirty.wait(timeout=0.5):
                 continue
