@@ -10,7 +10,7 @@ The file is rewritten whole (kippo.atomic: temp file + rename) just before each 
 every iteration up to the checkpoint's, so a reader (`kippo view --follow`) sees a complete file
 that reaches the checkpoint it is about to load. A crash between the two writes can leave records
 past the checkpoint; a resume drops them (as metrics.csv's rows). Size: 8 bytes per eigenvalue
-(complex64) and 40 per record, so a 48-dim latent over 1M steps at 2048 steps per iteration (488
+(complex64) and 48 per record, so a 48-dim latent over 1M steps at 2048 steps per iteration (488
 iterations) takes about 0.2 MB. It is output only: nothing in training reads it back.
 """
 

@@ -629,3 +629,36 @@ print(json.dumps({{"done": bool(done), "errors": v.errors,
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["done"] and not res["errors"], res
     assert res["imported"] == [], res
+
+
+@pytest.mark.parametrize("which", ["ip", "ll", "ip_ppo"])
+def test_reload_swaps_the_rollouts_in_place(runs, which):
+    """Viewer.reload (what --follow calls) on a MuJoCo, a Box2D and a PPO run: the new episodes
+    replace the old in the same server (same scene nodes, same GUI handles), the timeline keeps
+    its episode and clamps its frame, and frames of the new rollout render."""
+    import koopman_tools
+
+    v = _viewer(runs[which], episodes=1)
+    try:
+        robot, dropdown = v.robot, v.timeline.ep_dropdown
+        v.timeline.set_frame(v.timeline.length - 1)
+        _wait_frame(v, 0, v.timeline.length - 1)
+        model = koopman_tools.load(runs[which])
+        traj = koopman_tools.collect(model, episodes=2, seed=11, progress=False)
+        v.reload(model, traj)
+        assert v.reloads == 1 and len(v.episodes) == 2 and v.episodes[0].seed == 11
+        assert v.robot is robot and v.timeline.ep_dropdown is dropdown and len(dropdown.options) == 2
+        assert v.timeline.episode == 0 and v.timeline.frame <= v.timeline.length - 1
+        last = v.episodes[1].length - 1
+        v.timeline.set_episode(1)
+        v.timeline.set_frame(last)
+        _wait_frame(v, 1, last)
+        if v.frames is not None:
+            _wait(lambda: v.frames.ready(1), 60, "the new rollout's Box2D frames")
+            _wait(lambda: v._image_key == (1, last), 10, "the frame image (redrawn when the replay is ready)")
+        if v.latent_view is not None:
+            np.testing.assert_allclose(v.latent_view.marker.position,
+                                       v.latent_view.to_scene(v.episodes[1].latents)[last], atol=1e-6)
+        assert not v.errors, v.errors[0]
+    finally:
+        v.stop()

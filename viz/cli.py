@@ -34,18 +34,15 @@ class ViewConfig:
     horizon: Optional[int] = None
     """prediction horizon H shown from each frame (default: max(10, 4 x the training horizon))"""
     follow: bool = False
-    """keep watching a run that is still training: reload when a newer checkpoint lands (waits
-    for the first one if the run has none yet)"""
+    """keep watching a run still training: reload at each newer checkpoint (waits for the first)"""
     poll: float = 1.0
     """seconds between two looks at the checkpoint with --follow"""
     center_agent: bool = True
     """keep a locomotion agent centred (the scene moves under the camera)"""
     baselines: bool = False
-    """also fit the EDMDc (RBF) baseline for the error-vs-horizon panel (imports pykoopman: 5-20 s
-    of CPU on 2 cores; learned, persistence and affine DMDc are always shown)"""
+    """also fit EDMDc (RBF) for error vs horizon (imports pykoopman, 5-20 s of CPU); DMDc is always shown"""
     env_map: bool = False
-    """image-based (HDRI) lighting: softer shading, but ~10 s more before the first frame in a
-    browser without GPU acceleration"""
+    """image-based (HDRI) lighting: softer, but ~10 s more to the first frame without a GPU"""
 
 
 def build_viewer(cfg: ViewConfig):
