@@ -143,7 +143,10 @@ def resolve_path(path: str) -> str:
 
 def run_dir_of(path: str) -> Optional[str]:
     """The run directory a checkpoint path (file or run directory) belongs to, or None for a file
-    outside a run's checkpoints/ (where no latent_history.npz is to be found)."""
+    outside a run's checkpoints/ or a shipped agent (where no latent_history.npz is to be found)."""
+    from kippo import zoo
+    if zoo.is_name(path):
+        return None
     if os.path.isdir(path):
         return os.path.abspath(path)
     parent = os.path.dirname(os.path.abspath(path))
