@@ -7,10 +7,11 @@ iteration moves on with it.
 
 Figures are plotly (viser sends plotly.js once, from the plotly package: no network), built on a
 thread of the panel's own so that scrubbing never stalls the render loop; a burst of slider
-moves draws once, at the last position. They are first drawn once a browser has rendered the
-scene (asked through viser's get_render, a 16 x 16 picture): plotly.js is 3.5 MB of script, and a
-page that evaluates it while it builds its 3D scene draws its first frame ~2 s later on 2 cores
-(measured with viz.bench)."""
+moves draws once, at the last position. They are first drawn FIRST_FRAME_GRACE seconds after a
+browser has rendered the scene once (asked through viser's get_render, a 16 x 16 picture):
+plotly.js is 3.5 MB of script, and a page that evaluates it while it builds its 3D scene shows its
+first frame ~2 s later on 2 cores (docs/benchmarks.md, the kippo view section). Without a browser
+nothing is drawn (nor is plotly imported)."""
 
 from __future__ import annotations
 
