@@ -26,7 +26,18 @@ checkpoint from elsewhere cannot run code. Layout (FORMAT_VERSION = 1):
     env_state         exact simulator snapshot (MuJoCo mj_getState, linear env) or None (Box2D)
     train_state       {"next_obs" [d] f32, "next_done", "ewma", "episodes", "elapsed_s"}
 
-Files: <run_dir>/checkpoints/latest.pt, written atomically (temp file + rename).
+Files: <run_dir>/checkpoints/latest.pt, written atomically (temp file + rename) by the process
+that holds the run directory (kippo.locking); that process also removes the temp files a killed
+writer left (`.tmp-*.pt`).
+
+Every reader (kippo eval, kippo train --resume, koopman_tools.load, kippo inspect / view) goes
+through `load`, which refuses, with one CheckpointError line naming the fix:
+  - anything torch.load(weights_only=True) refuses (pickled globals such as posix.system), empty,
+    truncated and foreign files, another format version;
+  - a checkpoint that does not have this layout, complete and consistent (`validate`);
+  - an env id that names a Python module (`mod:Env-v0`: gym.make would import, i.e. run, `mod`),
+    unless the caller allows that module by name (`allow_env_module`, the commands'
+    --allow-env-module), since a checkpoint from elsewhere must not run code.
 
 Exports (`kippo export RUN --out FILE`, the agents in kippo/zoo/): the same format without what
 only resuming needs (`optim`, `rng`, `env_state`, `train_state`), plus
@@ -59,9 +70,13 @@ resumed from a checkpoint older than the history starts it at the resumed iterat
 from __future__ import annotations
 
 import datetime as _dt
+import errno
+import glob
+import io
 import os
 import pickle
 import platform
+import re
 from typing import TYPE_CHECKING, Optional
 
 import numpy as np
@@ -76,7 +91,12 @@ CHECKPOINT_NAME = "latest.pt"
 
 
 class CheckpointError(ValueError):
-    """The file is missing, is not a kippo checkpoint, or has another format version."""
+    """The file is missing, is not a kippo checkpoint, has another format version, is incomplete,
+    or would run code; the message (one line) says which and what to do."""
+
+
+class DiskFullError(CheckpointError):
+    """No space left while writing a checkpoint; the previous one (if any) is unchanged."""
 
 
 def versions() -> dict:
@@ -118,10 +138,49 @@ def checkpoint_path(run_dir: str) -> str:
 
 
 def save(payload: dict, path: str) -> None:
-    """Atomic write: a crash mid-write leaves the previous checkpoint intact."""
+    """Atomic write: a crash mid-write leaves the previous checkpoint intact. The payload is
+    serialised in memory first, so a full disk shows as the write's own OSError (ENOSPC), raised
+    as DiskFullError, never as torch's "unexpected pos" from inside its zip writer."""
     from kippo.atomic import atomic_open
-    with atomic_open(path, "wb") as f:
-        torch.save(payload, f)
+
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    try:
+        with atomic_open(path, "wb") as f:
+            f.write(buf.getbuffer())
+    except OSError as e:
+        if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        kept = ("the previous checkpoint there is kept unchanged" if os.path.exists(path)
+                else "no checkpoint had been written there yet")
+        raise DiskFullError(f"no space left on the device while writing {path!r} ({len(buf.getbuffer())} bytes); "
+                            f"{kept}. Free some space, then continue with kippo train --resume "
+                            f"{_owner_dir(path)}") from None
+    remove_orphan_temps(_owner_dir(path))
+
+
+def _owner_dir(checkpoint: str) -> str:
+    """<run_dir> of <run_dir>/checkpoints/<file>: the directory whose holder writes the file."""
+    return os.path.dirname(os.path.dirname(os.path.abspath(checkpoint)))
+
+
+def remove_orphan_temps(run_dir: str) -> list[str]:
+    """Delete the temp files (`.tmp-*`, kippo.atomic) a killed writer left in a run directory and
+    its checkpoints/ folder. Only the process holding the run directory (kippo.locking) does this:
+    a temp file there can then be nobody else's write in progress. Returns what was removed."""
+    from kippo.locking import is_held_here
+
+    if not is_held_here(run_dir):
+        return []
+    removed = []
+    for pattern in (os.path.join(run_dir, ".tmp-*"), os.path.join(run_dir, "checkpoints", ".tmp-*")):
+        for p in glob.glob(pattern):
+            try:
+                os.unlink(p)
+                removed.append(p)
+            except (FileNotFoundError, IsADirectoryError):
+                pass
+    return removed
 
 
 def resolve_path(path: str) -> str:
@@ -153,29 +212,77 @@ def run_dir_of(path: str) -> Optional[str]:
     return os.path.dirname(parent) if os.path.basename(parent) == "checkpoints" else None
 
 
-def load(path: str, map_location: str = "cpu") -> dict:
-    """Load and validate a checkpoint (file or run directory) with weights_only=True."""
-    p = resolve_path(path)
+def resume_target(path: str) -> tuple[str, str]:
+    """(run directory, checkpoint file) for `kippo train --resume PATH`: a run directory, or a
+    checkpoint in a run directory's checkpoints/ folder. Anything else is refused: resuming writes
+    config.json, metrics.csv and checkpoints/ into the run directory, which for a loose file would
+    be whatever folder lies two levels up."""
+    from kippo.config import ConfigError
+
+    if os.path.isdir(path):
+        return os.path.abspath(path), resolve_path(path)
+    if not os.path.exists(path):
+        raise CheckpointError(f"--resume {path!r}: no such run directory or checkpoint")
+    parent = os.path.dirname(os.path.abspath(path))
+    if os.path.basename(parent) != "checkpoints":
+        raise ConfigError(f"--resume {path!r}: not in a run directory's checkpoints/ folder; --resume takes a run "
+                          "directory (RUN or RUN/checkpoints/latest.pt); evaluate a loose file with kippo eval")
+    return os.path.dirname(parent), path
+
+
+def _why_unreadable(e: Exception) -> tuple[str, str]:
+    """("code" | "data" | "garbage", detail) for a failed torch.load(weights_only=True), from its
+    message but never quoting torch's own advice, which suggests weights_only=False: the one thing
+    a user must not do with a file from elsewhere."""
+    from kippo.config import first_line
+
+    text = str(e)
+    m = re.search(r"GLOBAL\s+(\S+)", text)  # "Unsupported global: GLOBAL x" and "unsupported GLOBAL x whose module"
+    if m:
+        return "code", m.group(1).rstrip(".,;:")
+    if "eights only" in text or "weights_only" in text:
+        m = re.search(r"WeightsUnpickler error:\s*(.+?)(?:\n\n|$)", text, re.S)
+        detail = first_line(m.group(1), 120) if m else "refused by weights_only"
+        if any(w in detail for w in ("Unsupported operand", "load key", "EOF")):
+            return "garbage", detail
+        return "data", detail
+    return "garbage", f"{type(e).__name__}: {first_line(e, 120)}"
+
+
+def _read(p: str, map_location: str) -> dict:
+    if os.path.getsize(p) == 0:
+        raise CheckpointError(f"{p!r} is empty (0 bytes), not a checkpoint; pass the checkpoints/latest.pt of a "
+                              "kippo run (a killed save never leaves one: look for an earlier copy)")
     try:
-        ckpt = torch.load(p, map_location=map_location, weights_only=True)
-    except pickle.UnpicklingError as e:
-        if "Unsupported global" in str(e):
-            glob = str(e).split("Unsupported global:")[1].split(" was not")[0].strip()
-            raise CheckpointError(f"{p!r} holds pickled Python objects ({glob}); kippo loads checkpoints with "
-                                  "weights_only=True and refuses them, since unpickling can run code. "
-                                  "A kippo checkpoint holds only tensors and plain containers.") from None
-        raise CheckpointError(f"{p!r} is not a readable kippo checkpoint (UnpicklingError: "
-                              f"{str(e).splitlines()[0][:200]}); pass the checkpoints/latest.pt of a kippo run.") from None
-    except Exception as e:  # truncated zip, garbage bytes, ...: torch raises many kinds
-        raise CheckpointError(f"{p!r} is not a readable kippo checkpoint ({type(e).__name__}: "
-                              f"{str(e).splitlines()[0][:200]}). It may be truncated or not a checkpoint at all; "
-                              "pass the checkpoints/latest.pt of a kippo run.") from None
+        return torch.load(p, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - truncated zip, garbage bytes, pickled code: torch raises many kinds
+        kind, detail = _why_unreadable(e)
+    if kind == "code":
+        raise CheckpointError(f"{p!r} holds pickled Python code or objects ({detail}), which could run code when "
+                              "loaded: refused. A kippo checkpoint holds only tensors and plain values; do not "
+                              "load this file with weights_only=False")
+    if kind == "data":
+        raise CheckpointError(f"{p!r} holds pickled data other than tensors and plain values ({detail}): refused. "
+                              "Do not load this file with weights_only=False; pass a kippo checkpoint")
+    raise CheckpointError(f"{p!r} is not a readable kippo checkpoint ({detail}); it may be truncated or not a "
+                          "checkpoint at all: pass the checkpoints/latest.pt of a kippo run")
+
+
+def load(path: str, map_location: str = "cpu", allow_env_module=()) -> dict:
+    """Load, validate (`validate`) and vet (env id) a checkpoint, file or run directory, with
+    weights_only=True. `allow_env_module`: module names an env id `mod:Env-v0` may import."""
+    p = resolve_path(path)
+    ckpt = _read(p, map_location)
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise CheckpointError(f"{p!r} is a torch file but not a kippo checkpoint (no format={FORMAT!r} field)")
+        raise CheckpointError(f"{p!r} is a torch file but not a kippo checkpoint (no format={FORMAT!r} field); "
+                              "pass the checkpoints/latest.pt of a kippo run")
     v = ckpt.get("format_version")
-    if v != FORMAT_VERSION:
-        raise CheckpointError(f"{p!r} has checkpoint format version {v}; this kippo reads version "
-                              f"{FORMAT_VERSION}. Use the kippo version that wrote it, or retrain.")
+    if v != FORMAT_VERSION or type(v) is not int:
+        what = f"{v!r} ({type(v).__name__})" if type(v) is not int else repr(v)
+        raise CheckpointError(f"{p!r} has checkpoint format version {what}; this kippo reads version "
+                              f"{FORMAT_VERSION} (int). Use the kippo version that wrote it, or retrain.")
+    validate(ckpt, p)
+    check_env_ids(ckpt, p, allow_env_module)
     return ckpt
 
 
@@ -195,13 +302,152 @@ def is_export(ckpt: dict) -> bool:
     return "export" in ckpt
 
 
+def check_env_ids(ckpt: dict, p: str, allow_env_module=()) -> None:
+    """Refuse env ids that would import a module the user did not allow by name."""
+    from kippo.envs import env_module
+
+    allow = {allow_env_module} if isinstance(allow_env_module, str) else set(allow_env_module or ())
+    for where, env_id in (("env.id", ckpt["env"]["id"]), ("config.env_id", ckpt["config"].get("env_id"))):
+        mod = env_module(env_id)
+        if mod is not None and mod not in allow:
+            raise CheckpointError(f"{p!r}: its {where} {env_id!r} would import and run the Python module {mod!r}; "
+                                  f"refused. If you trust that module, pass --allow-env-module {mod} "
+                                  f"(Python: allow_env_module=[{mod!r}])")
+
+
+# ---- the one completeness check every reader gets ------------------------------------------
+
+_NUM = (int, float)
+_LAYOUT = {  # field -> type(s); dict values: their own required fields
+    "config": dict, "algo": str, "iteration": int, "global_step": int, "env_state": (dict, type(None)),
+    "env": {"id": str, "kwargs": dict, "obs_dim": int, "act_dim": int, "action_low": list, "action_high": list,
+            "dt": _NUM},
+    "obs_norm": {"mean": torch.Tensor, "var": torch.Tensor, "count": _NUM, "epsilon": _NUM, "clip": _NUM},
+    "reward_norm": {"mean": _NUM, "var": _NUM, "count": _NUM, "discounted_return": _NUM, "epsilon": _NUM,
+                    "clip": _NUM, "gamma": _NUM},
+    "spec": {"policy_input_dim": int, "latent_dim": (int, type(None)), "latent_action_dim": (int, type(None)),
+             "hidden_layers": int, "hidden_size": int},
+    "model": {"actor_critic": dict, "koopman": (dict, type(None))},
+    "optim": {"actor_critic": dict, "koopman": (dict, type(None))},
+    "rng": {"torch": torch.Tensor, "numpy": dict},
+    "train_state": {"next_obs": torch.Tensor, "next_done": bool, "ewma": (int, float, type(None)), "episodes": int,
+                    "elapsed_s": _NUM},
+}
+
+
+def validate(ckpt: dict, p: str) -> None:
+    """The layout above, complete and consistent (dimensions, algorithm, weights that fit the
+    spec, a valid config), or a CheckpointError naming the first field that is not: so no reader
+    meets a KeyError or a shape error later."""
+    from kippo.algorithms import ALGORITHMS
+    from kippo.config import ConfigError, TrainConfig, first_line
+
+    def bad(field: str, why: str):
+        raise CheckpointError(f"{p!r} is not a complete kippo checkpoint: {field} {why}; it was edited or written "
+                              "by another tool: use the original file or retrain")
+
+    def check(d: dict, layout: dict, prefix: str) -> None:
+        for key, want in layout.items():
+            name = prefix + key
+            if key not in d:
+                bad(name, "is missing")
+            if isinstance(want, dict):
+                if not isinstance(d[key], dict):
+                    bad(name, f"is a {type(d[key]).__name__}, not a dict")
+                check(d[key], want, name + ".")
+            elif not isinstance(d[key], want) or (want is int and isinstance(d[key], bool)):
+                bad(name, f"is a {type(d[key]).__name__}")
+
+    check(ckpt, _LAYOUT, "")
+    env, spec, cfgd = ckpt["env"], ckpt["spec"], ckpt["config"]
+    algo = ckpt["algo"]
+    if algo not in ALGORITHMS or cfgd.get("algo") != algo:
+        bad("algo", f"is {algo!r} (config.algo {cfgd.get('algo')!r}); kippo knows {', '.join(ALGORITHMS)}")
+    if cfgd.get("env_id") != env["id"]:
+        bad("config.env_id", f"({cfgd.get('env_id')!r}) differs from env.id ({env['id']!r})")
+    try:
+        TrainConfig.from_dict({k: v for k, v in cfgd.items() if k != "allow_env_module"}).resolve()
+    except (ConfigError, TypeError, ValueError) as e:
+        bad("config", f"is invalid ({first_line(e, 150)})")
+    d, a = env["obs_dim"], env["act_dim"]
+    if d < 1 or a < 1:
+        bad("env.obs_dim / act_dim", f"are {d} / {a}")
+    for name, t in (("obs_norm.mean", ckpt["obs_norm"]["mean"]), ("obs_norm.var", ckpt["obs_norm"]["var"]),
+                    ("train_state.next_obs", ckpt["train_state"]["next_obs"])):
+        if tuple(t.shape) != (d,):
+            bad(name, f"has shape {tuple(t.shape)}, env.obs_dim is {d}")
+    for name in ("action_low", "action_high"):
+        if len(env[name]) != a or not all(isinstance(x, _NUM) for x in env[name]):
+            bad("env." + name, f"is not {a} numbers (env.act_dim)")
+    koop = ALGORITHMS[algo].koopman
+    if (ckpt["model"]["koopman"] is not None) != koop or (ckpt["optim"]["koopman"] is not None) != koop:
+        bad("model.koopman", f"does not match algo {algo!r}")
+    if koop:
+        for k in ("latent_dim", "latent_action_dim"):
+            if spec[k] != cfgd.get(k):
+                bad("spec." + k, f"({spec[k]!r}) differs from config.{k} ({cfgd.get(k)!r})")
+    want_in = spec["latent_dim"] if koop else d
+    if spec["policy_input_dim"] != want_in:
+        bad("spec.policy_input_dim", f"is {spec['policy_input_dim']}, expected {want_in}")
+    try:
+        build_models(ckpt)
+    except (RuntimeError, KeyError, TypeError, ValueError, IndexError) as e:
+        bad("model", f"does not fit spec/env ({first_line(e, 150)})")
+    for part in ("actor_critic", "koopman"):
+        weights, adam = ckpt["model"][part], ckpt["optim"][part]
+        if weights is None:
+            continue
+        if not isinstance(adam.get("step"), _NUM):
+            bad(f"optim.{part}.step", "is missing")
+        for key in ("exp_avg", "exp_avg_sq"):
+            st = adam.get(key)
+            if not isinstance(st, dict) or (st and (set(st) != set(weights) or any(
+                    not torch.is_tensor(st[n]) or st[n].shape != weights[n].shape for n in weights))):
+                bad(f"optim.{part}.{key}", "does not match the weights")
+    gen = ckpt["rng"]["torch"]
+    if gen.dtype != torch.uint8 or gen.numel() != torch.Generator().get_state().numel():
+        bad("rng.torch", "is not a torch generator state")
+    if ckpt["rng"]["numpy"].get("bit_generator") != "PCG64":
+        bad("rng.numpy", "is not a numpy PCG64 state")
+    kw = env["kwargs"]
+    if not all(isinstance(k, str) for k in kw):
+        bad("env.kwargs", "has non-string keys")
+    es = ckpt["env_state"]
+    if es is not None:
+        for k in ("elapsed_steps", "np_random", "raw_obs", "ep_return", "ep_length"):
+            if k not in es:
+                bad("env_state." + k, "is missing")
+        if "mujoco_state" not in es and "linear_state" not in es:
+            bad("env_state", "has neither mujoco_state nor linear_state")
+
+
+def make_env(ckpt: dict, path: str = "checkpoint", render_mode: Optional[str] = None):
+    """The checkpoint's raw env (gym.make + FlattenObservation; its id vetted by `load`), checked
+    to have the dimensions the checkpoint was trained on."""
+    from kippo.envs import make_raw_env
+
+    kwargs = dict(ckpt["env"].get("kwargs") or {})
+    if render_mode is not None:
+        kwargs["render_mode"] = render_mode
+    env = make_raw_env(ckpt["env"]["id"], kwargs)
+    d, a = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+    if (d, a) != (ckpt["env"]["obs_dim"], ckpt["env"]["act_dim"]):
+        env.close()
+        raise CheckpointError(f"{path!r}: environment {ckpt['env']['id']!r} has observation/action dims {d}/{a}, the "
+                              f"checkpoint {ckpt['env']['obs_dim']}/{ckpt['env']['act_dim']}; it was trained on "
+                              "another version of that env: install that version")
+    return env
+
+
 # ---- TrainState <-> checkpoints: one pair, the same keys both ways ---------------------------
 
 def snapshot_config(state: "TrainState", s: int) -> dict:
     """Trial s's config as a single run's (its seed and run directory; written to config.json too)."""
     import dataclasses
-    return dataclasses.replace(state.cfg, seed=state.seeds[s], seeds=None, run_dir=state.run_dirs[s], resume=None,
-                               workers=None).to_dict()
+    d = dataclasses.replace(state.cfg, seed=state.seeds[s], seeds=None, run_dir=state.run_dirs[s], resume=None,
+                            workers=None).to_dict()
+    d.pop("allow_env_module", None)  # the user's opt-in of one command: never part of a run
+    return d
 
 
 def snapshot(state: "TrainState", s: int) -> dict:

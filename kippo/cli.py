@@ -76,7 +76,8 @@ def _eval(argv: list[str]) -> int:
     from kippo.evaluate import EvalConfig, evaluate
 
     cfg = tyro.cli(EvalConfig, args=argv, prog="kippo eval")
-    rets = evaluate(cfg.checkpoint, cfg.episodes, cfg.seed, cfg.stochastic, cfg.device)
+    rets = evaluate(cfg.checkpoint, cfg.episodes, cfg.seed, cfg.stochastic, cfg.device,
+                    allow_env_module=cfg.allow_env_module)
     mode = "stochastic" if cfg.stochastic else "deterministic"
     print(f"{cfg.checkpoint}: {len(rets)} episodes ({mode}), return mean {rets.mean():.2f} std {rets.std():.2f}")
     return 0
@@ -203,6 +204,14 @@ def main(argv: list[str] | None = None) -> int:
         return handler(rest) or 0
     except (ConfigError, EnvError, CheckpointError, DivergenceError) as e:
         print(f"kippo {cmd}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        import errno
+        if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        print(f"kippo {cmd}: error: no space left on the device ({e.filename or 'writing a file'}); the last "
+              "checkpoint is kept: free some space, then run the command again (kippo train: --resume)",
+              file=sys.stderr)
         return 2
 
 

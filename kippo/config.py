@@ -5,6 +5,7 @@ facts live."""
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Annotated, Optional
 
@@ -28,6 +29,17 @@ ALGOS = ALGO_NAMES  # the table in kippo.algorithms
 
 class ConfigError(ValueError):
     """A configuration value is invalid; the message names the field and the fix."""
+
+
+def first_line(e: BaseException | str, limit: int = 200) -> str:
+    """The first non-empty line of an exception's text (or its type name), cut to `limit`
+    characters: third-party messages can span many lines (yaml, torch), and kippo's errors are
+    one line."""
+    text = str(e) if not isinstance(e, str) else e
+    line = next((ln.strip() for ln in text.splitlines() if ln.strip()), "")
+    if not line and isinstance(e, BaseException):
+        line = type(e).__name__
+    return line if len(line) <= limit else line[:limit - 3] + "..."
 
 
 @dataclass
@@ -63,6 +75,9 @@ class TrainConfig:
     workers: Optional[int] = None
     """processes to split --seeds over (default: one per CPU core, at most one per seed); each
     trains its share batched. The numbers of a seed do not depend on it"""
+    allow_env_module: tuple[str, ...] = ()
+    """with --resume: Python modules a checkpoint's env id may import (an id `mod:Env-v0` imports
+    `mod`, i.e. runs its code; refused unless named here). Never saved in a checkpoint"""
 
     # PPO: CleanRL ppo_continuous_action.py's defaults (thesis Table 4.2)
     learning_rate: float = 3e-4
@@ -173,6 +188,12 @@ def validate(cfg: TrainConfig) -> None:
 
     if cfg.algo not in ALGOS:
         bad("algo", cfg.algo, f"choose one of {', '.join(ALGOS)}")
+    if not isinstance(cfg.env_id, str) or not cfg.env_id:
+        bad("env_id", cfg.env_id, "give a gymnasium environment id such as InvertedPendulum-v4")
+    for f in dataclasses.fields(cfg):  # NaN passes every `<` test and inf reaches the update: refuse both
+        v = getattr(cfg, f.name)
+        if isinstance(v, float) and not math.isfinite(v):
+            bad(f.name, v, "must be a finite number")
     if cfg.horizon is not None and cfg.horizon < 1:
         bad("horizon", cfg.horizon, "the prediction horizon must be >= 1")
     for name in ("w_rec", "w_pred_latent", "w_pred_state", "ent_coef", "vf_coef", "rpo_alpha"):
@@ -186,6 +207,10 @@ def validate(cfg: TrainConfig) -> None:
         v = getattr(cfg, name)
         if v is not None and v < 1:
             bad(name, v, "must be a positive integer")
+    for name in ("max_grad_norm", "clip_coef"):
+        v = getattr(cfg, name)
+        if not v > 0:
+            bad(name, v, "must be > 0 (a negative clip reverses the update; 0 stops it)")
     if cfg.learning_rate <= 0:
         bad("learning_rate", cfg.learning_rate, "must be > 0")
     if cfg.koopman_lr is not None and cfg.koopman_lr <= 0:

@@ -33,14 +33,35 @@ class EnvError(ValueError):
     """The environment id cannot be trained here; the message says why and what to do."""
 
 
+def env_module(env_id: str) -> Optional[str]:
+    """The Python module an id names before a ':' (`mod:Env-v0`), which gym.make imports, i.e.
+    runs; None for a plain id."""
+    return env_id.split(":", 1)[0] if isinstance(env_id, str) and ":" in env_id else None
+
+
 def check_env_id(env_id: str, env_kwargs: Optional[dict] = None) -> gym.Env:
-    """Make the env once to check it exists and has a Box action space; returns it (caller closes)."""
+    """Make the env once to check it exists and has a Box action space; returns it (caller closes).
+    An id `mod:Env-v0` imports `mod`: kippo passes such ids here only when the user typed them
+    (or allowed the module by name for an id read from a checkpoint, kippo.checkpoint.load)."""
+    from kippo.config import first_line
+
+    if not isinstance(env_id, str) or env_id.count(":") > 1:
+        raise EnvError(f"{env_id!r} is not a gymnasium environment id (use Name-vN, namespace/Name-vN "
+                       "or module:Name-vN), e.g. InvertedPendulum-v4")
+    mod = env_module(env_id)
     try:
         env = gym.make(env_id, **(env_kwargs or {}))
     except gym.error.Error as e:  # NameNotFound, VersionNotFound, DependencyNotInstalled, ...
-        raise EnvError(f"unknown or unavailable environment {env_id!r}: {e}. "
+        raise EnvError(f"unknown or unavailable environment {env_id!r}: {first_line(e)}. "
                        "Use a registered gymnasium id such as InvertedPendulum-v4, Hopper-v4 or "
                        "LunarLanderContinuous-v3.") from None
+    except ImportError as e:  # ModuleNotFoundError: the `mod:` part of the id
+        raise EnvError(f"environment {env_id!r}: cannot import the module {mod!r} it names "
+                       f"({first_line(e).split('. Environment registration')[0]}); install it, or use a "
+                       "registered id such as InvertedPendulum-v4") from None
+    except (TypeError, ValueError, AttributeError) as e:  # bad kwargs, a malformed id
+        raise EnvError(f"cannot make environment {env_id!r} with kwargs {env_kwargs or {}!r} "
+                       f"({type(e).__name__}: {first_line(e)}); use a registered id and its own arguments") from None
     if not isinstance(env.action_space, gym.spaces.Box):
         env.close()
         raise EnvError(f"{env_id!r} has a {type(env.action_space).__name__} action space; kippo trains "

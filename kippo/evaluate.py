@@ -12,7 +12,6 @@ import torch
 import tyro
 
 from kippo import checkpoint as ckpt_mod
-from kippo.envs import make_raw_env
 
 
 @dataclass
@@ -27,6 +26,9 @@ class EvalConfig:
     stochastic: bool = False
     """sample actions instead of taking the mean"""
     device: str = "cpu"
+    allow_env_module: tuple[str, ...] = ()
+    """Python modules the checkpoint's env id may import (`mod:Env-v0` imports `mod`, i.e. runs
+    its code; refused unless named here)"""
 
 
 class Policy:
@@ -58,13 +60,15 @@ class Policy:
 
 
 def evaluate(checkpoint: str, episodes: int = 10, seed: int = 12345, stochastic: bool = False,
-             device: str = "cpu", ckpt: Optional[dict] = None) -> np.ndarray:
+             device: str = "cpu", ckpt: Optional[dict] = None, allow_env_module=()) -> np.ndarray:
     """Raw episodic returns of `episodes` episodes (episode i reset with seed + i)."""
+    from kippo.config import ConfigError
+
     if episodes < 1:
-        raise ValueError(f"--episodes {episodes}: evaluate at least one episode")
-    ckpt = ckpt if ckpt is not None else ckpt_mod.load(checkpoint)
+        raise ConfigError(f"--episodes {episodes}: evaluate at least one episode")
+    ckpt = ckpt if ckpt is not None else ckpt_mod.load(checkpoint, allow_env_module=allow_env_module)
     policy = Policy(ckpt, device, stochastic, seed)
-    env = make_raw_env(ckpt["env"]["id"], ckpt["env"]["kwargs"])
+    env = ckpt_mod.make_env(ckpt, checkpoint)
     returns = []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)

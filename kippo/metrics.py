@@ -87,19 +87,23 @@ class RunWriter:
         self.run_dir = run_dir
         self.metrics_path = os.path.join(run_dir, "metrics.csv")
         self.episodes_path = os.path.join(run_dir, "episodes.csv")
+        keep = lambda r: _iteration(r) is not None and _iteration(r) <= resume_iteration  # noqa: E731
         if resume_iteration:
-            _truncate_csv(self.metrics_path, lambda r: int(r["iteration"]) <= resume_iteration)
-            _truncate_csv(self.episodes_path, lambda r: int(r["iteration"]) <= resume_iteration)
-        self._open(self.metrics_path, METRIC_FIELDS)
-        self._open(self.episodes_path, ["iteration", "global_step", "episodic_return", "episodic_length"])
+            _truncate_csv(self.metrics_path, keep)
+            _truncate_csv(self.episodes_path, keep)
+        # a fresh run starts its files anew (the trainer has checked, under the run directory's
+        # lock, that they hold no rows: nothing of an earlier run is dropped)
+        self._open(self.metrics_path, METRIC_FIELDS, fresh=not resume_iteration)
+        self._open(self.episodes_path, ["iteration", "global_step", "episodic_return", "episodic_length"],
+                   fresh=not resume_iteration)
         self.tb = None
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
             self.tb = SummaryWriter(os.path.join(run_dir, "tb"), purge_step=None)
 
     @staticmethod
-    def _open(path: str, fields: list[str]) -> None:
-        if not os.path.exists(path):
+    def _open(path: str, fields: list[str], fresh: bool = False) -> None:
+        if fresh or not os.path.exists(path):
             with open(path, "w", newline="") as f:
                 csv.writer(f).writerow(fields)
 
@@ -131,6 +135,16 @@ def _fmt(v) -> str:
     if isinstance(v, float):
         return repr(v)
     return str(v)
+
+
+def _iteration(row: dict) -> Optional[int]:
+    """A row's iteration, or None for a row a crash or a full disk cut short (missing cells)."""
+    if any(v is None for v in row.values()) or None in row:
+        return None
+    try:
+        return int(row["iteration"])
+    except (KeyError, TypeError, ValueError):
+        return None
 
 
 def _truncate_csv(path: str, keep) -> None:

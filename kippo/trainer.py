@@ -65,17 +65,52 @@ class TrialResult:
 def train(cfg: TrainConfig, callback: Optional[Callback] = None) -> list[TrialResult]:
     """Train and return one TrialResult per seed. `callback(iteration, rows)` runs after each
     iteration with one metrics row per seed (a notebook can plot from it; raising
-    KeyboardInterrupt there stops like Ctrl-C)."""
+    KeyboardInterrupt there stops like Ctrl-C).
+
+    Each run directory is locked for the whole training (kippo.locking: one writer per run
+    directory; forked workers inherit the lock), and what is in it is checked under the lock."""
+    from kippo import locking
+
     cfg, run_dirs, resume = _prepare(cfg)
     check_env_id(cfg.env_id).close()  # a clear error for unknown ids / discrete actions, before work
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("--device cuda: no CUDA device is visible to torch; use --device cpu")
-    workers = n_workers(cfg)
-    if workers > 1:
-        from kippo.workers import train_on_workers
-        return train_on_workers(cfg, run_dirs, resume, workers, callback)
-    ckpts = [ckpt_mod.load(p) for p in resume] if resume else None
-    return train_group(cfg, run_dirs, ckpts, callback)
+    with locking.hold(run_dirs, "run directory"):
+        ckpts = _check_run_dirs(cfg, run_dirs, resume)
+        workers = n_workers(cfg)
+        if workers > 1:
+            from kippo.workers import train_on_workers
+            return train_on_workers(cfg, run_dirs, resume, workers, callback)
+        return train_group(cfg, run_dirs, ckpts, callback)
+
+
+def _check_run_dirs(cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]]) -> Optional[list[dict]]:
+    """Under the run directories' locks: a fresh run refuses a directory holding a checkpoint or
+    the metrics of an earlier run (appending would mix two runs); a resumed one re-reads its
+    checkpoints (another process may have written them since `_prepare`). Temp files a killed
+    writer left are removed. Returns the checkpoints to resume from."""
+    for d in run_dirs:
+        ckpt_mod.remove_orphan_temps(d)
+    if resume:
+        return [ckpt_mod.load(p, allow_env_module=cfg.allow_env_module) for p in resume]
+    for d in run_dirs:
+        if os.path.exists(ckpt_mod.checkpoint_path(d)):
+            raise ConfigError(f"{d!r} already holds a checkpoint; continue it with --resume {d} "
+                              "or choose another --run-dir")
+        stale = [n for n in ("metrics.csv", "episodes.csv") if _has_rows(os.path.join(d, n))]
+        if stale:
+            raise ConfigError(f"{d!r} holds {' and '.join(stale)} of a run that stopped before its first checkpoint; "
+                              f"delete them (or the directory) to start afresh there, or choose another --run-dir")
+    return None
+
+
+def _has_rows(path: str) -> bool:
+    """Whether a CSV file holds more than its header line."""
+    try:
+        with open(path, "rb") as f:
+            return len([ln for ln in f.read(1 << 16).splitlines() if ln.strip()]) > 1
+    except FileNotFoundError:
+        return False
 
 
 def n_workers(cfg: TrainConfig) -> int:
@@ -90,11 +125,12 @@ def _default_run_dir(cfg: TrainConfig, seed: int) -> str:
     return os.path.join(cfg.runs_root, f"{cfg.env_id.replace('/', '_')}__{cfg.algo}__s{seed}__{stamp}")
 
 
-_NOT_CONFIG = ("seed", "seeds", "run_dir", "resume", "workers")
+_NOT_CONFIG = ("seed", "seeds", "run_dir", "resume", "workers", "allow_env_module")
 
 
 def _prepare(cfg: TrainConfig) -> tuple[TrainConfig, list[str], Optional[list[str]]]:
-    """The resolved config, the run directories and (on resume) the checkpoint paths, before any work."""
+    """The resolved config, the run directories and (on resume) the checkpoint paths, before any
+    work (nothing is written here)."""
     if not cfg.resume:
         new = cfg.resolve()
         seeds = new.trial_seeds
@@ -103,29 +139,41 @@ def _prepare(cfg: TrainConfig) -> tuple[TrainConfig, list[str], Optional[list[st
         else:
             run_dirs = [_default_run_dir(new, s) for s in seeds]
         for d in run_dirs:
+            if os.path.exists(d) and not os.path.isdir(d):
+                raise ConfigError(f"--run-dir {d!r} is a file, not a directory; choose another --run-dir")
             if os.path.exists(ckpt_mod.checkpoint_path(d)):
                 raise ConfigError(f"{d!r} already holds a checkpoint; continue it with --resume {d} "
                                   "or choose another --run-dir")
         return new, run_dirs, None
-    paths = [ckpt_mod.resolve_path(d) for d in cfg.resume]
-    loaded = [ckpt_mod.load(p) for p in paths]
-    for d, ck in zip(cfg.resume, loaded):
+    targets = [ckpt_mod.resume_target(d) for d in cfg.resume]
+    run_dirs, paths = [t[0] for t in targets], [t[1] for t in targets]
+    ckpts = [ckpt_mod.load(p, allow_env_module=cfg.allow_env_module) for p in paths]
+    saved = [c["config"] for c in ckpts]
+    for d, ck in zip(cfg.resume, ckpts):
         if ckpt_mod.is_export(ck):
             raise ConfigError(f"--resume {d}: an exported checkpoint (no optimiser or RNG state) cannot be resumed; "
                               "resume the run directory it was exported from, or train anew with its options")
-    saved = [ck["config"] for ck in loaded]
     base = {k: v for k, v in saved[0].items() if k not in _NOT_CONFIG}
     for d, sv in zip(cfg.resume[1:], saved[1:]):
         if {k: v for k, v in sv.items() if k not in _NOT_CONFIG} != base:
             raise ConfigError(f"--resume: {d!r} was trained with another config than {cfg.resume[0]!r}; "
                               "resume runs of one batch (same config, different seeds) together")
+    if len(set(run_dirs)) != len(run_dirs):
+        raise ConfigError(f"--resume {' '.join(cfg.resume)}: the same run directory twice; give each run once")
     seeds = [sv["seed"] for sv in saved]
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"--resume: the runs {' '.join(cfg.resume)} have the same seed {seeds}; resume them one "
+                          "at a time")
+    trained = max(int(c["global_step"]) for c in ckpts)
+    if cfg.total_timesteps is not None and cfg.total_timesteps < trained:
+        raise ConfigError(f"--total-timesteps {cfg.total_timesteps}: {cfg.resume[0]!r} has already trained {trained} "
+                          "steps; give a larger budget to continue, or leave it out (the saved run's)")
+    fields = {k: v for k, v in saved[0].items() if k != "allow_env_module"}
     new = dataclasses.replace(
-        TrainConfig.from_dict(saved[0]), seed=seeds[0], seeds=seeds if len(seeds) > 1 else None,
+        TrainConfig.from_dict(fields), seed=seeds[0], seeds=seeds if len(seeds) > 1 else None,
         total_timesteps=cfg.total_timesteps if cfg.total_timesteps is not None else saved[0]["total_timesteps"],
         device=cfg.device, progress=cfg.progress, torch_threads=cfg.torch_threads, workers=cfg.workers,
-        resume=list(cfg.resume)).resolve()
-    run_dirs = [os.path.abspath(os.path.dirname(os.path.dirname(p))) for p in paths]
+        resume=list(cfg.resume), allow_env_module=tuple(cfg.allow_env_module)).resolve()
     return new, run_dirs, paths
 
 
@@ -149,7 +197,14 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
     state = build_state(cfg, run_dirs, control_dt(probe))
     probe.close()
     if ckpts:
-        ckpt_mod.restore(state, ckpts)
+        try:
+            ckpt_mod.restore(state, ckpts)
+        except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as e:
+            state.envs.close()
+            from kippo.config import first_line
+            raise ckpt_mod.CheckpointError(
+                f"{run_dirs[0]!r}: its checkpoint does not fit a {cfg.env_id} training ({type(e).__name__}: "
+                f"{first_line(e, 150)}); it was edited or made with another env version: retrain") from None
     for s, d in enumerate(run_dirs):
         os.makedirs(os.path.join(d, "checkpoints"), exist_ok=True)
         write_json(os.path.join(d, "config.json"), ckpt_mod.snapshot_config(state, s))
@@ -159,6 +214,7 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
     policy = NumpyPolicy(state.ac, state.km)
     history: list[list[dict]] = [[] for _ in run_dirs]
     snapshots = [ckpt_mod.snapshot(state, s) for s in range(state.S)] if state.iteration > 0 else None
+    snap_cte = list(state.last_cte)  # the CTE of the iteration the snapshots hold (the summary's)
     progress = Progress(cfg, state.S, state.iteration) if cfg.progress else None
     interrupted, completed = False, 0
     try:
@@ -182,6 +238,7 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
                 history[s].append(row)
                 writers[s].write(row, episodes[s])
             snapshots = [ckpt_mod.snapshot(state, s) for s in range(state.S)]
+            snap_cte = list(state.last_cte)
             if state.iteration % cfg.checkpoint_every == 0 or state.iteration == cfg.num_iterations:
                 save_checkpoints(state, snapshots, latent)
             completed += 1
@@ -205,7 +262,7 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
         for w in writers:
             w.close()
         state.envs.close()
-    return results(state, snapshots, history, completed, interrupted)
+    return results(state, snapshots, history, completed, interrupted, snap_cte)
 
 
 def anneal_lr(state: TrainState) -> float:
@@ -378,7 +435,9 @@ def save_checkpoints(state: TrainState, snapshots: list[dict], latent: list[Hist
 
 
 def results(state: TrainState, snapshots: Optional[list[dict]], history: list[list[dict]], completed: int,
-            interrupted: bool) -> list[TrialResult]:
+            interrupted: bool, ctes: Optional[list] = None) -> list[TrialResult]:
+    """One TrialResult per trial, every number from the last completed iteration (what the
+    checkpoint holds), never from an iteration a Ctrl-C cut short."""
     from kippo.workers import memory_mb
 
     wall = time.time() - state.t_start
@@ -387,7 +446,7 @@ def results(state: TrainState, snapshots: Optional[list[dict]], history: list[li
     return [TrialResult(memory_mb=mem, seed=state.seeds[s], run_dir=d, checkpoint=ckpt_mod.checkpoint_path(d),
                         global_step=snapshots[s]["global_step"] if snapshots else 0,
                         final_ewma=snapshots[s]["train_state"]["ewma"] if snapshots else None,
-                        cte=state.last_cte[s], episodes=snapshots[s]["train_state"]["episodes"] if snapshots else 0,
+                        cte=(ctes if ctes is not None else state.last_cte)[s], episodes=snapshots[s]["train_state"]["episodes"] if snapshots else 0,
                         wall_s=wall, sps=sps, interrupted=interrupted, history=history[s])
             for s, d in enumerate(state.run_dirs)]
 

@@ -58,7 +58,7 @@ def _worker(j: int, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list
     from kippo.trainer import train_group
 
     try:
-        ckpts = [ckpt_mod.load(p) for p in resume] if resume else None
+        ckpts = [ckpt_mod.load(p, allow_env_module=cfg.allow_env_module) for p in resume] if resume else None
         def report(iteration: int, rows: list[dict]) -> None:
             q.put(("rows", j, iteration, rows))
             if acks is not None and acks.get() == "stop":  # in step with the parent's callback
@@ -100,7 +100,7 @@ def train_on_workers(cfg: TrainConfig, run_dirs: list[str], resume: Optional[lis
     start_it = 0
     if resume:
         from kippo import checkpoint as ckpt_mod
-        start_it = min(int(ckpt_mod.load(p)["iteration"]) for p in resume)
+        start_it = min(int(ckpt_mod.load(p, allow_env_module=cfg.allow_env_module)["iteration"]) for p in resume)
     progress = Progress(cfg, len(seeds), start_it) if cfg.progress else None
     t0 = time.time()
     pending: dict[int, dict[int, list[dict]]] = {}  # iteration -> worker -> its rows

@@ -4,6 +4,7 @@ dataclass with tyro, call koopman_tools.report.inspect."""
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from typing import Literal, Optional
@@ -47,6 +48,9 @@ class InspectConfig:
     torch_threads: int = 1
     """intra-op threads for torch (small networks: 1 is fastest)"""
     progress: bool = True
+    allow_env_module: tuple[str, ...] = ()
+    """Python modules the checkpoint's env id may import (`mod:Env-v0` imports `mod`, i.e. runs
+    its code; refused unless named here)"""
 
 
 def default_out_dir(checkpoint: str) -> str:
@@ -66,26 +70,28 @@ def inspect_main(argv: list[str]) -> int:
     from koopman_tools.report import inspect
 
     cfg = tyro.cli(InspectConfig, args=argv, prog="kippo inspect")
-    for name in ("episodes", "h_max", "torch_threads") + (("control_episodes",) if cfg.control_episodes else ()):
+    for name in ("episodes", "h_max", "torch_threads") + (("control_episodes",) if cfg.control_episodes is not None
+                                                           else ()):
         if getattr(cfg, name) < 1:
             raise ConfigError(f"--{name.replace('_', '-')} {getattr(cfg, name)}: must be a positive integer")
-    if not 0 < cfg.train_frac < 1:
+    if not 0 < cfg.train_frac < 1:  # NaN fails this too
         raise ConfigError(f"--train-frac {cfg.train_frac}: must be in (0, 1)")
     from koopman_tools.predictors import BASELINES
     baselines = BASELINES if "all" in cfg.baselines else tuple(dict.fromkeys(cfg.baselines))
     unknown = [b for b in baselines if b not in BASELINES]
     if unknown:
         raise ConfigError(f"--baselines {' '.join(unknown)}: unknown; choose from {', '.join(BASELINES)} or all")
-    if not cfg.residual_tol > 0:
+    if not (cfg.residual_tol > 0 and math.isfinite(cfg.residual_tol)):
         raise ConfigError(f"--residual-tol {cfg.residual_tol}: must be > 0")
-    if cfg.q <= 0 or cfg.r <= 0:
+    if not (math.isfinite(cfg.q) and math.isfinite(cfg.r)) or cfg.q <= 0 or cfg.r <= 0:
         raise ConfigError(f"--q {cfg.q} --r {cfg.r}: LQR weights must be > 0")
     torch.set_num_threads(cfg.torch_threads)
     out = cfg.out or default_out_dir(cfg.checkpoint)
     res = inspect(cfg.checkpoint, out, episodes=cfg.episodes, h_max=cfg.h_max, seed=cfg.seed,
                   deterministic=not cfg.stochastic, train_frac=cfg.train_frac, baselines=baselines,
                   residual_tol=cfg.residual_tol, control_episodes=cfg.control_episodes,
-                  design=cfg.design, Q=cfg.q, R=cfg.r, device=cfg.device, progress=cfg.progress)
+                  design=cfg.design, Q=cfg.q, R=cfg.r, device=cfg.device, progress=cfg.progress,
+                  allow_env_module=cfg.allow_env_module)
     print(f"wrote {res.files['html']} and {res.files['summary']}")
     return 0
 

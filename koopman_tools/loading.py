@@ -16,16 +16,16 @@ import torch
 
 from kippo import checkpoint as ckpt_mod
 from kippo.checkpoint import CheckpointError
-from kippo.envs import make_raw_env
 
 
 class NoLatentModelError(ValueError):
     """The checkpoint has no latent model (a PPO/RPO baseline), so K/B analyses cannot run."""
 
 
-def load_checkpoint(path: str, device: str = "cpu") -> dict:
-    """kippo.checkpoint.load: validation and a clear CheckpointError, weights_only=True."""
-    return ckpt_mod.load(path, map_location=device)
+def load_checkpoint(path: str, device: str = "cpu", allow_env_module=()) -> dict:
+    """kippo.checkpoint.load: weights_only=True, the one completeness check every reader gets,
+    env ids that would import a module refused unless allowed by name; a clear CheckpointError."""
+    return ckpt_mod.load(path, map_location=device, allow_env_module=allow_env_module)
 
 
 @dataclass
@@ -105,10 +105,7 @@ class LoadedModel:
     def make_env(self, render_mode: Optional[str] = None):
         """A raw env (no normalisation wrappers): the statistics stay frozen because
         `normalize(raw)` applies the saved ones instead of updating running ones."""
-        kwargs = self.env_kwargs
-        if render_mode is not None:
-            kwargs["render_mode"] = render_mode
-        return make_raw_env(self.env_id, kwargs)
+        return ckpt_mod.make_env(self.ckpt, self.path, render_mode)
 
     def normalize(self, raw: np.ndarray) -> np.ndarray:
         """Raw observations [..., d] -> what the policy and the latent model see (float32)."""
@@ -175,22 +172,12 @@ class LoadedModel:
         return y_hat[0].cpu().numpy().astype(np.float64), x_hat.cpu().numpy().astype(np.float64)
 
 
-def load(path: str, device: str = "cpu") -> LoadedModel:
+def load(path: str, device: str = "cpu", allow_env_module=()) -> LoadedModel:
     """Load a checkpoint file or run directory; raises kippo.checkpoint.CheckpointError with a
-    clear message when it is missing, corrupt, not a kippo checkpoint or incomplete."""
-    ckpt = load_checkpoint(path, device)
-    try:
-        ac, km = ckpt_mod.build_models(ckpt, device)
-        env = ckpt["env"]
-        for key in ("id", "obs_dim", "act_dim", "action_low", "action_high", "dt"):
-            env[key]
-        ckpt["obs_norm"]["mean"], ckpt["obs_norm"]["var"], ckpt["config"], ckpt["algo"]
-    except KeyError as e:
-        raise CheckpointError(f"{path!r} says it is a kippo checkpoint but lacks the field {e}; "
-                              "it may have been written by a different tool or edited by hand") from None
-    except RuntimeError as e:  # state-dict shape mismatch
-        raise CheckpointError(f"{path!r}: the saved weights do not fit the saved spec "
-                              f"({str(e).splitlines()[0][:200]})") from None
+    clear message when it is missing, corrupt, not a kippo checkpoint, incomplete, or names an env
+    module (`mod:Env-v0`) not in `allow_env_module` (importing it would run its code)."""
+    ckpt = load_checkpoint(path, device, allow_env_module)
+    ac, km = ckpt_mod.build_models(ckpt, device)  # kippo.checkpoint.validate has checked that they fit
     K = B = None
     if km is not None:
         K = km.K[0].detach().cpu().numpy().astype(np.float64)

@@ -80,7 +80,7 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
             deterministic: bool = True, train_frac: float = 0.7, baselines: Sequence[str] = DEFAULT_BASELINES,
             control_episodes: Optional[int] = None, design: Literal["action", "latent"] = "action",
             Q=None, R=None, device: str = "cpu", progress: bool = True, console=None,
-            residual_tol: float = RESIDUAL_TOL) -> InspectResult:
+            residual_tol: float = RESIDUAL_TOL, allow_env_module=()) -> InspectResult:
     """Load -> roll out -> prediction errors (learned vs baselines, one predictor interface) ->
     spectrum and per-mode evidence (K and the affine DMDc) -> latent LQR -> verdicts -> report.
     A PPO checkpoint gets "no latent model" for the spectrum and LQR sections while the
@@ -98,7 +98,7 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
     f = lambda name: os.path.join(out_dir, name)  # noqa: E731
 
     with timer("load"):
-        model = load(path, device)
+        model = load(path, device, allow_env_module=allow_env_module)
     console.print(f"[bold]kippo inspect[/bold] {_esc_console(model.path)}: {_esc_console(model.name)}")
     summary: dict = {
         "checkpoint": {"path": model.path, "env_id": model.env_id, "env_kwargs": model.env_kwargs, "algo": model.algo,
@@ -110,7 +110,7 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
                        "config": model.config},
         "settings": {"episodes": episodes, "h_max": h_max, "seed": seed, "deterministic": deterministic,
                      "train_frac": train_frac, "baselines": list(baselines), "design": design,
-                     "control_episodes": control_episodes or episodes, "residual_tol": residual_tol},
+                     "control_episodes": episodes if control_episodes is None else control_episodes, "residual_tol": residual_tol},
     }
 
     with timer("rollout"):
@@ -160,7 +160,7 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
     verdicts += prediction_verdicts(pred)
 
     with timer("control"):
-        n_ctrl = control_episodes or episodes
+        n_ctrl = episodes if control_episodes is None else control_episodes
         reps = {}  # label -> ControllerReport, for the plot
         try:
             reps["latent LQR"] = run_controller(model, n_ctrl, seed, Q, R, design=design, policy_trajectories=traj)
@@ -229,6 +229,15 @@ def _headline(s: dict, pred) -> dict:
     p = s["prediction"]
     H = len(p["horizons"])
     h[f"cte_{H}"] = {k: float(v[-1]) for k, v in p["cte"].items()}
+    first = next(iter(p["cte"].values()), [])
+    if len(first) and not np.isfinite(first[-1]):  # no test window reaches H: say so, and give the longest that does
+        finite = [i for i, v in enumerate(first) if np.isfinite(v)]
+        note = (f"CTE({H}) is undefined: no held-out episode is longer than {H} steps (--h-max {H}); "
+                + (f"the longest horizon with windows is {finite[-1] + 1}" if finite else "no horizon has windows"))
+        h["note"] = note
+        if finite:
+            Hv = finite[-1] + 1
+            h[f"cte_{Hv}"] = {k: float(v[Hv - 1]) for k, v in p["cte"].items()}
     baselines = [n for n in pred.step_error if n != LEARNED]
     groups = pred.ranking(baselines)
     if groups:

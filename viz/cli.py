@@ -43,12 +43,16 @@ class ViewConfig:
     """also fit EDMDc (RBF) for error vs horizon (imports pykoopman, 5-20 s of CPU); DMDc is always shown"""
     env_map: bool = False
     """image-based (HDRI) lighting: softer, but ~10 s more to the first frame without a GPU"""
+    allow_env_module: tuple[str, ...] = ()
+    """Python modules the checkpoint's env id may import (`mod:Env-v0` imports `mod`, i.e. runs
+    its code; refused unless named here)"""
 
 
 def build_viewer(cfg: ViewConfig):
     """Validate the input, load and roll out, then start the server (in that order: bad input
     fails before any port is opened). Returns a started viz.app.Viewer."""
     from viz import data as vdata
+    from viz.net import free_port
 
     if cfg.horizon is not None and cfg.horizon < 1:
         raise vdata.ViewError(f"--horizon {cfg.horizon}: must be >= 1")
@@ -58,20 +62,21 @@ def build_viewer(cfg: ViewConfig):
         raise vdata.ViewError("--follow rolls out each newer checkpoint; it cannot show saved --trajectories")
     if cfg.follow and not cfg.poll > 0:
         raise vdata.ViewError(f"--poll {cfg.poll}: must be > 0 seconds")
+    port = free_port(cfg.host, cfg.port)  # ViewError when the host is not this machine's or no port is free
     path = cfg.checkpoint
     if cfg.follow and os.path.isdir(path) and os.path.exists(os.path.join(path, "config.json")):
         from viz.follow import wait_for_checkpoint
         path = wait_for_checkpoint(path, cfg.poll)  # a run started moments ago
     stages = {}
     t = time.monotonic()
-    model = vdata.load_model(path)  # CheckpointError for a missing / non-kippo path
+    model = vdata.load_model(path, cfg.allow_env_module)  # CheckpointError for a bad checkpoint
     stages["load"], t = time.monotonic() - t, time.monotonic()
     rollout = lambda m: vdata.get_trajectories(m, cfg.episodes, cfg.seed, None, deterministic=not cfg.stochastic)
     traj = (vdata.get_trajectories(model, cfg.episodes, cfg.seed, cfg.trajectories) if cfg.trajectories is not None
             else rollout(model))
     stages["rollout"], t = time.monotonic() - t, time.monotonic()
     from viz.app import Viewer
-    viewer = Viewer(model, traj, host=cfg.host, port=cfg.port, horizon=cfg.horizon, center_agent=cfg.center_agent,
+    viewer = Viewer(model, traj, host=cfg.host, port=port, horizon=cfg.horizon, center_agent=cfg.center_agent,
                     baseline=cfg.baselines, env_map=cfg.env_map)
     stages["scene"], t = time.monotonic() - t, time.monotonic()
     viewer.start()  # draws the first frame (server side) before it returns
@@ -79,7 +84,8 @@ def build_viewer(cfg: ViewConfig):
     viewer.stage_times = stages
     if cfg.follow:
         from viz.follow import CheckpointFollower
-        follower = CheckpointFollower(viewer, path, rollout, interval=cfg.poll).start()
+        follower = CheckpointFollower(viewer, path, rollout, interval=cfg.poll,
+                                      allow_env_module=cfg.allow_env_module).start()
         viewer.on_stop.append(follower.stop)
         viewer.follower = follower
     return viewer
@@ -89,14 +95,16 @@ def view(argv: list[str]) -> int:
     t0 = time.monotonic()
     cfg = tyro.cli(ViewConfig, args=argv, prog="kippo view")
     from kippo.checkpoint import CheckpointError
+    from kippo.config import ConfigError
     from kippo.envs import EnvError
     from viz.data import ViewError
+    from viz.net import exposure_warning, listen_urls
 
     try:
         import viz.app  # noqa: F401 - timed as its own stage (viser, torch, gymnasium, koopman_tools)
         t_imports = time.monotonic() - t0
         viewer = build_viewer(cfg)
-    except (CheckpointError, ViewError, EnvError) as e:
+    except (CheckpointError, ViewError, EnvError, ConfigError) as e:
         print(f"kippo view: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # during the rollout
@@ -106,7 +114,13 @@ def view(argv: list[str]) -> int:
     stages = {"imports": t_imports, **viewer.stage_times}
     print(f"kippo view: {viewer.model.env_id}, {n} episode{'s' * (n != 1)}, ready in "
           f"{time.monotonic() - t0:.1f} s (" + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()) + ")", flush=True)
-    print(f"kippo view: open {viewer.url}{moved}  (Ctrl+C to stop)", flush=True)
+    warning = exposure_warning(cfg.host, viewer.port)
+    if warning:
+        print(f"kippo view: warning: {warning}", file=sys.stderr, flush=True)
+    urls = listen_urls(cfg.host, viewer.port)
+    print(f"kippo view: open {urls[0]}{moved}  (Ctrl+C to stop)", flush=True)
+    if len(urls) > 1:
+        print(f"kippo view: listening on {cfg.host or 'every interface'}: {'  '.join(urls)}", flush=True)
     try:
         viewer.wait()
     except KeyboardInterrupt:

@@ -18,13 +18,11 @@ class ViewError(ValueError):
     """Input the viewer cannot show (missing file, mismatched trajectories, ...)."""
 
 
-def load_model(path: str):
-    """koopman_tools' LoadedModel; raises kippo.checkpoint.CheckpointError for bad paths."""
-    import koopman_tools
-    load = getattr(koopman_tools, "load", None)
-    if load is None:  # the package may not re-export it yet
-        from koopman_tools.loading import load
-    return load(path)
+def load_model(path: str, allow_env_module=()):
+    """koopman_tools' LoadedModel; raises kippo.checkpoint.CheckpointError for bad paths, bad
+    checkpoints and env ids naming a module not in `allow_env_module`."""
+    from koopman_tools.loading import load
+    return load(path, allow_env_module=allow_env_module)
 
 
 def get_trajectories(model, episodes: int, seed: int, trajectories_file: Optional[str] = None,

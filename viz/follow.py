@@ -39,9 +39,10 @@ class CheckpointFollower:
     """Reloads `viewer` whenever the checkpoint at `path` changes to another iteration.
     rollout(model) -> Trajectories is what `kippo view` ran for the first checkpoint."""
 
-    def __init__(self, viewer, path: str, rollout: Callable, interval: float = 1.0):
+    def __init__(self, viewer, path: str, rollout: Callable, interval: float = 1.0, allow_env_module=()):
         from kippo.checkpoint import resolve_path
         self.viewer, self.rollout, self.interval = viewer, rollout, float(interval)
+        self.allow_env_module = tuple(allow_env_module)  # the user's opt-in holds for the newer checkpoints too
         self.path = resolve_path(path)
         self.iteration = int(viewer.model.ckpt["iteration"])
         self._stamp = file_stamp(self.path)
@@ -82,7 +83,7 @@ class CheckpointFollower:
         if stamp is None or stamp == self._stamp:
             return False
         try:
-            model = vdata.load_model(self.path)
+            model = vdata.load_model(self.path, self.allow_env_module)
         except CheckpointError:
             return False  # not readable yet (a non-atomic copy in progress): the stamp will change again
         self._stamp = stamp

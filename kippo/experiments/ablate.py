@@ -9,7 +9,8 @@ from typing import Optional
 
 from kippo.algorithms import BaselineAlgoName, KoopmanAlgoName, baseline_of
 from kippo.config import TrainConfig
-from kippo.experiments.common import PASS_THROUGH, Batch, ExperimentOptions, parse, run_plan, validate_options
+from kippo.experiments.common import (PASS_THROUGH, Batch, ExperimentOptions, experiment_lock, parse, run_plan,
+                                      validate_options)
 from kippo.experiments.runner import make_config
 from kippo.experiments.tables import ewma_cte_markdown, summary_row, write_outputs
 
@@ -54,20 +55,21 @@ def plan(cfg: AblateConfig) -> list[Batch]:
 
 def ablate(cfg: AblateConfig) -> dict:
     validate_options(cfg, "ablate")
-    done = run_plan("kippo ablate", plan(cfg), cfg)
-    results = [r for _, r, _ in done]
-    rows = [summary_row(r, b.setting, base) for b, r, base in done]
-    md = ("# kippo ablate\n\nLoss components of the representation (thesis Table 4.7): ✓ included, – weight 0. "
-          f"Final EWMA and CTE, mean and std over seeds {list(cfg.seeds)}; the baseline is the first row.\n\n")
+    with experiment_lock(cfg):
+        done = run_plan("kippo ablate", plan(cfg), cfg)
+        results = [r for _, r, _ in done]
+        rows = [summary_row(r, b.setting, base) for b, r, base in done]
+        md = ("# kippo ablate\n\nLoss components of the representation (thesis Table 4.7): ✓ included, – weight 0. "
+              f"Final EWMA and CTE, mean and std over seeds {list(cfg.seeds)}; the baseline is the first row.\n\n")
 
-    def marks(r: dict) -> list[str]:
-        if r["setting"] == "baseline":
-            return ["–", "–", "–"]
-        return ["✓" if float(r[k]) > 0 else "–" for k in LOSSES]
+        def marks(r: dict) -> list[str]:
+            if r["setting"] == "baseline":
+                return ["–", "–", "–"]
+            return ["✓" if float(r[k]) > 0 else "–" for k in LOSSES]
 
-    md += ewma_cte_markdown(rows, [LOSS_NAMES[k] for k in LOSSES], marks)
-    paths = write_outputs(cfg.out, "ablate", rows, results, md)
-    return {"rows": rows, "results": results, **paths}
+        md += ewma_cte_markdown(rows, [LOSS_NAMES[k] for k in LOSSES], marks)
+        paths = write_outputs(cfg.out, "ablate", rows, results, md)
+        return {"rows": rows, "results": results, **paths}
 
 
 def main(argv: list[str]) -> int:

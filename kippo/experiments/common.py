@@ -4,6 +4,7 @@ whose unknown options are `kippo train` options passed to every run."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 from dataclasses import dataclass, field
@@ -64,6 +65,18 @@ def probe_envs(env_ids) -> None:
         warnings.simplefilter("ignore", DeprecationWarning)
         for env_id in dict.fromkeys(env_ids):
             check_env_id(env_id).close()
+
+
+def experiment_lock(opts, read_only: bool = False):
+    """One writer per experiment directory: `with experiment_lock(opts):` holds --out for the
+    whole command (kippo.locking; a second command on it gets a one-line error naming the
+    holder). --report-only takes no lock: it only reads the runs (it is meant for runs still
+    going) and writes its tables atomically."""
+    from kippo import locking
+
+    if read_only:
+        return contextlib.nullcontext()
+    return locking.hold(opts.out, "experiment directory")
 
 
 def env_dir(out: str, env_id: str) -> str:

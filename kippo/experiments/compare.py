@@ -8,7 +8,8 @@ from dataclasses import dataclass
 from typing import Optional
 
 from kippo.algorithms import AlgoName, label
-from kippo.experiments.common import PASS_THROUGH, Batch, ExperimentOptions, parse, run_plan, validate_options
+from kippo.experiments.common import (PASS_THROUGH, Batch, ExperimentOptions, experiment_lock, parse, run_plan,
+                                      validate_options)
 from kippo.experiments.runner import ExperimentError, make_config
 from kippo.experiments.tables import compare_markdown, summary_row, write_outputs
 
@@ -39,17 +40,18 @@ def compare(cfg: CompareConfig) -> dict:
     if len(set(cfg.algos)) != len(cfg.algos):
         raise ExperimentError(f"--algos {list(cfg.algos)}: methods must be distinct")
     validate_options(cfg, "compare")
-    plan = [Batch(env_id, algo, make_config(env_id, algo, cfg.seeds, cfg.steps, cfg.overrides))
-            for env_id in cfg.env for algo in cfg.algos]
-    done = run_plan("kippo compare", plan, cfg, read_only=cfg.report_only, at_step=cfg.at_step)
-    results = [r for _, r, _ in done]
-    rows = [summary_row(r, "baseline" if r is base else "", base) for _, r, base in done]
-    curves: dict = {}
-    for b, r, _ in done:
-        curves.setdefault(b.env_id, []).append((label(r.cfg.algo), r.curves()))
-    paths = write_outputs(cfg.out, "compare", rows, results, _markdown(cfg, rows))
-    paths["png"] = training_curves(curves, os.path.join(cfg.out, "curves.png"))
-    return {"rows": rows, "results": results, **paths}
+    with experiment_lock(cfg, read_only=cfg.report_only):
+        plan = [Batch(env_id, algo, make_config(env_id, algo, cfg.seeds, cfg.steps, cfg.overrides))
+                for env_id in cfg.env for algo in cfg.algos]
+        done = run_plan("kippo compare", plan, cfg, read_only=cfg.report_only, at_step=cfg.at_step)
+        results = [r for _, r, _ in done]
+        rows = [summary_row(r, "baseline" if r is base else "", base) for _, r, base in done]
+        curves: dict = {}
+        for b, r, _ in done:
+            curves.setdefault(b.env_id, []).append((label(r.cfg.algo), r.curves()))
+        paths = write_outputs(cfg.out, "compare", rows, results, _markdown(cfg, rows))
+        paths["png"] = training_curves(curves, os.path.join(cfg.out, "curves.png"))
+        return {"rows": rows, "results": results, **paths}
 
 
 def _markdown(cfg: CompareConfig, rows: list[dict]) -> str:

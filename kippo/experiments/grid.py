@@ -9,7 +9,8 @@ from typing import Optional
 
 from kippo.algorithms import BaselineAlgoName, KoopmanAlgoName, baseline_of
 from kippo.config import ENV_DEFAULTS, GENERIC_DEFAULTS
-from kippo.experiments.common import PASS_THROUGH, Batch, ExperimentOptions, parse, run_plan, validate_options
+from kippo.experiments.common import (PASS_THROUGH, Batch, ExperimentOptions, experiment_lock, parse, run_plan,
+                                      validate_options)
 from kippo.experiments.runner import CONTROLLED, ExperimentError, make_config
 from kippo.experiments.tables import ewma_cte_markdown, fmt, summary_row, write_outputs
 
@@ -63,28 +64,29 @@ def grid(cfg: GridConfig) -> dict:
             raise ExperimentError(f"--{name} {list(vals)}: values must be positive integers")
     validate_options(cfg, "grid", CONTROLLED | {"latent_dim", "horizon"},
                      {"latent_dim": "use --latent-dims", "horizon": "use --horizons"})
-    done = run_plan("kippo grid", plan(cfg), cfg)
-    results = [r for _, r, _ in done]
-    rows = [summary_row(r, "baseline" if b.setting is None else "", base) for b, r, base in done]
-    keys = [(b.env_id, b.setting) for b, _, _ in done]
-    md = f"# kippo grid\n\nFinal EWMA and CTE, mean and std over seeds {list(cfg.seeds)}; the baseline first.\n\n"
-    if cfg.full:
-        md += "## Latent dimension x prediction horizon\n\n"
-        md += ewma_cte_markdown(rows, ["Latent Dim.", "Pred. Horizon"], _lead("latent_dim", "horizon"))
-    else:
-        sel_l, sel_h = [], []
-        for row, (env_id, key) in zip(rows, keys):
-            d = ENV_DEFAULTS.get(env_id, GENERIC_DEFAULTS)
-            if key is None or (key[1] == d["horizon"] and key[0] in cfg.latent_dims):
-                sel_l.append(row)
-            if key is None or (key[0] == d["latent_dim"] and key[1] in cfg.horizons):
-                sel_h.append(row)
-        md += "## Latent dimension (Table 4.5), at the default horizon\n\n"
-        md += ewma_cte_markdown(sel_l, ["Latent Dim."], _lead("latent_dim"))
-        md += "\n## Prediction horizon (Table 4.6), at the default latent dimension\n\n"
-        md += ewma_cte_markdown(sel_h, ["Pred. Horizon"], _lead("horizon"))
-    paths = write_outputs(cfg.out, "grid", rows, results, md)
-    return {"rows": rows, "results": results, **paths}
+    with experiment_lock(cfg):
+        done = run_plan("kippo grid", plan(cfg), cfg)
+        results = [r for _, r, _ in done]
+        rows = [summary_row(r, "baseline" if b.setting is None else "", base) for b, r, base in done]
+        keys = [(b.env_id, b.setting) for b, _, _ in done]
+        md = f"# kippo grid\n\nFinal EWMA and CTE, mean and std over seeds {list(cfg.seeds)}; the baseline first.\n\n"
+        if cfg.full:
+            md += "## Latent dimension x prediction horizon\n\n"
+            md += ewma_cte_markdown(rows, ["Latent Dim.", "Pred. Horizon"], _lead("latent_dim", "horizon"))
+        else:
+            sel_l, sel_h = [], []
+            for row, (env_id, key) in zip(rows, keys):
+                d = ENV_DEFAULTS.get(env_id, GENERIC_DEFAULTS)
+                if key is None or (key[1] == d["horizon"] and key[0] in cfg.latent_dims):
+                    sel_l.append(row)
+                if key is None or (key[0] == d["latent_dim"] and key[1] in cfg.horizons):
+                    sel_h.append(row)
+            md += "## Latent dimension (Table 4.5), at the default horizon\n\n"
+            md += ewma_cte_markdown(sel_l, ["Latent Dim."], _lead("latent_dim"))
+            md += "\n## Prediction horizon (Table 4.6), at the default latent dimension\n\n"
+            md += ewma_cte_markdown(sel_h, ["Pred. Horizon"], _lead("horizon"))
+        paths = write_outputs(cfg.out, "grid", rows, results, md)
+        return {"rows": rows, "results": results, **paths}
 
 
 def _lead(*names):

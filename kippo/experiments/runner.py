@@ -8,7 +8,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import shutil
 from dataclasses import dataclass, field
 from typing import Callable, Optional
 
@@ -23,9 +22,11 @@ STD_DDOF = 0
 
 # Fields every experiment sets itself (never passed through from the command line).
 CONTROLLED = frozenset({"env_id", "algo", "seed", "seeds", "run_dir", "resume", "total_timesteps", "workers",
+                        "allow_env_module",
                         "runs_root", "progress", "batch_size", "minibatch_size", "num_iterations"})
 # Fields that may differ between a saved run and the plan without making it another run.
 _NOT_IDENTITY = frozenset({"seed", "seeds", "run_dir", "resume", "progress", "device", "torch_threads", "workers",
+                           "allow_env_module",
                            "track_tensorboard", "checkpoint_every", "runs_root", "total_timesteps",
                            "num_iterations"})
 
@@ -140,6 +141,14 @@ def mean_std(values) -> tuple[float, float]:
     return float(v.mean()), float(v.std(ddof=STD_DDOF)) if len(v) > STD_DDOF else float("nan")
 
 
+def typed_modules(cfg: TrainConfig) -> tuple[str, ...]:
+    """The module an experiment's own env id names (`mod:Env-v0`, typed by the user): its runs'
+    checkpoints may import it; a module named by a checkpoint alone stays refused."""
+    from kippo.envs import env_module
+    mod = env_module(cfg.env_id)
+    return (mod,) if mod else ()
+
+
 def _planned(cfg: TrainConfig, seed: int, run_dir: str) -> dict:
     return dataclasses.replace(cfg, seed=seed, seeds=None, run_dir=run_dir, resume=None).resolve().to_dict()
 
@@ -162,7 +171,7 @@ def batch_state(cfg: TrainConfig, base_dir: str) -> dict[int, int]:
         if not os.path.exists(ckpt_mod.checkpoint_path(d)):
             out[s] = 0
             continue
-        ck = ckpt_mod.load(d)
+        ck = ckpt_mod.load(d, allow_env_module=typed_modules(cfg))
         _check_same_run(ck["config"], planned, d)
         if ck["iteration"] > planned["num_iterations"]:
             raise ExperimentError(f"{d!r} has trained {ck['iteration']} iterations, more than the "
@@ -190,7 +199,17 @@ def run_batch(cfg: TrainConfig, base_dir: str, label: str = "",
     """Train the seeds of `cfg` into base_dir/s<seed>, continuing what a previous call left:
     finished seeds are skipped, seeds with a checkpoint resume from it, the rest train batched.
     A Ctrl-C in training saves the checkpoints and is raised again (KeyboardInterrupt)."""
+    from kippo import locking
     from kippo.trainer import train
+
+    # every seed directory is held from the first look into it to the end of its training, so no
+    # other process writes, clears or reads half of it meanwhile (the trainer re-enters the lock)
+    with locking.hold([seed_dir(base_dir, s) for s in cfg.trial_seeds], "run directory"):
+        return _run_batch_held(cfg, base_dir, label, callback, train)
+
+
+def _run_batch_held(cfg: TrainConfig, base_dir: str, label: str, callback, train) -> BatchResult:
+    from kippo.locking import clear_directory
 
     n_iter = planned_iterations(cfg)
     state = batch_state(cfg, base_dir)
@@ -199,7 +218,7 @@ def run_batch(cfg: TrainConfig, base_dir: str, label: str = "",
     jobs: list[TrainConfig] = []
     if fresh:
         for s in fresh:  # a run directory without a checkpoint holds nothing to keep (stale metrics)
-            shutil.rmtree(seed_dir(base_dir, s), ignore_errors=True)
+            clear_directory(seed_dir(base_dir, s))
         one = len(fresh) == 1
         jobs.append(dataclasses.replace(cfg, seeds=None if one else fresh, seed=fresh[0], resume=None, progress=False,
                                         run_dir=seed_dir(base_dir, fresh[0]) if one else base_dir))
@@ -210,7 +229,8 @@ def run_batch(cfg: TrainConfig, base_dir: str, label: str = "",
     resolved_total = cfg.resolve().total_timesteps
     for _, group in sorted(by_iteration.items()):  # one resume per iteration reached
         jobs.append(TrainConfig(resume=[seed_dir(base_dir, s) for s in group], total_timesteps=resolved_total,
-                                device=cfg.device, torch_threads=cfg.torch_threads, progress=False))
+                                device=cfg.device, torch_threads=cfg.torch_threads, progress=False,
+                                allow_env_module=typed_modules(cfg)))
     for job in jobs:
         results = train(job, callback=callback)
         if any(r.interrupted for r in results):

@@ -57,6 +57,9 @@ def _base_type(tp):
     return tp
 
 
+MAX_CHOICES = 100_000  # values one hyperparameter may take (a step of 1e-12 would fill the memory)
+
+
 def coerce(name: str, value):
     tp = _base_type(_types()[name])
     if tp is bool:
@@ -70,6 +73,8 @@ def coerce(name: str, value):
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ExperimentError(f"search space: {name} takes numbers, got {value!r}")
+        if not math.isfinite(float(value)):
+            raise ExperimentError(f"search space: {name} takes finite numbers, got {value!r}")
         return round(float(value), 10)
     return value
 
@@ -107,16 +112,27 @@ def _normalise_one(name: str, spec) -> dict:
         if extra or not {"low", "high"} <= set(spec):
             raise ExperimentError(f"search space: {name}: expected a list, a value, or "
                                   f'{{"low", "high"[, "step" | "log"]}}; got {spec!r}')
-        low, high = float(spec["low"]), float(spec["high"])
+        try:
+            low, high = float(spec["low"]), float(spec["high"])
+            step = float(spec["step"]) if "step" in spec else None
+        except (TypeError, ValueError):
+            raise ExperimentError(f"search space: {name}: low, high and step must be numbers; got {spec!r}") from None
+        if not all(math.isfinite(v) for v in (low, high, 1.0 if step is None else step)):
+            raise ExperimentError(f"search space: {name}: low, high and step must be finite; got {spec!r}")
         if not high >= low:
             raise ExperimentError(f"search space: {name}: high {high} < low {low}")
-        if "step" in spec:
-            step = float(spec["step"])
+        if step is not None:
             if step <= 0:
                 raise ExperimentError(f"search space: {name}: step must be > 0")
             n = int(math.floor((high - low) / step + 1e-9)) + 1
+            if n > MAX_CHOICES:
+                raise ExperimentError(f"search space: {name}: {n} values from low, high and step; at most "
+                                      f"{MAX_CHOICES} (use a larger step, or omit it for a uniform range)")
             return {"choice": [coerce(name, round(low + i * step, 10)) for i in range(n)]}
         if _base_type(_types()[name]) is int:
+            if high - low + 1 > MAX_CHOICES:
+                raise ExperimentError(f"search space: {name}: {int(high - low + 1)} integers from low to high; at "
+                                      f"most {MAX_CHOICES}")
             return {"choice": [coerce(name, v) for v in range(int(low), int(high) + 1)]}
         log = bool(spec.get("log", False))
         if log and low <= 0:
@@ -140,7 +156,9 @@ def load_space(path: str | None) -> dict:
         else:
             data = json.loads(text)
     except Exception as e:  # json.JSONDecodeError, yaml.YAMLError
-        raise ExperimentError(f"--space {path!r}: cannot parse it: {e}") from None
+        from kippo.config import first_line
+        raise ExperimentError(f"--space {path!r}: cannot parse it as {'YAML' if path.endswith(('.yaml', '.yml')) else 'JSON'} "
+                              f"({first_line(e, 150)}); write {{name: [values] | {{low, high, step}} | value}}") from None
     return normalise(data)
 
 

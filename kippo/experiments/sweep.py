@@ -159,8 +159,8 @@ def _write_json(path: str, obj) -> None:
     write_json(path, obj)
 
 
-def plan_trials(cfg: SweepConfig, sweep_dir: str) -> tuple[dict, list[dict]]:
-    """Validate everything, write sweep.json / trials.json, return (spec, trials). No training."""
+def check_inputs(cfg: SweepConfig) -> dict:
+    """The checks that need no sweep directory (run before it is created or locked); the space."""
     from kippo.experiments.common import probe_envs
 
     if cfg.num_samples < 0:
@@ -172,7 +172,16 @@ def plan_trials(cfg: SweepConfig, sweep_dir: str) -> tuple[dict, list[dict]]:
     space = load_space(cfg.space)
     check_overrides(cfg.overrides, "sweep", CONTROLLED | set(space),
                     {k: "a hyperparameter of the search space (set it there)" for k in space})
+    if not cfg.cpus_per_trial > 0 or (cfg.num_cpus is not None and cfg.num_cpus < 1):
+        raise ExperimentError(f"--cpus-per-trial {cfg.cpus_per_trial} --num-cpus {cfg.num_cpus}: give positive "
+                              "numbers")
     probe_envs(cfg.envs)
+    return space
+
+
+def plan_trials(cfg: SweepConfig, sweep_dir: str) -> tuple[dict, list[dict]]:
+    """Validate everything, write sweep.json / trials.json, return (spec, trials). No training."""
+    space = check_inputs(cfg)
     baseline_algo = baseline_of(cfg.algo)
     spec = {"algo": cfg.algo, "baseline_algo": baseline_algo, "seeds": [int(s) for s in cfg.seeds],
             "steps": cfg.steps, "overrides": _jsonable(cfg.overrides), "space": space, "seed": cfg.seed,
@@ -256,7 +265,15 @@ def trainable(config: dict) -> None:
 def sweep(cfg: SweepConfig) -> dict:
     """Run (or continue) the sweep. Returns {"sweep_dir", "results", "trials", "todo", "rows",
     "trained"}: rows = rows written now, trained = those for which some training ran."""
+    from kippo import locking
+
     sweep_dir = os.path.abspath(cfg.out)
+    check_inputs(cfg)
+    with locking.hold(sweep_dir, "sweep directory"):  # one driver per sweep directory
+        return _sweep_held(cfg, sweep_dir)
+
+
+def _sweep_held(cfg: SweepConfig, sweep_dir: str) -> dict:
     spec, trials = plan_trials(cfg, sweep_dir)
     results = ResultsFile(results_path(sweep_dir), result_columns(spec["param_names"]))
     done_df = read_results(sweep_dir)
