@@ -151,8 +151,12 @@ def save(payload: dict, path: str) -> None:
     except OSError as e:
         if e.errno not in (errno.ENOSPC, errno.EDQUOT):
             raise
-        kept = ("the previous checkpoint there is kept unchanged" if os.path.exists(path)
-                else "no checkpoint had been written there yet")
+        kept = "no checkpoint had been written there yet"
+        if os.path.exists(path):
+            try:
+                kept = f"the previous one there (iteration {torch.load(path, weights_only=True)['iteration']}) is kept"
+            except Exception:  # noqa: BLE001 - only for the message
+                kept = "the previous one there is kept unchanged"
         raise DiskFullError(f"no space left on the device while writing {path!r} ({len(buf.getbuffer())} bytes); "
                             f"{kept}. Free some space, then continue with kippo train --resume "
                             f"{_owner_dir(path)}") from None
@@ -230,23 +234,21 @@ def resume_target(path: str) -> tuple[str, str]:
     return os.path.dirname(parent), path
 
 
-def _why_unreadable(e: Exception) -> tuple[str, str]:
-    """("code" | "data" | "garbage", detail) for a failed torch.load(weights_only=True), from its
-    message but never quoting torch's own advice, which suggests weights_only=False: the one thing
-    a user must not do with a file from elsewhere."""
+def _why_unreadable(e: Exception) -> tuple[bool, str]:
+    """(whether the file pickles code, detail) for a failed torch.load(weights_only=True), from
+    its message but never quoting torch's own advice, which suggests weights_only=False: the one
+    thing a user must not do with a file from elsewhere. Every object other than tensors and
+    plain values is pickled as a GLOBAL (a callable to import and call), which is what it names."""
     from kippo.config import first_line
 
     text = str(e)
     m = re.search(r"GLOBAL\s+(\S+)", text)  # "Unsupported global: GLOBAL x" and "unsupported GLOBAL x whose module"
     if m:
-        return "code", m.group(1).rstrip(".,;:")
+        return True, m.group(1).rstrip(".,;:")
     if "eights only" in text or "weights_only" in text:
         m = re.search(r"WeightsUnpickler error:\s*(.+?)(?:\n\n|$)", text, re.S)
-        detail = first_line(m.group(1), 120) if m else "refused by weights_only"
-        if any(w in detail for w in ("Unsupported operand", "load key", "EOF")):
-            return "garbage", detail
-        return "data", detail
-    return "garbage", f"{type(e).__name__}: {first_line(e, 120)}"
+        return False, first_line(m.group(1), 120) if m else "refused by torch.load's weights-only reader"
+    return False, f"{type(e).__name__}: {first_line(e, 120)}"
 
 
 def _read(p: str, map_location: str) -> dict:
@@ -256,14 +258,11 @@ def _read(p: str, map_location: str) -> dict:
     try:
         return torch.load(p, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - truncated zip, garbage bytes, pickled code: torch raises many kinds
-        kind, detail = _why_unreadable(e)
-    if kind == "code":
+        code, detail = _why_unreadable(e)
+    if code:
         raise CheckpointError(f"{p!r} holds pickled Python code or objects ({detail}), which could run code when "
                               "loaded: refused. A kippo checkpoint holds only tensors and plain values; do not "
                               "load this file with weights_only=False")
-    if kind == "data":
-        raise CheckpointError(f"{p!r} holds pickled data other than tensors and plain values ({detail}): refused. "
-                              "Do not load this file with weights_only=False; pass a kippo checkpoint")
     raise CheckpointError(f"{p!r} is not a readable kippo checkpoint ({detail}); it may be truncated or not a "
                           "checkpoint at all: pass the checkpoints/latest.pt of a kippo run")
 
@@ -389,6 +388,7 @@ def validate(ckpt: dict, p: str) -> None:
     want_in = spec["latent_dim"] if koop else d
     if spec["policy_input_dim"] != want_in:
         bad("spec.policy_input_dim", f"is {spec['policy_input_dim']}, expected {want_in}")
+    _check_weights(ckpt, bad, koop)
     try:
         build_models(ckpt)
     except (RuntimeError, KeyError, TypeError, ValueError, IndexError) as e:
@@ -419,6 +419,43 @@ def validate(ckpt: dict, p: str) -> None:
                 bad("env_state." + k, "is missing")
         if "mujoco_state" not in es and "linear_state" not in es:
             bad("env_state", "has neither mujoco_state nor linear_state")
+
+
+MAX_PARAMS = 50_000_000  # per network: far above any kippo model; an edited spec cannot make us allocate more
+
+
+def _check_weights(ckpt: dict, bad, koop: bool) -> None:
+    """Every weight the spec's networks have, with their shapes, and no other: named one by one,
+    so a missing `actor_logstd` or an edited dimension reads as such."""
+    from kippo.networks import ActorCritic, KoopmanModel
+
+    spec, env = ckpt["spec"], ckpt["env"]
+    d, a = env["obs_dim"], env["act_dim"]
+    sizes = [spec["policy_input_dim"], spec["hidden_size"], d, a] + ([spec["latent_dim"], spec["latent_action_dim"]]
+                                                                    if koop else [])
+    if min(sizes) < 1 or spec["hidden_layers"] < 0 or spec["hidden_layers"] > 64:
+        bad("spec", f"has impossible sizes {spec}")
+    width = max(sizes)
+    if width * width * (spec["hidden_layers"] + 4) * 3 > MAX_PARAMS:
+        bad("spec", f"describes networks far larger than the file holds ({spec})")
+    with torch.device("meta"):  # shapes only: nothing is allocated
+        nets = {"actor_critic": ActorCritic(1, spec["policy_input_dim"], a)}
+        if koop:
+            nets["koopman"] = KoopmanModel(1, d, a, spec["latent_dim"], spec["latent_action_dim"],
+                                           spec["hidden_layers"], spec["hidden_size"])
+    for part, net in nets.items():
+        want = {k: tuple(v.shape[1:]) for k, v in net.state_dict().items()}  # without the trial dimension
+        got = ckpt["model"][part]
+        for k in sorted(set(want) - set(got)):
+            bad(f"model.{part}.{k}", "is missing")
+        for k in sorted(set(got) - set(want)):
+            bad(f"model.{part}.{k}", "is not a weight of this network")
+        for k, shape in want.items():
+            t = got[k]
+            if not torch.is_tensor(t) or not t.is_floating_point():
+                bad(f"model.{part}.{k}", f"is a {type(t).__name__}, not a float tensor")
+            if tuple(t.shape) != shape:
+                bad(f"model.{part}.{k}", f"has shape {tuple(t.shape)}; the spec gives {shape}")
 
 
 def make_env(ckpt: dict, path: str = "checkpoint", render_mode: Optional[str] = None):

@@ -72,8 +72,9 @@ def acquire(directory: str, what: str) -> None:
                             "to finish or stop it, or choose another directory") from None
         raise
     os.ftruncate(fd, 0)
-    cmd = " ".join(["kippo"] + sys.argv[1:2]) if os.path.basename(sys.argv[0] or "") == "kippo" else \
-        os.path.basename(sys.argv[0] or "python")
+    prog = os.path.basename(sys.argv[0] or "")
+    cmd = " ".join(["kippo"] + sys.argv[1:2]) if prog in ("kippo", "cli.py") else \
+        (prog if prog and prog != "-c" else "python")
     os.write(fd, f"pid {os.getpid()}, {cmd}\n".encode())
     _held[key] = [fd, 1]
 

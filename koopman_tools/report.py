@@ -93,12 +93,12 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
     if unknown:
         raise ValueError(f"unknown baseline(s) {unknown}; choose from {', '.join(BASELINES)}")
     console = console or Console(stderr=True)
-    os.makedirs(out_dir, exist_ok=True)
     timer, files = _Timer(), {}
     f = lambda name: os.path.join(out_dir, name)  # noqa: E731
 
     with timer("load"):
         model = load(path, device, allow_env_module=allow_env_module)
+    os.makedirs(out_dir, exist_ok=True)  # after the checkpoint passed: a refused one leaves nothing behind
     console.print(f"[bold]kippo inspect[/bold] {_esc_console(model.path)}: {_esc_console(model.name)}")
     summary: dict = {
         "checkpoint": {"path": model.path, "env_id": model.env_id, "env_kwargs": model.env_kwargs, "algo": model.algo,

@@ -84,7 +84,8 @@ def normalise(space: dict) -> dict:
     {name: {"uniform": [low, high], "log": bool}}. Unknown names raise ExperimentError (listing the
     known ones) before any work starts."""
     if not isinstance(space, dict) or not space:
-        raise ExperimentError("search space: expected a non-empty mapping of hyperparameter -> values")
+        raise ExperimentError("search space: expected a non-empty mapping of hyperparameter -> values; write "
+                              "{name: [values] | {low, high, step} | value}, e.g. w_rec: [0.25, 0.5]")
     known = known_names()
     out = {}
     unknown = []

@@ -1,0 +1,235 @@
+"""Fault tests (issue 14), small enough for CI: real `kippo train` processes killed at random
+moments, interrupted with SIGINT, run into a full filesystem, or started twice on one run
+directory. What must hold: the checkpoint that exists always loads, and resuming from it ends
+bit-identical (metrics and every saved tensor) to a run that was never interrupted; a full disk
+is a one-line error that keeps the previous checkpoint; a second writer is refused.
+
+The children get SIGINT's default disposition back (preexec_fn): a shell's background job
+starts with SIGINT ignored, and Python then never raises KeyboardInterrupt.
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import json
+import os
+import random
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from kippo import checkpoint as ckpt_mod
+from kippo.config import TrainConfig
+from kippo.trainer import train
+
+REPO = Path(__file__).resolve().parents[1]
+N_ITER = 30
+STEPS = 64
+SMALL = dict(env_id="InvertedPendulum-v4", num_steps=STEPS, num_minibatches=4, update_epochs=1, hidden_size=16,
+             latent_dim=8, progress=False, track_tensorboard=False, checkpoint_every=1)
+CLI = ["--env-id", "InvertedPendulum-v4", "--num-steps", str(STEPS), "--num-minibatches", "4", "--update-epochs", "1",
+       "--hidden-size", "16", "--latent-dim", "8", "--no-progress", "--no-track-tensorboard", "--checkpoint-every", "1"]
+TIME_COLS = {"time_s", "sps", "rollout_s", "update_s"}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    """The same run never interrupted (in this process)."""
+    run = tmp_path_factory.mktemp("faults") / "reference"
+    train(TrainConfig(run_dir=str(run), total_timesteps=STEPS * N_ITER, **SMALL))
+    return run
+
+
+def _default_sigint():
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def launch(tmp: Path, name: str, *args) -> subprocess.Popen:
+    out = open(tmp / f"{name}.out", "w")
+    err = open(tmp / f"{name}.err", "w")
+    p = subprocess.Popen([sys.executable, "-m", "kippo.cli", "train", *map(str, args)], stdout=out, stderr=err,
+                         cwd=REPO, preexec_fn=_default_sigint)
+    p.out_path, p.err_path = tmp / f"{name}.out", tmp / f"{name}.err"
+    return p
+
+
+def wait_for_new_checkpoint(run: Path, proc: subprocess.Popen, after_ns: int = 0, timeout: float = 240) -> bool:
+    """Until `proc` writes a checkpoint newer than `after_ns` (True) or exits (False)."""
+    latest = run / "checkpoints" / "latest.pt"
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        try:
+            if latest.stat().st_mtime_ns > after_ns:
+                return True
+        except FileNotFoundError:
+            pass
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.005)
+    raise AssertionError(f"no checkpoint after {timeout} s: {proc.err_path.read_text()[-2000:]}")
+
+
+def rows(run: Path) -> list[dict]:
+    import csv
+    with open(run / "metrics.csv") as f:
+        return [{k: v for k, v in r.items() if k not in TIME_COLS} for r in csv.DictReader(f)]
+
+
+def tensors(ck: dict, prefix: str = "") -> dict:
+    """Every tensor and number a checkpoint saves, flattened (times and versions left out)."""
+    out = {}
+    for k, v in ck.items():
+        name = f"{prefix}{k}"
+        if name in ("created", "versions", "train_state.elapsed_s", "config"):
+            continue
+        if isinstance(v, dict):
+            out.update(tensors(v, name + "."))
+        else:
+            out[name] = v
+    return out
+
+
+def assert_same_run(run: Path, ref: Path) -> None:
+    assert rows(run) == rows(ref), "metrics differ from the uninterrupted run"
+    a, b = tensors(ckpt_mod.load(str(run))), tensors(ckpt_mod.load(str(ref)))
+    assert a.keys() == b.keys()
+    for k in a:
+        if torch.is_tensor(a[k]):
+            assert torch.equal(a[k], b[k]), k
+        else:
+            assert a[k] == b[k], k
+
+
+def test_sigkill_at_random_moments_leaves_a_checkpoint_that_loads_and_resumes_bit_identically(reference, tmp_path):
+    """SIGKILL a run at random moments after one of its checkpoint writes (one per iteration, so
+    the kills land in rollouts, updates and writes), three times: each time the checkpoint there
+    loads, and the resumed run ends equal to the uninterrupted one. The temp file a killed write
+    leaves is removed by the resume."""
+    run = tmp_path / "run"
+    rng = random.Random(14)
+    proc = launch(tmp_path, "first", "--run-dir", run, "--total-timesteps", STEPS * N_ITER, *CLI)
+    seen, mtime = [], 0
+    for round_ in range(3):
+        if not wait_for_new_checkpoint(run, proc, mtime):
+            break  # it finished before this kill
+        time.sleep(rng.uniform(0.0, 0.12))
+        proc.kill()
+        proc.wait()
+        ck = ckpt_mod.load(str(run))  # the checkpoint that exists loads, whatever the kill interrupted
+        assert not seen or ck["iteration"] >= seen[-1]
+        seen.append(int(ck["iteration"]))
+        mtime = (run / "checkpoints" / "latest.pt").stat().st_mtime_ns
+        proc = launch(tmp_path, f"resume{round_}", "--resume", run, "--no-progress")
+    assert proc.wait(timeout=300) == 0, proc.err_path.read_text()[-2000:]
+    assert seen, "the run finished before the first kill"
+    assert_same_run(run, reference)
+    assert not glob.glob(str(run / "checkpoints" / ".tmp-*")) and not glob.glob(str(run / ".tmp-*"))
+    print(f"killed at iterations {seen}")
+
+
+def test_sigint_then_resume_equals_uninterrupted_and_the_summary_is_the_checkpoints(reference, tmp_path):
+    run = tmp_path / "run"
+    proc = launch(tmp_path, "sigint", "--run-dir", run, "--total-timesteps", STEPS * N_ITER, *CLI)
+    assert wait_for_new_checkpoint(run, proc)
+    time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=120) == 130, proc.err_path.read_text()[-2000:]
+    out = proc.out_path.read_text()
+    assert "interrupted: checkpoints saved" in out and "Traceback" not in proc.err_path.read_text()
+    ck = ckpt_mod.load(str(run))
+    assert 0 < ck["iteration"] < N_ITER and len(rows(run)) == ck["iteration"]
+    m = re.search(r"│\s*1\s*│\s*(\d+)\s*│\s*(\d+)\s*│\s*([-\d.]+)\s*│", out)
+    assert m, out
+    assert int(m.group(1)) == ck["global_step"] and int(m.group(2)) == ck["train_state"]["episodes"]
+    assert m.group(3) == f"{ck['train_state']['ewma']:.2f}"
+    train(TrainConfig(resume=[str(run)], progress=False))
+    assert_same_run(run, reference)
+
+
+FULL_DISK_SCRIPT = r'''
+import contextlib, errno, glob, hashlib, io, json, os, shutil, sys
+mnt, src, total = sys.argv[1], sys.argv[2], sys.argv[3]
+run = os.path.join(mnt, "run")
+shutil.copytree(src, run)
+latest = os.path.join(run, "checkpoints", "latest.pt")
+sha = lambda p: hashlib.sha256(open(p, "rb").read()).hexdigest()
+before = sha(latest)
+fd = os.open(os.path.join(mnt, "filler"), os.O_WRONLY | os.O_CREAT)
+try:
+    while True:
+        os.write(fd, b"\0" * 65536)
+except OSError as e:
+    assert e.errno == errno.ENOSPC, e
+size = os.fstat(fd).st_size
+os.ftruncate(fd, max(0, size - 48 * 1024))  # room for config.json and a metrics row, not for a checkpoint
+os.close(fd)
+from kippo import checkpoint as ckpt_mod
+from kippo.cli import main
+err = io.StringIO()
+with contextlib.redirect_stderr(err):
+    rc = main(["train", "--resume", run, "--total-timesteps", total, "--no-progress"])
+kept = sha(latest) == before
+iteration = ckpt_mod.load(run)["iteration"]
+temps = glob.glob(os.path.join(run, "checkpoints", ".tmp-*"))
+os.unlink(os.path.join(mnt, "filler"))
+with contextlib.redirect_stderr(io.StringIO()):
+    rc2 = main(["train", "--resume", run, "--total-timesteps", total, "--no-progress"])
+print(json.dumps({"rc": rc, "stderr": err.getvalue(), "kept": kept, "iteration": iteration, "temps": temps,
+                  "rc2": rc2, "iteration2": ckpt_mod.load(run)["iteration"]}))
+'''
+
+
+def test_full_disk_is_one_line_and_keeps_the_previous_checkpoint(reference, tmp_path):
+    """A 4 MB tmpfs in a user and mount namespace of its own (`unshare -rm`: no root needed where
+    unprivileged user namespaces are allowed), filled up to 48 KB: the resumed run's next
+    checkpoint does not fit. One line, exit 2, the checkpoint unchanged, no temp file; with space
+    again the same command continues."""
+    if shutil.which("unshare") is None:
+        pytest.skip("no `unshare` here: cannot make a small filesystem without root")
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    script = tmp_path / "full_disk.py"
+    script.write_text(FULL_DISK_SCRIPT)
+    src = tmp_path / "src"
+    shutil.copytree(reference, src)
+    ck = torch.load(src / "checkpoints" / "latest.pt", weights_only=True)
+    assert ck["iteration"] == N_ITER
+    cmd = ["unshare", "--user", "--map-root-user", "--mount", "sh", "-c",
+           'mount -t tmpfs -o size=4m kippo-full "$1" || exit 77; exec "$2" "$3" "$1" "$4" "$5"', "sh",
+           str(mnt), sys.executable, str(script), str(src), str(STEPS * (N_ITER + 2))]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=300)
+    if r.returncode == 77 or (r.returncode != 0 and ("unshare" in r.stderr or "mount" in r.stderr)
+                              and not r.stdout.strip()):
+        pytest.skip(f"cannot mount a small tmpfs here (no root, no user namespaces?): "
+                    f"{r.stderr.strip().splitlines()[-1] if r.stderr.strip() else r.returncode}")
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    lines = [ln for ln in res["stderr"].splitlines() if ln.strip()]
+    assert res["rc"] == 2 and len(lines) == 1, res["stderr"]
+    assert "no space left on the device" in lines[0] and "kept" in lines[0] and "Traceback" not in res["stderr"]
+    assert res["kept"] and res["iteration"] == N_ITER and res["temps"] == []
+    assert res["rc2"] == 0 and res["iteration2"] == N_ITER + 2, res
+
+
+def test_a_second_trainer_on_a_run_directory_is_refused_and_the_first_keeps_writing(tmp_path):
+    """Two `kippo train --run-dir D` at once: the second exits 2 naming the first's pid; the first's
+    metrics.csv holds each iteration once (1, 2, 3, ...) and matches its checkpoint."""
+    run = tmp_path / "run"
+    first = launch(tmp_path, "first", "--run-dir", run, "--total-timesteps", STEPS * 2000, *CLI)
+    assert wait_for_new_checkpoint(run, first)
+    second = launch(tmp_path, "second", "--run-dir", run, "--total-timesteps", STEPS * 4, *CLI)
+    assert second.wait(timeout=240) == 2
+    err = second.err_path.read_text()
+    assert len(err.strip().splitlines()) == 1 and f"in use by another kippo process (pid {first.pid}" in err, err
+    first.send_signal(signal.SIGINT)
+    assert first.wait(timeout=120) == 130, first.err_path.read_text()[-2000:]
+    its = [int(r["iteration"]) for r in rows(run)]
+    assert its == list(range(1, len(its) + 1)) and its[-1] == ckpt_mod.load(str(run))["iteration"]
