@@ -200,7 +200,8 @@ def resolve_path(path: str) -> str:
                                   "pass a kippo run directory (runs/...) or a .pt checkpoint file")
         return p
     if not os.path.exists(path):
-        raise CheckpointError(f"no such checkpoint or run directory: {path!r}")
+        raise CheckpointError(f"no such checkpoint or run directory: {path!r}; pass a kippo run directory (runs/...) "
+                              "or a .pt checkpoint file")
     return path
 
 

@@ -273,7 +273,7 @@ CASES = [
          lambda c: VIEW(pickle_ckpt(c, "v.pt", _Call(eval, f"open({str(c.marker)!r}, 'w')"))), r"pickled Python code"),
     Case("pickle-subprocess", "load",
          lambda c: LOAD(pickle_ckpt(c, "s.pt", _Call(subprocess.Popen, ["touch", str(c.marker)]))),
-         r"pickled Python code.*subprocess"),
+         r"pickled Python code.*Popen"),
     Case("pickle-inside-real-checkpoint", "train",
          lambda c: RESUME(in_run(c, obj={**c.raw(), "versions": _Call(os.system, _touch(c.marker))})),
          r"pickled Python code.*posix\.system"),
