@@ -145,7 +145,7 @@ def test_sigint_then_resume_equals_uninterrupted_and_the_summary_is_the_checkpoi
     out = proc.out_path.read_text()
     assert "interrupted: checkpoints saved" in out and "Traceback" not in proc.err_path.read_text()
     ck = ckpt_mod.load(str(run))
-    assert 0 < ck["iteration"] < N_ITER and len(rows(run)) == ck["iteration"]
+    assert 0 < ck["iteration"] < N_ITER and len(rows(run)) - ck["iteration"] in (0, 1)
     m = re.search(r"│\s*1\s*│\s*(\d+)\s*│\s*(\d+)\s*│\s*([-\d.]+)\s*│", out)
     assert m, out
     assert int(m.group(1)) == ck["global_step"] and int(m.group(2)) == ck["train_state"]["episodes"]
@@ -219,17 +219,28 @@ def test_full_disk_is_one_line_and_keeps_the_previous_checkpoint(reference, tmp_
     assert res["rc2"] == 0 and res["iteration2"] == N_ITER + 2, res
 
 
-def test_a_second_trainer_on_a_run_directory_is_refused_and_the_first_keeps_writing(tmp_path):
-    """Two `kippo train --run-dir D` at once: the second exits 2 naming the first's pid; the first's
-    metrics.csv holds each iteration once (1, 2, 3, ...) and matches its checkpoint."""
+def test_two_trainers_started_at_once_on_one_run_directory_one_is_refused(tmp_path):
+    """Two `kippo train --run-dir D` started together (no checkpoint until the end, so only the
+    lock can tell them apart): one exits 2 naming the other's pid; the other's metrics.csv holds
+    each iteration once (1, 2, 3, ...), and after its Ctrl-C it matches its checkpoint."""
     run = tmp_path / "run"
-    first = launch(tmp_path, "first", "--run-dir", run, "--total-timesteps", STEPS * 2000, *CLI)
-    assert wait_for_new_checkpoint(run, first)
-    second = launch(tmp_path, "second", "--run-dir", run, "--total-timesteps", STEPS * 4, *CLI)
-    assert second.wait(timeout=240) == 2
-    err = second.err_path.read_text()
-    assert len(err.strip().splitlines()) == 1 and f"in use by another kippo process (pid {first.pid}" in err, err
-    first.send_signal(signal.SIGINT)
-    assert first.wait(timeout=120) == 130, first.err_path.read_text()[-2000:]
+    args = ("--run-dir", run, "--total-timesteps", STEPS * 5000, *CLI, "--checkpoint-every", "100000")
+    procs = [launch(tmp_path, "a", *args), launch(tmp_path, "b", *args)]
+    t0 = time.time()
+    while all(p.poll() is None for p in procs):
+        assert time.time() - t0 < 240, "neither trainer was refused"
+        time.sleep(0.05)
+    refused = next(p for p in procs if p.poll() is not None)
+    winner = next(p for p in procs if p is not refused)
+    err = refused.err_path.read_text()
+    assert refused.returncode == 2, err
+    assert len(err.strip().splitlines()) == 1 and f"in use by another kippo process (pid {winner.pid}" in err, err
+    while not (run / "metrics.csv").exists() or len(rows(run)) < 2:  # the winner trains on
+        assert winner.poll() is None, winner.err_path.read_text()[-2000:]
+        time.sleep(0.05)
+    winner.send_signal(signal.SIGINT)
+    assert winner.wait(timeout=120) == 130, winner.err_path.read_text()[-2000:]
     its = [int(r["iteration"]) for r in rows(run)]
-    assert its == list(range(1, len(its) + 1)) and its[-1] == ckpt_mod.load(str(run))["iteration"]
+    # each iteration once; a Ctrl-C between an iteration's rows and its snapshot leaves one row past
+    # the checkpoint, which a resume drops (metrics are written first so none is ever missing)
+    assert its == list(range(1, len(its) + 1)) and its[-1] - ckpt_mod.load(str(run))["iteration"] in (0, 1)
