@@ -365,6 +365,7 @@ def validate(ckpt: dict, p: str) -> None:
         bad("algo", f"is {algo!r} (config.algo {cfgd.get('algo')!r}); kippo knows {', '.join(ALGORITHMS)}")
     if cfgd.get("env_id") != env["id"]:
         bad("config.env_id", f"({cfgd.get('env_id')!r}) differs from env.id ({env['id']!r})")
+    _check_config_types(cfgd, bad)
     try:
         TrainConfig.from_dict({k: v for k, v in cfgd.items() if k != "allow_env_module"}).resolve()
     except (ConfigError, TypeError, ValueError) as e:
@@ -420,6 +421,44 @@ def validate(ckpt: dict, p: str) -> None:
                 bad("env_state." + k, "is missing")
         if "mujoco_state" not in es and "linear_state" not in es:
             bad("env_state", "has neither mujoco_state nor linear_state")
+
+
+def _check_config_types(cfgd: dict, bad) -> None:
+    """Each saved TrainConfig field has its field's type (a seed that is text would reach numpy's
+    seeding; a learning rate that is a list, the optimiser)."""
+    import dataclasses
+    import typing
+
+    from kippo.config import TrainConfig
+
+    hints = typing.get_type_hints(TrainConfig, include_extras=False)
+    for f in dataclasses.fields(TrainConfig):
+        if f.name not in cfgd or f.name == "allow_env_module":
+            continue
+        v, tp = cfgd[f.name], hints[f.name]
+        args = typing.get_args(tp)
+        optional = type(None) in args
+        base = next((a for a in args if a is not type(None)), tp) if optional else tp
+        if v is None and optional:
+            continue
+        origin = typing.get_origin(base) or base
+        if origin is typing.Literal:
+            ok = v in typing.get_args(base)
+        elif origin in (list, tuple):
+            ok = isinstance(v, (list, tuple)) and all(isinstance(x, int) and not isinstance(x, bool) for x in v) \
+                if typing.get_args(base)[:1] == (int,) else isinstance(v, (list, tuple))
+        elif origin is bool:
+            ok = isinstance(v, bool)
+        elif origin is int:
+            ok = isinstance(v, int) and not isinstance(v, bool)
+        elif origin is float:
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+        elif origin is str:
+            ok = isinstance(v, str)
+        else:
+            ok = True
+        if not ok:
+            bad(f"config.{f.name}", f"is {v!r}, not a {getattr(base, '__name__', base)}")
 
 
 MAX_PARAMS = 50_000_000  # per network: far above any kippo model; an edited spec cannot make us allocate more

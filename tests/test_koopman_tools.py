@@ -208,8 +208,8 @@ def test_bad_files_give_clear_errors(tmp_path, linear_ckpts, capsys):
     ck = load_checkpoint(linear_ckpts["identity"])
     del ck["env"]
     ckpt_mod.save(ck, str(incomplete))
-    cases = [(text, "not a readable kippo checkpoint"), (other, "not a kippo checkpoint"), (module, "pickled Python objects"),
-             (truncated, "not a readable kippo checkpoint"), (incomplete, "lacks the field 'env'"),
+    cases = [(text, "not a readable kippo checkpoint"), (other, "not a kippo checkpoint"), (module, "pickled Python code or objects"),
+             (truncated, "not a readable kippo checkpoint"), (incomplete, "env is missing"),
              (tmp_path / "missing.pt", "no such checkpoint"), (tmp_path, "directory without")]
     for path, msg in cases:
         with pytest.raises(CheckpointError, match=msg):
@@ -484,16 +484,22 @@ def test_a_spurious_unstable_mode_is_the_models(affine_ckpts, tmp_path):
 def test_report_escapes_hostile_checkpoint_values(linear_ckpts, tmp_path):
     hostile = "<script>alert(1)</script>$\\frac{"  # HTML, and mathtext for the plot titles
     ck = ckpt_mod.load(linear_ckpts["identity"])
-    ck["global_step"] = hostile
-    ck["created"] = hostile
-    ck["config"]["seed"] = hostile  # in LoadedModel.name: the plots' titles
+    ck["created"] = hostile  # free text: it reaches the report
+    ck["versions"]["kippo"] = hostile
     ck["env"]["kwargs"] = {"max_episode_steps": 30}
     path = str(tmp_path / "hostile.pt")
     ckpt_mod.save(ck, path)
     res, s, html = _inspect(path, tmp_path, "hostile")
-    assert s["checkpoint"]["global_step"] == hostile  # the value is kept (summary.json is data) ...
+    assert s["checkpoint"]["created"] == hostile  # the value is kept (summary.json is data) ...
     assert "<script" not in html and "&lt;script&gt;alert(1)&lt;/script&gt;" in html  # ... and escaped in HTML
-    assert os.path.getsize(res.files["errors_png"]) > 1000  # the title with it still renders
+    assert os.path.getsize(res.files["errors_png"]) > 1000
+    # typed fields cannot carry text at all: the one validator refuses them before any analysis
+    for edit in (lambda c: c.__setitem__("global_step", hostile), lambda c: c["config"].__setitem__("seed", hostile)):
+        bad = ckpt_mod.load(linear_ckpts["identity"])
+        edit(bad)
+        ckpt_mod.save(bad, path)
+        with pytest.raises(CheckpointError, match="not a complete kippo checkpoint"):
+            kt.load(path)
 
 
 def test_plots_give_every_model_its_own_style_and_label_their_axes(affine_ckpts, tmp_path):
