@@ -36,6 +36,11 @@ SLOW = {
     "test_ppo_checkpoint_plays_without_latent_parts", "test_hopper_centred_and_ghost",
     "test_saved_trajectories_and_analysis_panels", "test_bad_input_fails_before_any_server",
     "test_viewer_errors_equal_evaluate_predictions_on_the_same_window",
+    # tests/test_faults.py: real `kippo train` processes killed, interrupted, filled up, doubled
+    "test_sigkill_at_random_moments_leaves_a_checkpoint_that_loads_and_resumes_bit_identically",
+    "test_sigint_then_resume_equals_uninterrupted_and_the_summary_is_the_checkpoints",
+    "test_full_disk_is_one_line_and_keeps_the_previous_checkpoint",
+    "test_two_trainers_started_at_once_on_one_run_directory_one_is_refused",
 }
 RAY = {"test_tiny_sweep_on_local_ray_then_a_rerun_skips_both_trials",
        "test_a_ray_worker_that_dies_is_recorded_as_failed_and_the_sweep_goes_on"}

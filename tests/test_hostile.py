@@ -260,6 +260,7 @@ class Case:
     command: str  # for the table in the report: train / eval / inspect / view / compare / sweep / load
     make: Callable[[Ctx], object]  # builds its files in ctx.root; returns argv or LOAD(...)
     problem: str  # regex the message must match (names the problem)
+    check: Callable[[Ctx], None] | None = None  # anything else that must hold afterwards
 
 
 CASES = [
@@ -342,7 +343,8 @@ CASES = [
     Case("env-id-two-colons", "train", lambda c: TRAIN(c, "--env-id", "a:b:C-v0"), r"not a gymnasium environment id"),
     Case("resume-smaller-budget", "train", lambda c: RESUME(c.run_copy(), "--total-timesteps", "64"),
          r"has already trained 128 steps"),
-    Case("resume-loose-file", "train", lambda c: RESUME(_loose(c)), r"not in a run directory's checkpoints/"),
+    Case("resume-loose-file", "train", lambda c: RESUME(_loose(c)), r"not in a run directory's checkpoints/",
+         check=lambda c: _nothing_written_into(c.root)),
     Case("stale-metrics-no-checkpoint", "train", lambda c: TRAIN(c, run_dir=_stale_run(c)),
          r"holds metrics\.csv.*stopped before its first checkpoint"),
     Case("existing-checkpoint", "train", lambda c: TRAIN(c, run_dir=c.run_copy()), r"already holds a checkpoint"),
@@ -359,10 +361,16 @@ CASES = [
     Case("busy-last-port", "view", lambda c: _busy_port_case(c), r"--port 65535: ports 65535\.\.65535 are all busy"),
     Case("host-not-this-machine", "view", lambda c: VIEW(c.trained, "--host", "203.0.113.250"),
          r"--host 203\.0\.113\.250: not an address of this machine"),
+    Case("pickled-trajectories", "view",
+         lambda c: VIEW(c.trained, "--trajectories", str(_pickled_npz(c))), r"not a saved Trajectories file"),
+    Case("env-kwargs-not-the-envs", "eval",
+         lambda c: EVAL(_edited(c, _set("env.kwargs", {"xml_file": "/etc/passwd"}))), r"cannot make environment"),
     Case("port-out-of-range", "view", lambda c: VIEW(c.trained, "--port", "70000"), r"--port 70000"),
     # -- experiments
     Case("concurrent-compare", "compare", lambda c: _busy(c, lambda d: COMPARE(c, out=d), _busy_compare_out(c)),
          r"experiment directory .* in use by another kippo process \(pid {pid}"),
+    Case("seed-directory-held", "compare", lambda c: _busy(c, lambda d: COMPARE(c, out=c.root / "cmp2"), _seed_dir(c)),
+         r"run directory .*s1' is in use by another kippo process \(pid {pid}"),
     Case("learning-rate-nan", "compare", lambda c: COMPARE(c, "--learning-rate", "nan"), r"--learning-rate nan"),
     Case("env-id-missing-module", "compare", lambda c: COMPARE(c, env="nosuchmod:X-v0"),
          r"cannot import the module 'nosuchmod'"),
@@ -407,6 +415,26 @@ def _loose(ctx: Ctx) -> Path:
     d = _mkdir(ctx, "loose")
     p = d / "model.pt"
     shutil.copy(ctx.trained / "checkpoints" / "latest.pt", p)
+    return p
+
+
+def _nothing_written_into(folder: Path) -> None:
+    made = [n for n in ("config.json", "metrics.csv", "episodes.csv", "checkpoints") if (folder / n).exists()]
+    assert not made, f"resume wrote {made} into {folder}"
+
+
+def _seed_dir(ctx: Ctx) -> Path:
+    """The seed directory a compare on cmp2 would train in, with a file of its own."""
+    d = ctx.root / "cmp2" / "runs" / "InvertedPendulum-v4" / "ppo" / "s1"
+    d.mkdir(parents=True)
+    (d / "metrics.csv").write_text("iteration\n1\n")
+    return d
+
+
+def _pickled_npz(ctx: Ctx) -> Path:
+    import numpy as np
+    p = ctx.root / "traj.npz"
+    np.savez(p, obs=np.array([_Call(os.system, _touch(ctx.marker))], dtype=object))
     return p
 
 
@@ -512,6 +540,8 @@ def test_hostile_input_is_refused_cleanly(case: Case, trained, evil_dir, tmp_pat
     assert ZEN not in out + err, "`import this` ran"
     assert "evil_mod" not in sys.modules
     assert "this" not in sys.modules or "this" in _PRELOADED
+    if case.check is not None:
+        case.check(ctx)
 
 
 def test_the_table_covers_every_command_with_at_least_40_cases():
