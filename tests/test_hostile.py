@@ -662,3 +662,34 @@ def test_view_on_every_interface_warns_and_lists_the_real_addresses(trained):
                 assert r.status == 200, url
     finally:
         v.stop()
+
+
+def test_kippo_view_on_every_interface_prints_the_warning_and_every_address(trained, tmp_path):
+    """The real command: `kippo view --host 0.0.0.0` warns on stderr and prints one URL per
+    interface address the kernel reports (not just 127.0.0.1); Ctrl-C stops it cleanly."""
+    import time
+
+    from viz.net import interface_addresses
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out, err = tmp_path / "view.out", tmp_path / "view.err"
+    with open(out, "w") as fo, open(err, "w") as fe:
+        p = subprocess.Popen([sys.executable, "-m", "kippo.cli", "view", str(trained), "--host", "0.0.0.0", "--port",
+                              str(port), "--episodes", "1", "--no-baselines"], stdout=fo, stderr=fe, cwd=REPO,
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        try:
+            t0 = time.time()
+            while "listening on" not in out.read_text():
+                assert p.poll() is None and time.time() - t0 < 180, err.read_text()[-2000:]
+                time.sleep(0.1)
+            time.sleep(0.2)
+        finally:
+            p.send_signal(signal.SIGINT)
+            rc = p.wait(timeout=60)
+    text, warn = out.read_text(), err.read_text()
+    assert rc == 0 and "Traceback" not in warn, warn
+    assert "without authentication" in warn and "anyone who can reach this machine" in warn
+    for addr in interface_addresses():
+        assert f"http://{addr}:{port}" in text, text
