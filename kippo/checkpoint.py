@@ -34,7 +34,8 @@ Every reader (kippo eval, kippo train --resume, koopman_tools.load, kippo inspec
 through `load`, which refuses, with one CheckpointError line naming the fix:
   - anything torch.load(weights_only=True) refuses (pickled globals such as posix.system), empty,
     truncated and foreign files, another format version;
-  - a checkpoint that does not have this layout, complete and consistent (`validate`);
+  - a checkpoint that does not have this layout (an export: without the resume-only parts),
+    complete and consistent (`validate`);
   - an env id that names a Python module (`mod:Env-v0`: gym.make would import, i.e. run, `mod`),
     unless the caller allows that module by name (`allow_env_module`, the commands'
     --allow-env-module), since a checkpoint from elsewhere must not run code.
@@ -358,7 +359,12 @@ def validate(ckpt: dict, p: str) -> None:
             elif not isinstance(d[key], want) or (want is int and isinstance(d[key], bool)):
                 bad(name, f"is a {type(d[key]).__name__}")
 
-    check(ckpt, _LAYOUT, "")
+    exported = is_export(ckpt)
+    layout = dict(_LAYOUT)
+    if exported:  # an export (kippo export, the zoo) has no resume-only parts, and says where it came from
+        layout = {k: v for k, v in layout.items() if k not in RESUME_ONLY}
+        layout["export"] = {"created": str, "source": str, "commit": str}
+    check(ckpt, layout, "")
     env, spec, cfgd = ckpt["env"], ckpt["spec"], ckpt["config"]
     algo = ckpt["algo"]
     if algo not in ALGORITHMS or cfgd.get("algo") != algo:
@@ -373,15 +379,18 @@ def validate(ckpt: dict, p: str) -> None:
     d, a = env["obs_dim"], env["act_dim"]
     if d < 1 or a < 1:
         bad("env.obs_dim / act_dim", f"are {d} / {a}")
-    for name, t in (("obs_norm.mean", ckpt["obs_norm"]["mean"]), ("obs_norm.var", ckpt["obs_norm"]["var"]),
-                    ("train_state.next_obs", ckpt["train_state"]["next_obs"])):
+    shaped = [("obs_norm.mean", ckpt["obs_norm"]["mean"]), ("obs_norm.var", ckpt["obs_norm"]["var"])]
+    if not exported:
+        shaped.append(("train_state.next_obs", ckpt["train_state"]["next_obs"]))
+    for name, t in shaped:
         if tuple(t.shape) != (d,):
             bad(name, f"has shape {tuple(t.shape)}, env.obs_dim is {d}")
     for name in ("action_low", "action_high"):
         if len(env[name]) != a or not all(isinstance(x, _NUM) for x in env[name]):
             bad("env." + name, f"is not {a} numbers (env.act_dim)")
     koop = ALGORITHMS[algo].koopman
-    if (ckpt["model"]["koopman"] is not None) != koop or (ckpt["optim"]["koopman"] is not None) != koop:
+    if (ckpt["model"]["koopman"] is not None) != koop or (
+            not exported and (ckpt["optim"]["koopman"] is not None) != koop):
         bad("model.koopman", f"does not match algo {algo!r}")
     if koop:
         for k in ("latent_dim", "latent_action_dim"):
@@ -395,6 +404,15 @@ def validate(ckpt: dict, p: str) -> None:
         build_models(ckpt)
     except (RuntimeError, KeyError, TypeError, ValueError, IndexError) as e:
         bad("model", f"does not fit spec/env ({first_line(e, 150)})")
+    kw = env["kwargs"]
+    if not all(isinstance(k, str) for k in kw):
+        bad("env.kwargs", "has non-string keys")
+    if not exported:
+        _check_resume_state(ckpt, bad)
+
+
+def _check_resume_state(ckpt: dict, bad) -> None:
+    """What only resuming reads (optim, rng, env_state): consistent with the weights."""
     for part in ("actor_critic", "koopman"):
         weights, adam = ckpt["model"][part], ckpt["optim"][part]
         if weights is None:
@@ -411,9 +429,6 @@ def validate(ckpt: dict, p: str) -> None:
         bad("rng.torch", "is not a torch generator state")
     if ckpt["rng"]["numpy"].get("bit_generator") != "PCG64":
         bad("rng.numpy", "is not a numpy PCG64 state")
-    kw = env["kwargs"]
-    if not all(isinstance(k, str) for k in kw):
-        bad("env.kwargs", "has non-string keys")
     es = ckpt["env_state"]
     if es is not None:
         for k in ("elapsed_steps", "np_random", "raw_obs", "ep_return", "ep_length"):

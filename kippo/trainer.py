@@ -128,6 +128,21 @@ def _default_run_dir(cfg: TrainConfig, seed: int) -> str:
 _NOT_CONFIG = ("seed", "seeds", "run_dir", "resume", "workers", "allow_env_module")
 
 
+def _export_refused(d: str) -> ConfigError:
+    return ConfigError(f"--resume {d}: an exported checkpoint (no optimiser or RNG state) cannot be resumed; "
+                       "resume the run directory it was exported from, or train anew with its options")
+
+
+def _resume_target(d: str, cfg: TrainConfig) -> tuple[str, str]:
+    """kippo.checkpoint.resume_target, except that a loose export is named as what it is."""
+    try:
+        return ckpt_mod.resume_target(d)
+    except ConfigError:
+        if os.path.isfile(d) and ckpt_mod.is_export(ckpt_mod.load(d, allow_env_module=cfg.allow_env_module)):
+            raise _export_refused(d) from None
+        raise
+
+
 def _prepare(cfg: TrainConfig) -> tuple[TrainConfig, list[str], Optional[list[str]]]:
     """The resolved config, the run directories and (on resume) the checkpoint paths, before any
     work (nothing is written here)."""
@@ -145,14 +160,13 @@ def _prepare(cfg: TrainConfig) -> tuple[TrainConfig, list[str], Optional[list[st
                 raise ConfigError(f"{d!r} already holds a checkpoint; continue it with --resume {d} "
                                   "or choose another --run-dir")
         return new, run_dirs, None
-    targets = [ckpt_mod.resume_target(d) for d in cfg.resume]
+    targets = [_resume_target(d, cfg) for d in cfg.resume]
     run_dirs, paths = [t[0] for t in targets], [t[1] for t in targets]
     ckpts = [ckpt_mod.load(p, allow_env_module=cfg.allow_env_module) for p in paths]
     saved = [c["config"] for c in ckpts]
     for d, ck in zip(cfg.resume, ckpts):
         if ckpt_mod.is_export(ck):
-            raise ConfigError(f"--resume {d}: an exported checkpoint (no optimiser or RNG state) cannot be resumed; "
-                              "resume the run directory it was exported from, or train anew with its options")
+            raise _export_refused(d)
     base = {k: v for k, v in saved[0].items() if k not in _NOT_CONFIG}
     for d, sv in zip(cfg.resume[1:], saved[1:]):
         if {k: v for k, v in sv.items() if k not in _NOT_CONFIG} != base:
