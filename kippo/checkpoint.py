@@ -75,7 +75,6 @@ import errno
 import glob
 import io
 import os
-import pickle
 import platform
 import re
 from typing import TYPE_CHECKING, Optional

@@ -11,9 +11,7 @@ starts with SIGINT ignored, and Python then never raises KeyboardInterrupt.
 from __future__ import annotations
 
 import glob
-import hashlib
 import json
-import os
 import random
 import re
 import shutil
