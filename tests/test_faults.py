@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import glob
 import json
+import os
 import random
 import re
 import shutil
@@ -106,21 +107,43 @@ def assert_same_run(run: Path, ref: Path) -> None:
             assert a[k] == b[k], k
 
 
+def wait_for_a_write_in_progress(run: Path, proc: subprocess.Popen, timeout: float = 60) -> bool:
+    """Until a checkpoint's temp file exists (kippo.atomic writes it, then renames it over
+    latest.pt): True, or False when `proc` exits or none was seen in time."""
+    ckdir = run / "checkpoints"
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        try:
+            if any(n.startswith(".tmp-") for n in os.listdir(ckdir)):
+                return True
+        except FileNotFoundError:
+            pass
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.0005)  # a write takes milliseconds (fsync): this still sees it
+    return False
+
+
 def test_sigkill_at_random_moments_leaves_a_checkpoint_that_loads_and_resumes_bit_identically(reference, tmp_path):
-    """SIGKILL a run at random moments after one of its checkpoint writes (one per iteration, so
-    the kills land in rollouts, updates and writes), three times: each time the checkpoint there
-    loads, and the resumed run ends equal to the uninterrupted one. The temp file a killed write
-    leaves is removed by the resume."""
+    """SIGKILL a run (one checkpoint per iteration) five times: twice at a random moment after one
+    of its checkpoint writes (rollouts, updates and writes all get hit), three times the moment a
+    checkpoint's temp file is seen (a write in progress). Each time the checkpoint there loads;
+    the resumed run ends equal, bit for bit, to the uninterrupted one; the temp files the killed
+    writes left are removed by the resumes."""
     run = tmp_path / "run"
     rng = random.Random(14)
     proc = launch(tmp_path, "first", "--run-dir", run, "--total-timesteps", STEPS * N_ITER, *CLI)
-    seen, mtime = [], 0
-    for round_ in range(3):
-        if not wait_for_new_checkpoint(run, proc, mtime):
-            break  # it finished before this kill
-        time.sleep(rng.uniform(0.0, 0.12))
+    seen, mtime, mid_write = [], 0, 0
+    for round_ in range(5):
+        if round_ < 2:
+            if not wait_for_new_checkpoint(run, proc, mtime):
+                break  # it finished before this kill
+            time.sleep(rng.uniform(0.0, 0.12))
+        elif not wait_for_a_write_in_progress(run, proc):
+            break
         proc.kill()
         proc.wait()
+        mid_write += any(n.startswith(".tmp-") for n in os.listdir(run / "checkpoints"))
         ck = ckpt_mod.load(str(run))  # the checkpoint that exists loads, whatever the kill interrupted
         assert not seen or ck["iteration"] >= seen[-1]
         seen.append(int(ck["iteration"]))
@@ -130,7 +153,7 @@ def test_sigkill_at_random_moments_leaves_a_checkpoint_that_loads_and_resumes_bi
     assert seen, "the run finished before the first kill"
     assert_same_run(run, reference)
     assert not glob.glob(str(run / "checkpoints" / ".tmp-*")) and not glob.glob(str(run / ".tmp-*"))
-    print(f"killed at iterations {seen}")
+    print(f"killed {len(seen)} times, at iterations {seen}; {mid_write} kills left a half-written temp file")
 
 
 def test_sigint_then_resume_equals_uninterrupted_and_the_summary_is_the_checkpoints(reference, tmp_path):
