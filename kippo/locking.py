@@ -8,7 +8,10 @@ lock to clear by hand; a second process gets BusyError naming the holder's pid.
 Within one process the lock is re-entrant (counted per directory): an experiment holding its
 seed directories calls `kippo.trainer.train`, which takes the same locks again. Forked worker
 processes inherit the open lock file, so a directory stays held while any of them still runs.
-Nothing may delete a held directory's lock file (`clear_directory` keeps it).
+Spawned processes (experiments' --jobs, Ray trials) do not inherit it (the descriptor is
+close-on-exec): each takes the locks of the directories it writes itself. Nothing may delete a held
+directory's lock file (`clear_directory` keeps it): a second writer would lock a new file while
+the first still writes.
 """
 
 from __future__ import annotations

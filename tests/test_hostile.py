@@ -696,3 +696,30 @@ def test_kippo_view_on_every_interface_prints_the_warning_and_every_address(trai
     assert "without authentication" in warn and "anyone who can reach this machine" in warn
     for addr in interface_addresses():
         assert f"http://{addr}:{port}" in text, text
+
+
+def test_a_killed_holder_leaves_no_stale_lock_and_clearing_keeps_the_lock(tmp_path):
+    """The lock dies with its process, however it dies: while a holder runs, a second acquire is
+    refused naming its pid; after SIGKILL the directory is free at once. Within a process the lock
+    is re-entrant, and clear_directory empties a held directory but keeps its lock file."""
+    from kippo import locking
+
+    d = tmp_path / "run"
+    code = "import sys, time\nfrom kippo.locking import acquire\nacquire(sys.argv[1], 'x')\nprint('held', flush=True)\n" \
+           "time.sleep(300)\n"
+    holder = subprocess.Popen([sys.executable, "-c", code, str(d)], stdout=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(locking.BusyError, match=f"pid {holder.pid}"):
+            locking.acquire(str(d), "run directory")
+    finally:
+        holder.kill()
+        holder.wait()
+    with locking.hold(d, "run directory"), locking.hold(d, "run directory"):  # free, and re-entrant
+        (d / "metrics.csv").write_text("old\n")
+        (d / "checkpoints").mkdir()
+        locking.clear_directory(str(d))
+        assert os.listdir(d) == [locking.LOCK_NAME]
+    assert not locking.is_held_here(str(d))
+    with pytest.raises(RuntimeError, match="lock it first"):
+        locking.clear_directory(str(d))
