@@ -57,13 +57,20 @@ def acquire(directory: str, what: str) -> None:
         return
     try:
         os.makedirs(directory, exist_ok=True)
-        fd = os.open(os.path.join(directory, LOCK_NAME), os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
-    except (FileExistsError, NotADirectoryError):
-        raise ConfigError(f"{what} {directory!r}: a file is in the way (not a directory); choose another "
-                          "directory") from None
-    except PermissionError as e:
-        raise ConfigError(f"{what} {directory!r}: no permission to write there ({e.strerror}); choose a "
-                          "directory you can write") from None
+        # O_NOFOLLOW: a run directory from elsewhere may hold a .kippo.lock that links to a file of
+        # the user's, which locking would then truncate
+        fd = os.open(os.path.join(directory, LOCK_NAME), os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW, 0o666)
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise ConfigError(f"{what} {directory!r}: its {LOCK_NAME} is a symbolic link, not kippo's lock file; "
+                              f"delete it (rm {os.path.join(directory, LOCK_NAME)}) and run again") from None
+        if isinstance(e, (FileExistsError, NotADirectoryError)):
+            raise ConfigError(f"{what} {directory!r}: a file is in the way (not a directory); choose another "
+                              "directory") from None
+        if isinstance(e, PermissionError):
+            raise ConfigError(f"{what} {directory!r}: no permission to write there ({e.strerror}); choose a "
+                              "directory you can write") from None
+        raise
     key = _key(directory)  # after makedirs: the directory's real path, symlinks resolved
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -354,6 +354,10 @@ CASES = [
     Case("run-dir-is-a-file", "train", lambda c: TRAIN(c, run_dir=c.file("afile", b"keep me")), r"is a file"),
     Case("concurrent-writer", "train", lambda c: _busy(c, lambda d: TRAIN(c, run_dir=d), _mkdir(c, "busy")),
          r"in use by another kippo process \(pid {pid}"),
+    Case("lock-file-is-a-symlink", "train", lambda c: RESUME(_lock_symlink(c)), r"\.kippo\.lock is a symbolic link"),
+    Case("env-state-wrong-size", "train",
+         lambda c: RESUME(_edited(c, _set("env_state.mujoco_state", torch.zeros(3, dtype=torch.float64)))),
+         r"checkpoint does not fit"),
     Case("concurrent-resume", "train", lambda c: _busy(c, RESUME, c.run_copy()),
          r"in use by another kippo process \(pid {pid}"),
     # -- command options
@@ -419,6 +423,15 @@ def _loose(ctx: Ctx) -> Path:
     p = d / "model.pt"
     shutil.copy(ctx.trained / "checkpoints" / "latest.pt", p)
     return p
+
+
+def _lock_symlink(ctx: Ctx) -> Path:
+    """A run from elsewhere whose lock file links to a file of the user's (locking must not truncate it)."""
+    run = ctx.run_copy()
+    precious = ctx.file("precious.txt", b"the user's notes\n")
+    (run / ".kippo.lock").unlink()
+    (run / ".kippo.lock").symlink_to(precious)
+    return run
 
 
 def _nothing_written_into(folder: Path) -> None:
