@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from dataclasses import dataclass
 from typing import Annotated, Optional
 
@@ -40,6 +41,22 @@ def first_line(e: BaseException | str, limit: int = 200) -> str:
     if not line and isinstance(e, BaseException):
         line = type(e).__name__
     return line if len(line) <= limit else line[:limit - 3] + "..."
+
+
+def check_device(device: str) -> None:
+    """--device: cpu, or a CUDA device torch can see (else one ConfigError line, not torch's trace)."""
+    if not isinstance(device, str) or not (device == "cpu" or re.fullmatch(r"cuda(:\d+)?", device)):
+        raise ConfigError(f"--device {device!r}: use cpu or cuda[:N]")
+    if device.startswith("cuda"):
+        import torch
+        if not torch.cuda.is_available():
+            raise ConfigError(f"--device {device}: no CUDA device is visible to torch; use --device cpu")
+
+
+def check_seed(seed, flag: str = "--seed") -> None:
+    """Seeds go to numpy's SeedSequence, which takes non-negative integers only."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"{flag} {seed!r}: give a non-negative integer")
 
 
 @dataclass
@@ -224,6 +241,8 @@ def validate(cfg: TrainConfig) -> None:
             f"must divide --num-steps {cfg.num_steps} (minibatches of equal size)")
     if cfg.total_timesteps < cfg.num_steps:
         bad("total_timesteps", cfg.total_timesteps, f"must be at least one rollout (--num-steps {cfg.num_steps})")
+    for seed in cfg.trial_seeds:
+        check_seed(seed, "--seeds" if cfg.seeds else "--seed")
     if cfg.seeds is not None:
         if len(cfg.seeds) == 0:
             bad("seeds", cfg.seeds, "give at least one seed")

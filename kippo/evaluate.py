@@ -62,10 +62,12 @@ class Policy:
 def evaluate(checkpoint: str, episodes: int = 10, seed: int = 12345, stochastic: bool = False,
              device: str = "cpu", ckpt: Optional[dict] = None, allow_env_module=()) -> np.ndarray:
     """Raw episodic returns of `episodes` episodes (episode i reset with seed + i)."""
-    from kippo.config import ConfigError
+    from kippo.config import ConfigError, check_device, check_seed
 
     if episodes < 1:
         raise ConfigError(f"--episodes {episodes}: evaluate at least one episode")
+    check_seed(seed)
+    check_device(device)
     ckpt = ckpt if ckpt is not None else ckpt_mod.load(checkpoint, allow_env_module=allow_env_module)
     policy = Policy(ckpt, device, stochastic, seed)
     env = ckpt_mod.make_env(ckpt, checkpoint)

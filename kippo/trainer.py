@@ -26,7 +26,7 @@ import torch
 
 from kippo import checkpoint as ckpt_mod
 from kippo.atomic import write_json
-from kippo.config import ConfigError, TrainConfig
+from kippo.config import ConfigError, TrainConfig, check_device
 from kippo.envs import check_env_id, control_dt
 from kippo.inference import NumpyPolicy, draw_action_noise
 from kippo.latent_history import HistoryWriter
@@ -73,8 +73,7 @@ def train(cfg: TrainConfig, callback: Optional[Callback] = None) -> list[TrialRe
 
     cfg, run_dirs, resume = _prepare(cfg)
     check_env_id(cfg.env_id).close()  # a clear error for unknown ids / discrete actions, before work
-    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError("--device cuda: no CUDA device is visible to torch; use --device cpu")
+    check_device(cfg.device)
     with locking.hold(run_dirs, "run directory"):
         ckpts = _check_run_dirs(cfg, run_dirs, resume)
         workers = n_workers(cfg)

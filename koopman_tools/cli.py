@@ -74,6 +74,9 @@ def inspect_main(argv: list[str]) -> int:
                                                            else ()):
         if getattr(cfg, name) < 1:
             raise ConfigError(f"--{name.replace('_', '-')} {getattr(cfg, name)}: must be a positive integer")
+    from kippo.config import check_device, check_seed
+    check_seed(cfg.seed)
+    check_device(cfg.device)
     if not 0 < cfg.train_frac < 1:  # NaN fails this too
         raise ConfigError(f"--train-frac {cfg.train_frac}: must be in (0, 1)")
     from koopman_tools.predictors import BASELINES

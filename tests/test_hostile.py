@@ -338,6 +338,7 @@ CASES = [
     Case("max-grad-norm-0", "train", lambda c: TRAIN(c, "--max-grad-norm", "0"), r"--max-grad-norm 0\.0: must be > 0"),
     Case("max-grad-norm-negative", "train", lambda c: TRAIN(c, "--max-grad-norm", "-1"), r"--max-grad-norm -1"),
     Case("clip-coef-negative", "train", lambda c: TRAIN(c, "--clip-coef", "-1"), r"--clip-coef -1"),
+    Case("seed-negative", "train", lambda c: TRAIN(c, "--seed", "-3"), r"--seed -3: give a non-negative"),
     Case("env-id-missing-module", "train", lambda c: TRAIN(c, "--env-id", "nosuchmod:X-v0"),
          r"cannot import the module 'nosuchmod'"),
     Case("env-id-two-colons", "train", lambda c: TRAIN(c, "--env-id", "a:b:C-v0"), r"not a gymnasium environment id"),
@@ -362,6 +363,10 @@ CASES = [
          r"in use by another kippo process \(pid {pid}"),
     # -- command options
     Case("episodes-0", "eval", lambda c: EVAL(c.trained, "--episodes", "0"), r"--episodes 0"),
+    Case("seed-negative", "eval", lambda c: EVAL(c.trained, "--seed", "-1"), r"--seed -1: give a non-negative"),
+    Case("device-nonsense", "eval", lambda c: EVAL(c.trained, "--device", "tpu"), r"--device 'tpu': use cpu"),
+    Case("device-nonsense", "inspect", lambda c: INSPECT(c, c.trained, "--device", "gpu0"), r"--device 'gpu0'"),
+    Case("seed-negative", "view", lambda c: VIEW(c.trained, "--seed", "-5"), r"--seed -5"),
     Case("control-episodes-0", "inspect", lambda c: INSPECT(c, c.trained, "--control-episodes", "0"),
          r"--control-episodes 0"),
     Case("h-max-0", "inspect", lambda c: INSPECT(c, c.trained, "--h-max", "0"), r"--h-max 0"),

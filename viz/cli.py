@@ -62,6 +62,8 @@ def build_viewer(cfg: ViewConfig):
         raise vdata.ViewError("--follow rolls out each newer checkpoint; it cannot show saved --trajectories")
     if cfg.follow and not cfg.poll > 0:
         raise vdata.ViewError(f"--poll {cfg.poll}: must be > 0 seconds")
+    from kippo.config import check_seed
+    check_seed(cfg.seed)
     port = free_port(cfg.host, cfg.port)  # ViewError when the host is not this machine's or no port is free
     path = cfg.checkpoint
     if cfg.follow and os.path.isdir(path) and os.path.exists(os.path.join(path, "config.json")):
