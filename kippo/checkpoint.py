@@ -74,6 +74,7 @@ import datetime as _dt
 import errno
 import glob
 import io
+import math
 import os
 import platform
 import re
@@ -385,8 +386,17 @@ def validate(ckpt: dict, p: str) -> None:
         if tuple(t.shape) != (d,):
             bad(name, f"has shape {tuple(t.shape)}, env.obs_dim is {d}")
     for name in ("action_low", "action_high"):
-        if len(env[name]) != a or not all(isinstance(x, _NUM) for x in env[name]):
-            bad("env." + name, f"is not {a} numbers (env.act_dim)")
+        if len(env[name]) != a or not all(isinstance(x, _NUM) and math.isfinite(x) for x in env[name]):
+            bad("env." + name, f"is not {a} finite numbers (env.act_dim)")
+    if any(lo > hi for lo, hi in zip(env["action_low"], env["action_high"])):
+        bad("env.action_low", "exceeds env.action_high")
+    if not (math.isfinite(env["dt"]) and env["dt"] > 0):
+        bad("env.dt", f"is {env['dt']!r}; the time between two agent steps is a positive number of seconds")
+    on = ckpt["obs_norm"]
+    if not (torch.isfinite(on["mean"]).all() and torch.isfinite(on["var"]).all() and (on["var"] >= 0).all()):
+        bad("obs_norm", "holds non-finite means or negative or non-finite variances")
+    if not all(math.isfinite(on[k]) and on[k] >= 0 for k in ("count", "epsilon", "clip")):
+        bad("obs_norm", "has a negative or non-finite count, epsilon or clip")
     koop = ALGORITHMS[algo].koopman
     if (ckpt["model"]["koopman"] is not None) != koop or (
             not exported and (ckpt["optim"]["koopman"] is not None) != koop):
