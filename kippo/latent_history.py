@@ -96,10 +96,14 @@ def read(run_dir: str) -> Optional[LatentHistory]:
     path = history_path(run_dir)
     if not os.path.exists(path):
         return None
-    with np.load(path, allow_pickle=False) as z:
-        if str(z.get("format", "")) != FORMAT or int(z.get("format_version", -1)) != FORMAT_VERSION:
-            raise ValueError(f"{path!r} is not a kippo latent history (format version {FORMAT_VERSION})")
-        return LatentHistory(**{f.name: z[f.name] for f in fields(LatentHistory)})
+    import zipfile
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z.get("format", "")) != FORMAT or int(z.get("format_version", -1)) != FORMAT_VERSION:
+                raise ValueError(f"{path!r} is not a kippo latent history (format version {FORMAT_VERSION})")
+            return LatentHistory(**{f.name: z[f.name] for f in fields(LatentHistory)})
+    except (zipfile.BadZipFile, EOFError, KeyError, TypeError) as e:  # truncated or foreign: one kind of error
+        raise ValueError(f"{path!r} is not a readable kippo latent history ({type(e).__name__}: {e})") from None
 
 
 class HistoryWriter:

@@ -745,3 +745,28 @@ def test_a_killed_holder_leaves_no_stale_lock_and_clearing_keeps_the_lock(tmp_pa
     assert not locking.is_held_here(str(d))
     with pytest.raises(RuntimeError, match="lock it first"):
         locking.clear_directory(str(d))
+
+
+def test_a_corrupt_latent_history_is_a_value_error_and_a_resume_replaces_it(trained, tmp_path):
+    """latent_history.npz truncated (a copy cut short) or pickled: reading it is a ValueError
+    (never a BadZipFile trace, never unpickled), and a resume starts the history again from the
+    checkpoint's iteration instead of failing."""
+    import numpy as np
+
+    from kippo import latent_history
+    from kippo.config import TrainConfig
+    from kippo.trainer import train
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    path = Path(latent_history.history_path(str(run)))
+    full = path.read_bytes()
+    path.write_bytes(full[: len(full) // 2])
+    with pytest.raises(ValueError, match="latent history"):
+        latent_history.read(str(run))
+    np.savez(path, format=np.array([_Call(os.system, "true")], dtype=object))
+    with pytest.raises(ValueError):
+        latent_history.read(str(run))
+    train(TrainConfig(resume=[str(run)], total_timesteps=192, progress=False))
+    h = latent_history.read(str(run))
+    assert h is not None and list(h.iteration) == [3]
