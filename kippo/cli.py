@@ -134,7 +134,7 @@ def _zoo(argv: list[str]) -> int:
                   "deterministic episodes, frozen statistics)")
     table.add_column("name", no_wrap=True)  # what the user types next: never cut
     for col in ("steps", "EWMA", "eval return", "kB"):
-        table.add_column(col, justify="right", no_wrap=True)
+        table.add_column(col, justify="right", no_wrap=True, min_width=len(col) + 1)
     for a in agents:
         ev = a["eval"]
         table.add_row(f"zoo:{a['env']}/{a['algo']}", f"{a['steps']:,}",
