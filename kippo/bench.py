@@ -327,7 +327,11 @@ def _targets_block(r: dict, sides: list, cleanrl_sps: Optional[float], seeds: in
 def main(argv: list[str]) -> int:
     import tyro
 
-    run(tyro.cli(BenchConfig, args=argv, prog="kippo bench"))
+    cfg = tyro.cli(BenchConfig, args=argv, prog="kippo bench")
+    from kippo.envs import check_env_id
+    for env_id in cfg.envs:  # a clear one-line error for an unknown id, before any measurement
+        check_env_id(env_id).close()
+    run(cfg)
     return 0
 
 
