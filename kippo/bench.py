@@ -176,11 +176,15 @@ def machine() -> str:
 
 
 def write_section(path: str, name: str, body: str) -> None:
-    """Replace the section `name` of the benchmarks file (between its markers), keeping the others:
-    kippo bench and koopman_tools.bench each own one section of docs/benchmarks.md."""
+    """Replace the section `name` of a markdown file (between its `<!-- name: begin/end -->`
+    markers), keeping the rest: each bench owns one section of docs/benchmarks.md, and
+    docs/results/make_summary.py the summary table of the READMEs."""
     begin, end = f"<!-- {name}: begin -->", f"<!-- {name}: end -->"
     section = f"{begin}\n{body.strip()}\n{end}"
-    text = open(path).read() if os.path.exists(path) else "# Benchmarks\n"
+    text = "# Benchmarks\n"
+    if os.path.exists(path):
+        with open(path, encoding="utf-8") as f:
+            text = f.read()
     if begin in text and end in text:
         text = text[:text.index(begin)] + section + text[text.index(end) + len(end):]
     else:

@@ -7,7 +7,6 @@ and published_results.csv, into docs/results/README.md and the top-level README.
 
 import csv
 import os
-import re
 
 import numpy as np
 
@@ -73,18 +72,10 @@ def table() -> str:
     return "\n".join(rows)
 
 
-def splice(path: str, body: str) -> None:
-    text = open(path, encoding="utf-8").read()
-    new, n = re.subn(r"(<!-- summary: begin -->\n).*?(<!-- summary: end -->)",
-                     lambda m: m.group(1) + body + "\n" + m.group(2), text, flags=re.S)
-    if n != 1:
-        raise SystemExit(f"{path}: no <!-- summary: begin --> ... <!-- summary: end --> markers")
-    with open(path, "w", encoding="utf-8") as f:
-        f.write(new)
-
-
 if __name__ == "__main__":
+    from kippo.bench import write_section
+
     body = table()
     for p in (os.path.join(HERE, "README.md"), os.path.join(ROOT, "README.md")):
-        splice(p, body)
+        write_section(p, "summary", body)
     print(body)
