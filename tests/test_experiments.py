@@ -192,29 +192,78 @@ def test_tiny_sweep_on_local_ray_then_a_rerun_skips_both_trials(tmp_path):
 
 DIES_ON_STEP = """
 import os
+import signal
+import time
+
 import gymnasium as gym
 import numpy as np
+
+
+def wait_for(condition, what: str, timeout: float = 300.0) -> None:
+    # a condition on the file system, polled: the event itself, never a guess at how long it takes
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise RuntimeError("test env: waited %.0f s for %s" % (timeout, what))
+        time.sleep(0.01)
+
+
+def fail(how: str) -> None:
+    if how == "dies":
+        os._exit(3)  # the process dies outright: no Python exception (as a segfault or the OOM killer)
+    raise RuntimeError("simulated env failure")
+
 
 class DiesOnStep(gym.Env):
     observation_space = gym.spaces.Box(-1, 1, (2,), np.float32)
     action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
     dt = 0.05
+    how = "dies"
 
     def reset(self, seed=None, options=None):
         super().reset(seed=seed)
         return np.zeros(2, np.float32), {}
 
     def step(self, action):
-        os._exit(3)  # the process dies outright: no Python exception (as a segfault or the OOM killer)
+        barrier = os.environ.get("KIPPO_TEST_BARRIER")
+        if barrier:  # fail together: no stop request may pre-empt this failure, and both must arrive
+            signal.signal(signal.SIGINT, signal.SIG_IGN)  # process-wide: any thread may take the signal
+            open(os.path.join(barrier, str(os.getpid())), "w").close()
+            wait_for(lambda: len(os.listdir(barrier)) >= 2, "both failing jobs")
+        fail(self.how)
 
 gym.register("DiesOnStep-v0", entry_point=DiesOnStep, max_episode_steps=10)
 
 
 class RaisesOnStep(DiesOnStep):
-    def step(self, action):
-        raise RuntimeError("simulated env failure")
+    how = "raises"
 
 gym.register("RaisesOnStep-v0", entry_point=RaisesOnStep, max_episode_steps=10)
+
+
+STEPS = 0  # this process's env steps
+
+
+class OneFailsOneRuns(DiesOnStep):
+    # the process that steps first fails once the other has completed iteration 1; the other then
+    # waits for its stop request (SIGINT: a KeyboardInterrupt raised in here)
+    def step(self, action):
+        global STEPS
+        roles = os.environ["KIPPO_TEST_ROLES"]
+        STEPS += 1
+        if STEPS == 1:
+            try:
+                os.close(os.open(os.path.join(roles, "failer"), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+                wait_for(lambda: os.path.exists(os.path.join(roles, "ran")), "the other job's iteration 1")
+                fail(os.environ["KIPPO_TEST_FAIL"])
+            except FileExistsError:
+                pass
+        if STEPS == 64 + 1:  # iteration 1 (64 steps) is complete: its snapshot is what a stop saves
+            open(os.path.join(roles, "ran"), "w").close()
+            wait_for(lambda: False, "the stop request")
+        return np.zeros(2, np.float32), 0.0, False, False, {}
+
+gym.register("OneFailsOneRuns-v0", entry_point=OneFailsOneRuns, max_episode_steps=10)
 """
 
 
@@ -264,23 +313,63 @@ def test_jobs_split_the_seeds_over_processes_with_the_same_numbers(tmp_path):
 
 
 @pytest.mark.parametrize("how", ["raises", "dies"])
-def test_jobs_hand_a_worker_failure_to_the_parent(tmp_path, monkeypatch, how):
-    """A job whose env raises hands that exception to the parent; a job that dies outright
-    (os._exit) becomes an error naming its exit code. The batches before it completed."""
-    from kippo.experiments.parallel import run_parallel
+def test_jobs_keep_every_finished_run_and_report_every_failure(tmp_path, monkeypatch, how):
+    """Both jobs finish their share of the good batch, then both fail in the next one: the good
+    batch is kept whole and the error lists both failures (job, batch, seed, error). No timing:
+    each failing env blocks SIGINT (a stop request cannot pre-empt it) and fails only once both
+    failing envs have arrived, which each job reaches only after its good seed finished."""
+    from kippo.experiments.parallel import JobsFailed, run_parallel
     from kippo.experiments.reporter import Reporter
     mod_dir = tmp_path / "mods"
     mod_dir.mkdir()
     (mod_dir / "kippo_dies_env.py").write_text(DIES_ON_STEP)
     monkeypatch.syspath_prepend(str(mod_dir))  # spawned jobs start with the parent's sys.path
+    (tmp_path / "barrier").mkdir()
+    monkeypatch.setenv("KIPPO_TEST_BARRIER", str(tmp_path / "barrier"))  # ... and its environment
     good = make_config(ENV, "ppo", [1, 2], 128, dict(TINY))
     failing = make_config(f"kippo_dies_env:{'RaisesOnStep' if how == 'raises' else 'DiesOnStep'}-v0", "ppo", [1, 2],
                           128, dict(TINY))
-    match = "simulated env failure" if how == "raises" else "died with exit code 3"
-    with Reporter("t", 2, False) as rep, pytest.raises(RuntimeError, match=match):
+    error = "RuntimeError: simulated env failure" if how == "raises" else "died with exit code 3"
+    with Reporter("t", 2, False) as rep, pytest.raises(JobsFailed) as e:
         run_parallel(rep, [(good, str(tmp_path / "good"), "good"), (failing, str(tmp_path / "bad"), "bad")], 2)
     for s in (1, 2):
         assert ckpt_mod.load(str(tmp_path / "good" / f"s{s}"))["iteration"] == 2
+    assert sorted(e.value.failures) == [(0, "bad", [1], error), (1, "bad", [2], error)]
+    msg = str(e.value)
+    assert msg.startswith("2 jobs failed:") and f"job 0 (bad, seeds [1]): {error}" in msg
+    assert "run the same command again to continue" in msg
+    if how == "raises":  # the job's own traceback comes along, for the CLI to print
+        assert all("simulated env failure" in t and "Traceback" in t for t in e.value.traces)
+
+
+@pytest.mark.parametrize("how", ["raises", "dies"])
+def test_when_one_job_fails_the_other_stops_at_once_and_keeps_its_checkpoint(tmp_path, monkeypatch, how):
+    """One seed's env fails while the other job is mid-run: that job is stopped at once, as
+    Ctrl-C stops it (its run keeps the checkpoint of its last completed iteration, resumable),
+    and only the real failure is reported. No timing: the env that steps first fails, but only
+    after the other has finished iteration 1 and signalled it; the other then blocks until the
+    stop request arrives (a KeyboardInterrupt inside its step)."""
+    from kippo.experiments.parallel import JobsFailed, run_parallel
+    from kippo.experiments.reporter import Reporter
+    mod_dir = tmp_path / "mods"
+    mod_dir.mkdir()
+    (mod_dir / "kippo_dies_env.py").write_text(DIES_ON_STEP)
+    monkeypatch.syspath_prepend(str(mod_dir))
+    (tmp_path / "roles").mkdir()
+    monkeypatch.setenv("KIPPO_TEST_ROLES", str(tmp_path / "roles"))
+    monkeypatch.setenv("KIPPO_TEST_FAIL", how)
+    cfg = make_config("kippo_dies_env:OneFailsOneRuns-v0", "ppo", [1, 2], 64 * 3, dict(TINY))
+    with Reporter("t", 1, False) as rep, pytest.raises(JobsFailed) as e:
+        run_parallel(rep, [(cfg, str(tmp_path / "b"), "b")], 2)
+    error = "RuntimeError: simulated env failure" if how == "raises" else "died with exit code 3"
+    [(job, label, seeds, err)] = e.value.failures  # the stopped job is not a failure
+    assert (label, err) == ("b", error) and seeds == [job + 1]
+    failer, runner = seeds[0], 3 - seeds[0]
+    ckpt = ckpt_mod.load(str(tmp_path / "b" / f"s{runner}"), allow_env_module=["kippo_dies_env"])
+    assert ckpt["iteration"] == 1  # its last completed iteration
+    assert len(read_metrics(str(tmp_path / "b" / f"s{runner}"))) == 1
+    assert not (tmp_path / "b" / f"s{failer}" / "checkpoints" / "latest.pt").exists()  # failed in iteration 1
+    assert str(e.value).startswith("1 job failed:")
 
 
 def test_a_crashing_trial_is_recorded_with_its_error(tmp_path, monkeypatch):

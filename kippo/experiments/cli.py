@@ -31,13 +31,21 @@ def _analyze(argv: list[str]) -> int:
 
 
 def _interruptible(main, argv: list[str]) -> int:
+    import sys
+
+    from kippo.experiments.parallel import JobsFailed
     try:
         return main(argv)
     except KeyboardInterrupt:
-        import sys
         print("interrupted: the finished runs and the checkpoints are kept; run the same command again to "
               "continue", file=sys.stderr)
         return 130
+    except JobsFailed as e:  # --jobs N: each failed job's traceback, then the one summary
+        for trace in e.traces:
+            if trace:
+                print(trace, file=sys.stderr)
+        print(f"kippo: error: {e}", file=sys.stderr)
+        return 1
 
 
 COMMANDS = {"compare": _compare, "ablate": _ablate, "grid": _grid, "sweep": _sweep, "analyze": _analyze}

@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing as mp
 import os
-import pickle
 import queue as queue_mod
 import signal
 import time
@@ -29,35 +28,56 @@ def split_seeds(seeds: list[int], jobs: int) -> list[list[int]]:
     return [[int(s) for s in g] for g in split(list(seeds), jobs)]
 
 
+class JobsFailed(RuntimeError):
+    """One or more jobs of `--jobs N` failed. `failures`: (job, batch label, seeds, error text) for
+    every job that failed; the other jobs were stopped as Ctrl-C stops them (see run_parallel)."""
+
+    def __init__(self, failures: list[tuple[int, str, list[int], str]], traces: list[str]):
+        self.failures, self.traces = failures, traces
+        n = len(failures)
+        lines = [f"{n} job{'s' if n > 1 else ''} failed:"]
+        lines += [f"  job {j} ({label}, seeds {seeds}): {err}" for j, label, seeds, err in failures]
+        lines.append("kept: every run that finished, and the checkpoints of the runs the other jobs were in "
+                     "(each at its last completed iteration); fix the cause, then run the same command "
+                     "again to continue (finished runs are skipped, the others resume)")
+        super().__init__("\n".join(lines))
+
+
 def _worker(job: int, work: list[tuple[int, TrainConfig, str, str]], q) -> None:
     """One job: its share of every batch, in order. Reports progress, results and errors on q."""
+    import traceback
     import warnings
 
-    import gymnasium  # noqa: F401 - its import resets the DeprecationWarning filter: import it first
-    warnings.simplefilter("ignore", DeprecationWarning)  # gymnasium's -v4 notices, as in the parent
+    # a parent started with SIGINT ignored (a background job) passes that on to its children: the
+    # parent's stop request (SIGINT) must still raise KeyboardInterrupt here
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     idx = None
     try:
+        import gymnasium  # noqa: F401 - its import resets the DeprecationWarning filter: import it first
+        warnings.simplefilter("ignore", DeprecationWarning)  # gymnasium's -v4 notices, as in the parent
         for idx, cfg, base_dir, label in work:
             def cb(iteration: int, rows: list[dict], idx=idx) -> None:
                 q.put(("progress", job, idx, (iteration, *rows_progress(rows))))
 
             q.put(("start", job, idx, None))
             q.put(("done", job, idx, run_batch(cfg, base_dir, label, callback=cb)))
-    except KeyboardInterrupt:  # Ctrl-C reaches every process of the group: the trainer saved its checkpoints
+    except KeyboardInterrupt:  # a stop request (Ctrl-C, or another job failed): the trainer saved its checkpoints
         q.put(("interrupted", job, idx, None))
-    except BaseException as e:  # noqa: BLE001 - handed to the parent, which raises it
-        try:
-            pickle.dumps(e)
-        except Exception:  # noqa: BLE001 - an exception that does not pickle: its text
-            e = RuntimeError(f"{type(e).__name__}: {e}")
-        q.put(("error", job, idx, e))
+    except BaseException as e:  # noqa: BLE001 - handed to the parent, which reports it
+        q.put(("error", job, idx, (f"{type(e).__name__}: {e}", traceback.format_exc())))
     finally:
         q.put(("exit", job, None, None))
 
 
 def run_parallel(rep, batches: list[tuple[TrainConfig, str, str]], jobs: int) -> list[BatchResult]:
     """Run (cfg, base_dir, label) batches on `jobs` processes; BatchResults in the batches' order,
-    as the sequential loop returns them. `rep` is the Reporter that shows the progress."""
+    as the sequential loop returns them. `rep` is the Reporter that shows the progress.
+
+    When a job fails (its training raises, or its process dies), the other jobs are stopped at
+    once as Ctrl-C stops them: each saves the runs it is in at their last completed iteration.
+    Every run that finished is kept. Then JobsFailed is raised, listing every job that failed
+    (job, batch, seeds, error); a job that was stopped is not a failure. Running the same plan
+    again continues it: finished seeds are skipped, checkpointed ones resume."""
     for cfg, base_dir, _ in batches:  # a conflicting saved run fails here, before any process starts
         batch_state(cfg, base_dir)
     n_jobs = min(jobs, max(len(cfg.trial_seeds) for cfg, _, _ in batches))
@@ -70,6 +90,7 @@ def run_parallel(rep, batches: list[tuple[TrainConfig, str, str]], jobs: int) ->
             # one process per job already: its share trains batched in it (no worker processes of its own)
             work[j].append((idx, dataclasses.replace(cfg, seeds=group, seed=group[0], workers=1), base_dir, label))
     n_iter = [planned_iterations(cfg) for cfg, _, _ in batches]
+    share = {(j, w[0]): w[1].trial_seeds for j, ws in enumerate(work) for w in ws}  # (job, batch) -> seeds
 
     ctx = mp.get_context("spawn")  # a clean interpreter per job (no forked torch / rich state)
     q = ctx.Queue()
@@ -77,24 +98,38 @@ def run_parallel(rep, batches: list[tuple[TrainConfig, str, str]], jobs: int) ->
     parts: dict[int, list[BatchResult]] = {i: [] for i in range(len(batches))}
     results: list[BatchResult | None] = [None] * len(batches)
     started = {i: None for i in range(len(batches))}
+    current: dict[int, int] = {}  # job -> the batch it is in
     exited: set[int] = set()
-    failure = None
+    stopped: set[int] = set()  # the jobs asked to stop: their exit is not a failure
+    failures: list[tuple[int, str, list[int], str]] = []
+    traces: list[str] = []
     interrupted = False
+
+    def fail(j: int, err: str, trace: str = "") -> None:
+        idx = current.get(j)
+        label = batches[idx][2] if idx is not None else "before its first batch"
+        failures.append((j, label, share.get((j, idx), []), err))
+        traces.append(trace)
+        stopped.update(_stop(procs, exited | stopped | {j}))
+
     rep.jobs_start(list(procs))
     for p in procs.values():
         p.start()
     try:
         while len(exited) < len(procs):
+            for j, p in procs.items():  # a job that died without a word (segfault, OOM killer)
+                if j not in exited and not p.is_alive() and p.exitcode not in (0, None):
+                    exited.add(j)
+                    # a job stopped before its loop began (still importing) exits as an uncaught
+                    # KeyboardInterrupt does (1) or by the signal (-2): that is the stop, not a failure
+                    if not (j in stopped and p.exitcode in (1, -signal.SIGINT)):
+                        fail(j, f"died with exit code {p.exitcode}")
             try:
-                kind, j, idx, payload = q.get(timeout=1.0)
+                kind, j, idx, payload = q.get(timeout=0.5)
             except queue_mod.Empty:
-                for j, p in procs.items():  # a job that died without a word (segfault, OOM killer)
-                    if j not in exited and not p.is_alive() and p.exitcode not in (0, None):
-                        exited.add(j)
-                        failure = failure or RuntimeError(f"job {j} died with exit code {p.exitcode}")
-                        _stop(procs, exited)
                 continue
             if kind == "start":
+                current[j] = idx
                 started[idx] = started[idx] or time.time()
                 rep.job_batch(j, batches[idx][2], n_iter[idx])
             elif kind == "progress":
@@ -108,10 +143,9 @@ def run_parallel(rep, batches: list[tuple[TrainConfig, str, str]], jobs: int) ->
                                                runs=[runs[s] for s in cfg.trial_seeds])
                     rep.batch_done(results[idx], time.time() - (started[idx] or time.time()))
             elif kind == "interrupted":
-                interrupted = True
+                interrupted = interrupted or j not in stopped  # a stop we asked for is not the user's Ctrl-C
             elif kind == "error":
-                failure = failure or payload
-                _stop(procs, exited | {j})
+                fail(j, *payload)
             elif kind == "exit":
                 exited.add(j)
     except KeyboardInterrupt:
@@ -124,18 +158,22 @@ def run_parallel(rep, batches: list[tuple[TrainConfig, str, str]], jobs: int) ->
             if p.is_alive():
                 p.terminate()
         rep.jobs_end()
-    if failure is not None:
-        raise failure
+    if failures:
+        raise JobsFailed(failures, traces)
     if interrupted:
         raise KeyboardInterrupt
     return results
 
 
-def _stop(procs: dict, exited: set[int]) -> None:
-    """Ask the other jobs to stop as Ctrl-C does (they save their checkpoints first)."""
+def _stop(procs: dict, skip: set[int]) -> set[int]:
+    """Ask the running jobs not in `skip` to stop as Ctrl-C does (they save their checkpoints
+    first); returns the jobs asked."""
+    asked = set()
     for j, p in procs.items():
-        if j not in exited and p.is_alive() and p.pid is not None:
+        if j not in skip and p.is_alive() and p.pid is not None:
             try:
                 os.kill(p.pid, signal.SIGINT)
+                asked.add(j)
             except ProcessLookupError:
                 pass
+    return asked
