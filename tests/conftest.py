@@ -32,7 +32,7 @@ SLOW = {
     "test_interrupt_then_resume_equals_uninterrupted", "test_target_kl_stops_the_epochs_as_cleanrl",
     "test_kippo_learns_the_linear_system", "test_tiny_compare_writes_table_and_plot_and_a_rerun_trains_nothing",
     "test_an_interrupted_batch_resumes_and_a_changed_plan_is_refused",
-    "test_jobs_split_the_seeds_over_processes_with_the_same_numbers", "test_jobs_hand_a_worker_failure_to_the_parent",
+    "test_jobs_split_the_seeds_over_processes_with_the_same_numbers",
     "test_ppo_checkpoint_plays_without_latent_parts", "test_hopper_centred_and_ghost",
     "test_saved_trajectories_and_analysis_panels", "test_bad_input_fails_before_any_server",
     "test_viewer_errors_equal_evaluate_predictions_on_the_same_window",

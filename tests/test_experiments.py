@@ -312,6 +312,7 @@ def test_jobs_split_the_seeds_over_processes_with_the_same_numbers(tmp_path):
     assert [r.status for res in again["results"] for r in res.runs] == ["skipped"] * 6
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", ["raises", "dies"])
 def test_jobs_keep_every_finished_run_and_report_every_failure(tmp_path, monkeypatch, how):
     """Both jobs finish their share of the good batch, then both fail in the next one: the good
@@ -342,6 +343,7 @@ def test_jobs_keep_every_finished_run_and_report_every_failure(tmp_path, monkeyp
         assert all("simulated env failure" in t and "Traceback" in t for t in e.value.traces)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", ["raises", "dies"])
 def test_when_one_job_fails_the_other_stops_at_once_and_keeps_its_checkpoint(tmp_path, monkeypatch, how):
     """One seed's env fails while the other job is mid-run: that job is stopped at once, as
