@@ -21,6 +21,7 @@ import errno
 import os
 import shutil
 import sys
+import time
 from typing import Iterator
 
 from kippo.config import ConfigError
@@ -77,7 +78,7 @@ def acquire(directory: str, what: str) -> None:
     except OSError as e:
         os.close(fd)
         if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-            who = holder(directory) or "pid unknown"
+            who = _holder_named(directory) or "pid unknown"
             raise BusyError(f"{what} {directory!r} is in use by another kippo process ({who}); wait for it "
                             "to finish or stop it, or choose another directory") from None
         raise
@@ -87,6 +88,17 @@ def acquire(directory: str, what: str) -> None:
         (prog if prog and prog != "-c" else "python")
     os.write(fd, f"pid {os.getpid()}, {cmd}\n".encode())
     _held[key] = [fd, 1]
+
+
+def _holder_named(directory: str, patience_s: float = 2.0) -> str | None:
+    """The holder's line, waiting a moment if it is empty: the holder writes it just after taking
+    the flock, and a second process refused in between would otherwise name nobody."""
+    deadline = time.monotonic() + patience_s
+    while True:
+        who = holder(directory)
+        if who or time.monotonic() > deadline:
+            return who
+        time.sleep(0.01)
 
 
 def release(directory: str) -> None:

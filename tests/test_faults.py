@@ -160,8 +160,11 @@ def test_sigint_then_resume_equals_uninterrupted_and_the_summary_is_the_checkpoi
     run = tmp_path / "run"
     proc = launch(tmp_path, "sigint", "--run-dir", run, "--total-timesteps", STEPS * N_ITER, *CLI)
     assert wait_for_new_checkpoint(run, proc)
-    time.sleep(0.05)
+    # held, then interrupted: the run cannot finish between the look and the signal, however busy
+    # the machine (the pending SIGINT is handled as soon as it runs again)
+    proc.send_signal(signal.SIGSTOP)
     proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGCONT)
     assert proc.wait(timeout=120) == 130, proc.err_path.read_text()[-2000:]
     out = proc.out_path.read_text()
     assert "interrupted: checkpoints saved" in out and "Traceback" not in proc.err_path.read_text()

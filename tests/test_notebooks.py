@@ -28,7 +28,9 @@ def execute(name: str, tmp_path, env: dict) -> nbformat.NotebookNode:
     old = {k: os.environ.get(k) for k in env}
     os.environ.update(env)  # the kernel inherits the environment
     try:
-        NotebookClient(nb, timeout=900, kernel_name="python3",
+        # outputs may trail a cell's reply by seconds on a loaded machine: nbclient's 4 s iopub wait
+        # would drop them silently (raise_on_iopub_timeout is off), so wait up to a minute
+        NotebookClient(nb, timeout=900, kernel_name="python3", iopub_timeout=60, startup_timeout=300,
                        resources={"metadata": {"path": str(tmp_path)}}).execute()
     finally:
         for k, v in old.items():

@@ -120,8 +120,15 @@ def _open(browser, url: str):
     return page, external
 
 
+# the waits below are upper bounds on polls for an event: a loaded 2-core machine (software WebGL,
+# a render thread competing for the GIL) may need several times what an idle one does, and a
+# longer bound costs nothing when the event comes
+TIMEOUT_SCALE = float(os.environ.get("KIPPO_TEST_TIMEOUT_SCALE", "3"))
+
+
 def _wait(cond, timeout: float, what: str, step: float = 0.05):
     t0 = time.monotonic()
+    timeout *= TIMEOUT_SCALE
     while time.monotonic() - t0 < timeout:
         v = cond()
         if v:
@@ -135,7 +142,7 @@ def _wait_rendered(page, name: str, timeout: float = 40.0) -> tuple[float, bytes
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     var, png = 0.0, b""
-    while time.monotonic() - t0 < timeout:
+    while time.monotonic() - t0 < timeout * TIMEOUT_SCALE:
         png = page.screenshot()
         var = _canvas_variance(png)
         if var > MIN_VARIANCE:
@@ -200,7 +207,7 @@ def test_mujoco_viewer_in_browser(runs, browser):
         _last_screenshot_and_close(page, v, external, "mujoco_inverted_pendulum_episode1.png")
     finally:
         v.stop()
-    assert _port_is_free(port), "the viewer's port is still taken after stop()"
+    _wait(lambda: _port_is_free(port), 10, "the viewer's port to be released after stop()")
 
 
 def test_box2d_viewer_in_browser(runs, browser):
@@ -226,7 +233,7 @@ def test_box2d_viewer_in_browser(runs, browser):
         _last_screenshot_and_close(page, v, external, "box2d_lunar_lander_last_frame.png")
     finally:
         v.stop()
-    assert _port_is_free(port)
+    _wait(lambda: _port_is_free(port), 10, "the port to be released")
 
 
 def test_kippo_view_cli_busy_port_and_time_to_first_frame(runs, browser):
@@ -263,7 +270,7 @@ def test_kippo_view_cli_busy_port_and_time_to_first_frame(runs, browser):
         assert not external, external[:5]
         page.close()
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=20) == 0, "".join(out) + proc.stdout.read()
+        assert proc.wait(timeout=60) == 0, "".join(out) + proc.stdout.read()
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -536,6 +543,7 @@ def test_follow_a_live_training_in_browser(browser, tmp_path):
         train.send_signal(signal.SIGCONT)
         _wait(lambda: shown() > first, 90, "the page to show a newer checkpoint")
         assert v.reloads >= 1 and set(v.server.get_clients()) == clients, "the browser was reconnected"
+        with v.timeline._lock:  # the follower may reload meanwhile: read the place and the length together
         assert (v.timeline.episode, v.timeline.frame) == (place[0], min(place[1], v.timeline.length - 1))
 
         assert train.wait(timeout=180) == 0, train.stdout.read()
@@ -551,10 +559,13 @@ def test_follow_a_live_training_in_browser(browser, tmp_path):
         assert sorted(set(colors.tolist())) == list(range(1, LIVE_ITERS + 1))
         assert (np.bincount(colors)[1:] == LIVE_LATENT).all()  # every iteration: all its eigenvalues
         # what the browser's plotly holds: the same count
-        counts = _wait(lambda: page.evaluate(
-            "() => [...document.querySelectorAll('.js-plotly-plot')].flatMap(d => (d._fullData || [])"
-            ".filter(t => t.name === 'eigenvalues').map(t => t.x.length))"), 20, "plotly in the page")
-        assert counts == [LIVE_ITERS * LIVE_LATENT], counts
+        def counts():  # the browser redraws the figure on its own schedule: wait for the last one
+            return page.evaluate(
+                "() => [...document.querySelectorAll('.js-plotly-plot')].flatMap(d => (d._fullData || [])"
+                ".filter(t => t.name === 'eigenvalues').map(t => t.x.length))")
+
+        _wait(lambda: counts() == [LIVE_ITERS * LIVE_LATENT], 20, "plotly in the page to hold the last history")
+        assert counts() == [LIVE_ITERS * LIVE_LATENT], counts()
         # scrubbing moves the ring and the text to that iteration
         panel.slider.value = 10
         _wait(lambda: "iteration **10**" in panel.md.content, 10, "the slider's iteration")

@@ -111,19 +111,20 @@ def view(argv: list[str]) -> int:
         return 2
     except KeyboardInterrupt:  # during the rollout
         return 130
-    moved = f" (port {cfg.port} was busy)" if viewer.port != cfg.port else ""
-    n = len(viewer.episodes)
-    stages = {"imports": t_imports, **viewer.stage_times}
-    print(f"kippo view: {viewer.model.env_id}, {n} episode{'s' * (n != 1)}, ready in "
-          f"{time.monotonic() - t0:.1f} s (" + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()) + ")", flush=True)
-    warning = exposure_warning(cfg.host, viewer.port)
-    if warning:
-        print(f"kippo view: warning: {warning}", file=sys.stderr, flush=True)
-    urls = listen_urls(cfg.host, viewer.port)
-    print(f"kippo view: open {urls[0]}{moved}  (Ctrl+C to stop)", flush=True)
-    if len(urls) > 1:
-        print(f"kippo view: listening on {cfg.host or 'every interface'}: {'  '.join(urls)}", flush=True)
-    try:
+    try:  # from here a Ctrl-C, however early, stops the server cleanly (exit status 0)
+        moved = f" (port {cfg.port} was busy)" if viewer.port != cfg.port else ""
+        n = len(viewer.episodes)
+        stages = {"imports": t_imports, **viewer.stage_times}
+        print(f"kippo view: {viewer.model.env_id}, {n} episode{'s' * (n != 1)}, ready in "
+              f"{time.monotonic() - t0:.1f} s (" + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()) + ")",
+              flush=True)
+        warning = exposure_warning(cfg.host, viewer.port)
+        if warning:
+            print(f"kippo view: warning: {warning}", file=sys.stderr, flush=True)
+        urls = listen_urls(cfg.host, viewer.port)
+        print(f"kippo view: open {urls[0]}{moved}  (Ctrl+C to stop)", flush=True)
+        if len(urls) > 1:
+            print(f"kippo view: listening on {cfg.host or 'every interface'}: {'  '.join(urls)}", flush=True)
         viewer.wait()
     except KeyboardInterrupt:
         pass

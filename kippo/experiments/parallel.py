@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing as mp
 import os
-import queue as queue_mod
+from multiprocessing import connection as mp_connection
 import signal
 import time
 
@@ -43,30 +43,64 @@ class JobsFailed(RuntimeError):
         super().__init__("\n".join(lines))
 
 
-def _worker(job: int, work: list[tuple[int, TrainConfig, str, str]], q) -> None:
-    """One job: its share of every batch, in order. Reports progress, results and errors on q."""
+class _Sender:
+    """A job's end of its pipe. A stop request (SIGINT) that arrives while a message is being
+    written is held until the write is done, then raised: a KeyboardInterrupt half-way through a
+    write would leave the parent a torn message."""
+
+    def __init__(self, conn):
+        self.conn, self.sending, self.held = conn, False, False
+        signal.signal(signal.SIGINT, self._on_sigint)
+
+    def _on_sigint(self, signum, frame) -> None:
+        if self.sending:
+            self.held = True
+        else:
+            raise KeyboardInterrupt
+
+    def send(self, message: tuple) -> None:
+        self.sending = True
+        try:
+            self.conn.send(message)
+        finally:
+            self.sending = False
+        if self.held:
+            self.held = False
+            raise KeyboardInterrupt
+
+
+def _worker(job: int, work: list[tuple[int, TrainConfig, str, str]], conn) -> None:
+    """One job: its share of every batch, in order. Reports progress, results and errors on
+    `conn`, its own pipe to the parent: each send is written before the call returns (no feeder
+    thread), so whatever the job said before it died reaches the parent, in order, before the
+    pipe's end of file."""
     import traceback
     import warnings
 
-    # a parent started with SIGINT ignored (a background job) passes that on to its children: the
-    # parent's stop request (SIGINT) must still raise KeyboardInterrupt here
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    # SIGINT raises KeyboardInterrupt here even when the parent ignores it (a background job
+    # passes SIG_IGN on to its children): the parent's stop request must reach the trainer
+    out = _Sender(conn)
     idx = None
     try:
         import gymnasium  # noqa: F401 - its import resets the DeprecationWarning filter: import it first
         warnings.simplefilter("ignore", DeprecationWarning)  # gymnasium's -v4 notices, as in the parent
         for idx, cfg, base_dir, label in work:
             def cb(iteration: int, rows: list[dict], idx=idx) -> None:
-                q.put(("progress", job, idx, (iteration, *rows_progress(rows))))
+                out.send(("progress", idx, (iteration, *rows_progress(rows))))
 
-            q.put(("start", job, idx, None))
-            q.put(("done", job, idx, run_batch(cfg, base_dir, label, callback=cb)))
+            out.send(("start", idx, None))
+            out.send(("done", idx, run_batch(cfg, base_dir, label, callback=cb)))
     except KeyboardInterrupt:  # a stop request (Ctrl-C, or another job failed): the trainer saved its checkpoints
-        q.put(("interrupted", job, idx, None))
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # one stop is enough: the last word must get through
+        conn.send(("interrupted", idx, None))
     except BaseException as e:  # noqa: BLE001 - handed to the parent, which reports it
-        q.put(("error", job, idx, (f"{type(e).__name__}: {e}", traceback.format_exc())))
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        conn.send(("error", idx, (f"{type(e).__name__}: {e}", traceback.format_exc())))
+    else:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        conn.send(("finished", None, None))
     finally:
-        q.put(("exit", job, None, None))
+        conn.close()
 
 
 def run_parallel(rep, batches: list[tuple[TrainConfig, str, str]], jobs: int) -> list[BatchResult]:
@@ -93,70 +127,84 @@ def run_parallel(rep, batches: list[tuple[TrainConfig, str, str]], jobs: int) ->
     share = {(j, w[0]): w[1].trial_seeds for j, ws in enumerate(work) for w in ws}  # (job, batch) -> seeds
 
     ctx = mp.get_context("spawn")  # a clean interpreter per job (no forked torch / rich state)
-    q = ctx.Queue()
-    procs = {j: ctx.Process(target=_worker, args=(j, w, q), name=f"kippo-job{j}") for j, w in enumerate(work) if w}
+    procs, conns = {}, {}
+    for j, w in enumerate(work):
+        reader, writer = ctx.Pipe(duplex=False)
+        procs[j] = ctx.Process(target=_worker, args=(j, w, writer), name=f"kippo-job{j}")
+        conns[j] = (reader, writer)
     parts: dict[int, list[BatchResult]] = {i: [] for i in range(len(batches))}
     results: list[BatchResult | None] = [None] * len(batches)
     started = {i: None for i in range(len(batches))}
     current: dict[int, int] = {}  # job -> the batch it is in
-    exited: set[int] = set()
+    said_last: set[int] = set()  # the jobs whose last word (finished / interrupted / error) arrived
     stopped: set[int] = set()  # the jobs asked to stop: their exit is not a failure
     failures: list[tuple[int, str, list[int], str]] = []
     traces: list[str] = []
     interrupted = False
+    open_conns = {}
 
     def fail(j: int, err: str, trace: str = "") -> None:
         idx = current.get(j)
         label = batches[idx][2] if idx is not None else "before its first batch"
         failures.append((j, label, share.get((j, idx), []), err))
         traces.append(trace)
-        stopped.update(_stop(procs, exited | stopped | {j}))
+        stopped.update(_stop(procs, set(said_last) | stopped | {j}))
 
     rep.jobs_start(list(procs))
-    for p in procs.values():
-        p.start()
     try:
-        while len(exited) < len(procs):
-            for j, p in procs.items():  # a job that died without a word (segfault, OOM killer)
-                if j not in exited and not p.is_alive() and p.exitcode not in (0, None):
-                    exited.add(j)
+        for j, p in procs.items():
+            p.start()
+            reader, writer = conns[j]
+            writer.close()  # the job holds the only write end: its exit is the reader's end of file
+            open_conns[reader] = j
+        while open_conns:
+            for reader in mp_connection.wait(list(open_conns)):
+                j = open_conns[reader]
+                try:
+                    kind, idx, payload = reader.recv()
+                except EOFError:  # the job exited: everything it sent has been read
+                    del open_conns[reader]
+                    procs[j].join()
+                    code = procs[j].exitcode
                     # a job stopped before its loop began (still importing) exits as an uncaught
                     # KeyboardInterrupt does (1) or by the signal (-2): that is the stop, not a failure
-                    if not (j in stopped and p.exitcode in (1, -signal.SIGINT)):
-                        fail(j, f"died with exit code {p.exitcode}")
-            try:
-                kind, j, idx, payload = q.get(timeout=0.5)
-            except queue_mod.Empty:
-                continue
-            if kind == "start":
-                current[j] = idx
-                started[idx] = started[idx] or time.time()
-                rep.job_batch(j, batches[idx][2], n_iter[idx])
-            elif kind == "progress":
-                rep.job_progress(j, *payload)
-            elif kind == "done":
-                parts[idx].append(payload)
-                if len(parts[idx]) == expected[idx]:
-                    cfg, _, label = batches[idx]
-                    runs = {r.seed: r for part in parts[idx] for r in part.runs}
-                    results[idx] = BatchResult(env_id=cfg.env_id, label=label, cfg=cfg,
-                                               runs=[runs[s] for s in cfg.trial_seeds])
-                    rep.batch_done(results[idx], time.time() - (started[idx] or time.time()))
-            elif kind == "interrupted":
-                interrupted = interrupted or j not in stopped  # a stop we asked for is not the user's Ctrl-C
-            elif kind == "error":
-                fail(j, *payload)
-            elif kind == "exit":
-                exited.add(j)
+                    if j not in said_last and not (j in stopped and code in (1, -signal.SIGINT)):
+                        fail(j, f"died with exit code {code}")
+                    continue
+                if kind == "start":
+                    current[j] = idx
+                    started[idx] = started[idx] or time.time()
+                    rep.job_batch(j, batches[idx][2], n_iter[idx])
+                elif kind == "progress":
+                    rep.job_progress(j, *payload)
+                elif kind == "done":
+                    parts[idx].append(payload)
+                    if len(parts[idx]) == expected[idx]:
+                        cfg, _, label = batches[idx]
+                        runs = {r.seed: r for part in parts[idx] for r in part.runs}
+                        results[idx] = BatchResult(env_id=cfg.env_id, label=label, cfg=cfg,
+                                                   runs=[runs[s] for s in cfg.trial_seeds])
+                        rep.batch_done(results[idx], time.time() - (started[idx] or time.time()))
+                elif kind == "finished":
+                    said_last.add(j)
+                elif kind == "interrupted":
+                    said_last.add(j)
+                    interrupted = interrupted or j not in stopped  # a stop we asked for is not the user's Ctrl-C
+                elif kind == "error":
+                    said_last.add(j)
+                    fail(j, *payload)
     except KeyboardInterrupt:
         interrupted = True
         for p in procs.values():  # they got the same Ctrl-C: let them finish saving
             p.join(timeout=120)
     finally:
         for p in procs.values():
-            p.join(timeout=5)
-            if p.is_alive():
-                p.terminate()
+            if p.pid is not None:
+                p.join(timeout=5)
+                if p.is_alive():
+                    p.terminate()
+        for reader, _ in conns.values():
+            reader.close()
         rep.jobs_end()
     if failures:
         raise JobsFailed(failures, traces)

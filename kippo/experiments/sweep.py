@@ -324,8 +324,12 @@ def _run_tune(cfg: SweepConfig, spec: dict, todo: list[dict], sweep_dir: str, on
     started = False
     if not ray.is_initialized():
         if cfg.address is None:
+            # a trial whose worker died is recorded with Ray's cause of death ("The actor died ...
+            # Worker exit type: SYSTEM_ERROR"); Ray waits 1 s for that cause by default, which a busy
+            # machine can miss (the error then reads "actor unavailable"): wait up to 30 s
             ray.init(address="local", num_cpus=cfg.num_cpus or os.cpu_count(), include_dashboard=False,
-                     log_to_driver=False, logging_level=logging.WARNING, object_store_memory=128 * 1024 ** 2)
+                     log_to_driver=False, logging_level=logging.WARNING, object_store_memory=128 * 1024 ** 2,
+                     _system_config={"timeout_ms_task_wait_for_death_info": 30_000})
             _link_session_logs(sweep_dir)
         else:
             ray.init(address=cfg.address, log_to_driver=False, logging_level=logging.WARNING)
