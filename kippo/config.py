@@ -7,8 +7,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import typing
 from dataclasses import dataclass
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import tyro
 
@@ -151,6 +152,18 @@ class TrainConfig:
     koopman_max_grad_norm: float = 0.5
     """gradient-norm clip of the representation, separate from the actor-critic's (<=0: off)"""
 
+    # thesis-reading switches: where our defaults read the thesis differently (docs/results/README.md)
+    km_actions: Literal["applied", "sampled"] = "applied"
+    """actions the representation learns from: applied (default: clipped to the action box, what the
+    env executed) or sampled (the policy's u_t ~ pi, as Algorithm 1 lines 8 and 12 store them)"""
+    grad_clip: Literal["separate", "joint"] = "separate"
+    """separate (default): the actor-critic clipped to --max-grad-norm, the representation to
+    --koopman-max-grad-norm; joint: one clip to --max-grad-norm over all parameters together, as
+    Algorithm 3 lines 19-21 take one step on L_KI + L_PPO and CleanRL clips all its parameters"""
+    terminal_target: Literal["kept", "masked"] = "kept"
+    """kept (default): the transition into a terminal state is a prediction target; masked: it is
+    dropped, as Algorithm 1 line 14's mask, the cumulative product of the done flags d_{t+1}.."""
+
     # derived by resolve() from the above: in config.json, not command-line options
     batch_size: Annotated[int, tyro.conf.Suppress] = 0
     minibatch_size: Annotated[int, tyro.conf.Suppress] = 0
@@ -197,6 +210,12 @@ class TrainConfig:
         return cls(**d)
 
 
+# the thesis-reading switches: each field's choices, read from its Literal (our default first)
+SWITCHES: dict[str, tuple[str, ...]] = {
+    name: typing.get_args(typing.get_type_hints(TrainConfig)[name])
+    for name in ("km_actions", "grad_clip", "terminal_target")}
+
+
 def validate(cfg: TrainConfig) -> None:
     """Reject bad values before any work starts, with a message that names the fix."""
 
@@ -205,6 +224,10 @@ def validate(cfg: TrainConfig) -> None:
 
     if cfg.algo not in ALGOS:
         bad("algo", cfg.algo, f"choose one of {', '.join(ALGOS)}")
+    for name in ("km_actions", "grad_clip", "terminal_target"):  # tyro checks the CLI; Python callers too
+        choices = SWITCHES[name]
+        if getattr(cfg, name) not in choices:
+            bad(name, getattr(cfg, name), f"choose one of {', '.join(choices)}")
     if not isinstance(cfg.env_id, str) or not cfg.env_id:
         bad("env_id", cfg.env_id, "give a gymnasium environment id such as InvertedPendulum-v4")
     for f in dataclasses.fields(cfg):  # NaN passes every `<` test and inf reaches the update: refuse both

@@ -92,3 +92,14 @@ class FlatAdam:
         for key, flat in (("exp_avg", self.exp_avg), ("exp_avg_sq", self.exp_avg_sq)):
             for n, view in zip(self.names, self._views(flat)):
                 view.copy_(torch.stack([sl[key][n] for sl in slices]).to(view.device))
+
+
+def clip_grad_norm_joint_(opts: list[FlatAdam], max_norm: float) -> torch.Tensor:
+    """torch.nn.utils.clip_grad_norm_ over the parameters of several optimisers together, per
+    trial: one norm sqrt(sum of every squared gradient) and one scale for all of them, as
+    CleanRL's clip over all of its agent's parameters (--grad-clip joint). Returns the norms [S]."""
+    norms = torch.stack([o.grad.norm(dim=1) for o in opts]).norm(dim=0)  # [S]
+    coef = torch.clamp(max_norm / (norms + 1e-6), max=1.0).unsqueeze(1)
+    for o in opts:
+        o.grad.mul_(coef)
+    return norms

@@ -46,7 +46,7 @@ def compute_gae(rewards: np.ndarray, values: np.ndarray, dones: np.ndarray, next
 
 
 def build_windows(obs: torch.Tensor, next_obs: torch.Tensor, actions: torch.Tensor, ended: torch.Tensor,
-                  horizon: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                  horizon: int, keep_terminal: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Forward windows of H+1 consecutive states and H actions starting at each step t.
 
     obs, next_obs [S, T, d]; actions [S, T, A]; ended [S, T] (1 where transition t ended an episode).
@@ -54,6 +54,10 @@ def build_windows(obs: torch.Tensor, next_obs: torch.Tensor, actions: torch.Tens
     and mask [S, T, H] where mask[..., h-1] = m_h = 1 iff x_{t+h} is in x_t's episode and inside
     this rollout: transitions t..t+h-1 exist and none of t..t+h-2 ended an episode. Targets past
     an episode end or past the rollout's edge are zero-filled and masked, never used.
+
+    keep_terminal=False (--terminal-target masked) is Algorithm 1 line 14's mask instead, the
+    cumulative product of 1 - d over transitions t..t+h-1: a target reached by the transition
+    that ended the episode (x_{t+h} the terminal state) is masked too.
     """
     S, T, d = obs.shape
     H = horizon
@@ -64,6 +68,9 @@ def build_windows(obs: torch.Tensor, next_obs: torch.Tensor, actions: torch.Tens
     states = torch.cat([obs.unsqueeze(2), nxt], dim=2)  # [S, T, H+1, d]
     exists = pad(torch.ones_like(ended)).unfold(1, H, 1)[:, :T]  # [S, T, H]: t+j < T
     cont = pad(1.0 - ended).unfold(1, H, 1)[:, :T]  # [S, T, H]: 1 - ended[t+j]
-    alive = torch.cat([torch.ones_like(cont[..., :1]), torch.cumprod(cont, -1)[..., :-1]], -1)
+    if keep_terminal:  # alive[h-1] = prod_{j < h-1} (1 - ended[t+j])
+        alive = torch.cat([torch.ones_like(cont[..., :1]), torch.cumprod(cont, -1)[..., :-1]], -1)
+    else:  # alive[h-1] = prod_{j <= h-1} (1 - ended[t+j])
+        alive = torch.cumprod(cont, -1)
     mask = exists * alive
     return states, acts, mask

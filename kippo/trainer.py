@@ -33,6 +33,7 @@ from kippo.latent_history import HistoryWriter
 from kippo.losses import koopman_losses_backward, ppo_loss_backward
 from kippo.metrics import RunWriter, cte, explained_variance, step_errors
 from kippo.rollout import RolloutStorage, build_windows, compute_gae
+from kippo.optim import clip_grad_norm_joint_
 from kippo.state import TrainState, build_state
 
 Callback = Callable[[int, list[dict]], None]
@@ -340,9 +341,7 @@ def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, r
     if cfg.uses_rpo:  # [S, epochs, T, A]: one draw per trial per iteration
         rpo = torch.stack([torch.empty(cfg.update_epochs, T, state.envs.act_dim).uniform_(
             -cfg.rpo_alpha, cfg.rpo_alpha, generator=g) for g in state.gens]).to(dev)
-    windows = None
-    if km is not None:  # the representation learns the dynamics of the actions the env executed (clipped)
-        windows = build_windows(obs, t(storage.next_obs), t(storage.applied), t(storage.ended), cfg.horizon)
+    windows = representation_windows(cfg, storage, dev) if km is not None else None
     sums = torch.zeros(len(_PPO_SUMMED), S, device=dev)
     km_sums = torch.zeros(len(_KM_SUMMED), S, device=dev)
     n_mb = 0
@@ -351,14 +350,20 @@ def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, r
         perm = torch.from_numpy(np.stack([r.permutation(T) for r in state.np_rngs])).to(dev)  # [S, T]
         for start in range(0, T, M):
             mb = perm[:, start:start + M]  # [S, M]
-            x_mb = representation_step(state, windows, mb, km_sums) if km is not None else obs[ar_(S, dev), mb]
+            joint = km is not None and cfg.grad_clip == "joint"
+            x_mb = (representation_step(state, windows, mb, km_sums, step=not joint) if km is not None
+                    else obs[ar_(S, dev), mb])
             state.opt_ac.zero_grad()  # the loss and its gradients, written into opt_ac's buffer
             pt = ppo_loss_backward(state.ac, x_mb, *(b[ar_(S, dev), mb] for b in (actions, logprobs, adv, rets,
                                                                                   values)),
                                    clip_coef=cfg.clip_coef, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
                                    norm_adv=cfg.norm_adv, clip_vloss=cfg.clip_vloss,
                                    rpo_noise=rpo[:, epoch, start:start + M] if rpo is not None else None)
-            state.opt_ac.clip_grad_norm_per_trial_(cfg.max_grad_norm)
+            if joint:  # one clip over both networks' gradients, then both steps (Algorithm 3 lines 19-21)
+                clip_grad_norm_joint_([state.opt_ac, state.opt_km], cfg.max_grad_norm)
+                state.opt_km.step()
+            else:
+                state.opt_ac.clip_grad_norm_per_trial_(cfg.max_grad_norm)
             state.opt_ac.step()
             sums += torch.stack([pt.clipfrac, pt.pg_loss, pt.v_loss])
             n_mb += 1
@@ -378,24 +383,38 @@ def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, r
     return UpdateStats(last, means)
 
 
+def representation_windows(cfg: TrainConfig, storage: RolloutStorage, device) -> tuple:
+    """The representation's H-step windows (states, acts, mask) of this rollout. Its actions are by
+    default those the env executed (clipped to the box), --km-actions sampled the policy's; its
+    mask keeps the transition into a terminal state unless --terminal-target masked."""
+    t = lambda a: torch.from_numpy(a).to(device)
+    acts = storage.applied if cfg.km_actions == "applied" else storage.actions
+    return build_windows(t(storage.obs), t(storage.next_obs), t(acts), t(storage.ended), cfg.horizon,
+                         keep_terminal=cfg.terminal_target == "kept")
+
+
 def ar_(S: int, device) -> torch.Tensor:
     """[S, 1] trial indices: x[ar_(S), mb] gathers each trial's minibatch rows mb [S, M]."""
     return torch.arange(S, device=device)[:, None]
 
 
-def representation_step(state: TrainState, windows, mb: torch.Tensor, sums: torch.Tensor) -> torch.Tensor:
+def representation_step(state: TrainState, windows, mb: torch.Tensor, sums: torch.Tensor,
+                        step: bool = True) -> torch.Tensor:
     """One minibatch's representation update (losses with hand-written gradients, per-trial clip,
     Adam); adds its (rec, pred_latent, pred_state) terms to `sums` [3, S] and returns phi_x(x_t)
-    of the window starts [S, M, L], from before the update."""
+    of the window starts [S, M, L], from before the update. step=False (--grad-clip joint) leaves
+    the gradients in opt_km's buffer, for the caller's joint clip and step. PPO's loss reads only
+    the detached phi_x(x_t), so stepping before or after it gives the same numbers."""
     cfg = state.cfg
     w_states, w_acts, w_mask = windows
     ar = ar_(state.S, state.device)
     state.opt_km.zero_grad()
     kt = koopman_losses_backward(state.km, w_states[ar, mb], w_acts[ar, mb], w_mask[ar, mb],
                                  cfg.w_rec, cfg.w_pred_latent, cfg.w_pred_state)
-    if cfg.koopman_max_grad_norm > 0:
-        state.opt_km.clip_grad_norm_per_trial_(cfg.koopman_max_grad_norm)
-    state.opt_km.step()
+    if step:
+        if cfg.koopman_max_grad_norm > 0:
+            state.opt_km.clip_grad_norm_per_trial_(cfg.koopman_max_grad_norm)
+        state.opt_km.step()
     sums += torch.stack([kt.rec, kt.pred_latent, kt.pred_state])
     return kt.y0
 

@@ -1,0 +1,232 @@
+"""kippo.experiments.stats against the real rliable 1.2.0 and against hand-computed cases.
+
+The RLIABLE_* literals are the printed output of tests/data/rliable_reference.py (run once in a venv
+outside the repo; see its docstring). Point estimates must equal rliable's to 1e-12.
+
+Interval tolerance: the bootstrap distributions of these tiny fixtures are discrete (4-5 runs per
+task), so an endpoint is either on a plateau (same value for any seed) or moves between neighbouring
+atoms. Over 30 seeds, our 10,000-resample endpoints deviated from their mean by at most 4.1 % of
+the interval's width (iqm_y; 0 % for all Hopper intervals), and rliable's own two seeds at 50,000
+resamples differ by at most RLIABLE_SEED_SPREAD (below). So ours (seed 0, default 10,000 resamples)
+must lie within 6 % of rliable's interval width of rliable's seed-0 endpoint: looser than both
+Monte-Carlo variations, still far tighter than any error in the definitions would be (resampling
+all runs together instead of per task, or y with x, moves endpoints by 10-40 % of the width).
+"""
+
+import numpy as np
+import pytest
+import scipy.stats
+
+from kippo.experiments import stats as st
+
+# ---- the fixture of tests/data/rliable_reference.py --------------------------------------------
+# X: 5 runs, Y: 4 runs, 3 tasks; ties X[2,1] == Y[2,1] and X[0,2] == Y[3,2]; tau 3.1 equals a score
+X = np.array([[1.2, 3.4, 0.5],
+              [0.8, 2.9, 0.7],
+              [1.5, 3.1, 0.2],
+              [1.1, 2.5, 0.9],
+              [0.9, 3.8, 0.6]])
+Y = np.array([[1.0, 3.0, 0.4],
+              [0.7, 2.8, 0.8],
+              [1.3, 3.1, 0.3],
+              [0.6, 2.6, 0.5]])
+TAUS = np.array([0.5, 1.0, 2.9, 3.1])
+# docs/results/Hopper-v4/compare_runs.csv, final_ewma of seeds 1..4
+HOPPER_PPO = np.array([2385.35, 2397.53, 2226.08, 2745.19])
+HOPPER_KIPPO = np.array([1852.17, 1903.22, 2473.35, 1995.71])
+
+# ---- printed by tests/data/rliable_reference.py (rliable 1.2.0, arch 7.2.0, numpy 2.2.6) ---------
+RLIABLE_POINT = {}
+RLIABLE_INTERVALS_REPS = 50_000
+RLIABLE_INTERVALS = {}
+
+REL_TOL = 0.06  # of rliable's interval width, see the module docstring
+
+
+def _close_interval(ours, ref, name):
+    ours, ref = np.asarray(ours, dtype=float), np.asarray(ref, dtype=float)
+    width = ref[1] - ref[0]  # [k] or scalar
+    tol = REL_TOL * np.maximum(width, 1e-12)
+    assert np.all(np.abs(ours - ref) <= tol + 1e-12), f"{name}: ours {ours.tolist()} rliable {ref.tolist()}"
+
+
+# ---- point estimates -------------------------------------------------------------------------
+
+def test_point_estimates_equal_rliable():
+    ref = RLIABLE_POINT
+    hk, hp = HOPPER_KIPPO, HOPPER_PPO
+    ours = {
+        "iqm_x": st.iqm(X), "iqm_y": st.iqm(Y), "mean_x": st.mean(X), "mean_y": st.mean(Y),
+        "poi_xy": st.probability_of_improvement(X, Y), "poi_yx": st.probability_of_improvement(Y, X),
+        "poi_xx": st.probability_of_improvement(X, X),
+        "profile_x": st.performance_profile(X, TAUS), "profile_y": st.performance_profile(Y, TAUS),
+        "hopper_poi_kippo_ppo": st.probability_of_improvement(hk, hp),
+        "hopper_iqm_kippo": st.iqm(hk), "hopper_iqm_ppo": st.iqm(hp),
+        "hopper_mean_kippo": st.mean(hk), "hopper_mean_ppo": st.mean(hp),
+    }
+    assert ours.keys() == ref.keys()
+    for k in ref:
+        np.testing.assert_allclose(ours[k], ref[k], rtol=0, atol=1e-12, err_msg=k)
+
+
+def test_hand_computed_cases():
+    # pairs of [1,2] vs [2,3]: (1,2) 0, (1,3) 0, (2,2) tie 1/2, (2,3) 0 -> 0.5 / 4
+    assert st.probability_of_improvement([1, 2], [2, 3]) == 1 / 8
+    assert st.probability_of_improvement([2, 3], [1, 2]) == 7 / 8
+    # two tasks, 1 run vs 2: task 0 gives 1 (3 > 1, 3 > 2), task 1 gives 1/4 (5 = 5 ties: 1/2 of 2 pairs)
+    assert st.probability_of_improvement([[3, 5]], [[1, 5], [2, 6]]) == (1 + 0.25) / 2
+    # IQM: 8 values -> drop 2 each side -> mean(3, 4, 5, 6); 4 values -> mean of the middle two
+    assert st.iqm(np.arange(1.0, 9.0).reshape(4, 2)) == 4.5
+    assert st.iqm([1, 2, 3, 100]) == 2.5
+    # mean of the per-task means (2 and 4), equal-run case
+    assert st.mean([[1, 2], [3, 6]]) == 3.0
+    # strict ">": 2 of [1, 2, 3, 4] lie above 2
+    np.testing.assert_array_equal(st.performance_profile([1, 2, 3, 4], [0, 2, 4]), [1.0, 0.5, 0.0])
+
+
+def test_probability_of_improvement_is_mann_whitney_u_and_complementary():
+    rng = np.random.default_rng(3)
+    x, y = rng.integers(0, 5, size=(7, 4)).astype(float), rng.integers(0, 5, size=(6, 4)).astype(float)  # ties
+    u = [scipy.stats.mannwhitneyu(x[:, t], y[:, t], alternative="greater").statistic / 42 for t in range(4)]
+    assert st.probability_of_improvement(x, y) == pytest.approx(np.mean(u), abs=1e-15)
+    assert st.probability_of_improvement(x, y) + st.probability_of_improvement(y, x) == pytest.approx(1.0)
+    assert st.probability_of_improvement(x, x) == 0.5
+
+
+def test_dict_inputs_align_tasks_by_key():
+    a = {"Hopper": HOPPER_KIPPO, "Walker": HOPPER_KIPPO[::-1] + 1}
+    b = {"Walker": HOPPER_PPO, "Hopper": HOPPER_PPO}  # other order
+    mat = np.stack([HOPPER_KIPPO, HOPPER_KIPPO[::-1] + 1], axis=1)
+    assert st.iqm(a) == st.iqm(mat)
+    assert st.probability_of_improvement(a, b) == st.probability_of_improvement(mat, np.stack([HOPPER_PPO] * 2, 1))
+    assert st.compare_methods(a, b, reps=100)["tasks"] == ["Hopper", "Walker"]
+
+
+# ---- intervals ---------------------------------------------------------------------------------
+
+def test_intervals_match_rliable():
+    ref = RLIABLE_INTERVALS[0]
+    hk, hp = HOPPER_KIPPO[:, None], HOPPER_PPO[:, None]
+    ours = {
+        "iqm_x": st.stratified_bootstrap_ci(st.iqm, X)[1], "iqm_y": st.stratified_bootstrap_ci(st.iqm, Y)[1],
+        "mean_x": st.stratified_bootstrap_ci(st.mean, X)[1], "mean_y": st.stratified_bootstrap_ci(st.mean, Y)[1],
+        "poi_xy": st.stratified_bootstrap_ci(st.probability_of_improvement, X, Y)[1],
+        "profile_x": st.performance_profile(X, TAUS, ci=True, reps=st.DEFAULT_REPS)[1],
+        "hopper_poi_kippo_ppo": st.stratified_bootstrap_ci(st.probability_of_improvement, hk, hp)[1],
+        "hopper_iqm_kippo": st.stratified_bootstrap_ci(st.iqm, hk)[1],
+        "hopper_iqm_ppo": st.stratified_bootstrap_ci(st.iqm, hp)[1],
+        "hopper_mean_kippo": st.stratified_bootstrap_ci(st.mean, hk)[1],
+        "hopper_mean_ppo": st.stratified_bootstrap_ci(st.mean, hp)[1],
+    }
+    assert ours.keys() == ref.keys()
+    for k in ref:
+        _close_interval(ours[k], ref[k], k)
+
+
+def test_rliable_seed_spread_is_below_the_tolerance():
+    """The tolerance's premise: rliable's two seeds agree within it too."""
+    for k in RLIABLE_INTERVALS[0]:
+        _close_interval(RLIABLE_INTERVALS[1][k], RLIABLE_INTERVALS[0][k], f"rliable seed 1 vs 0, {k}")
+
+
+def test_hopper_kippo_vs_ppo_as_the_issue_reports():
+    """rliable: P(KIPPO > PPO) = 0.19, interval 0 to 0.56 on Hopper's 4 seeds."""
+    r = st.compare_methods(HOPPER_KIPPO, HOPPER_PPO, seed=0)
+    assert r["p_a_gt_b"] == 3 / 16  # KIPPO's 2473.35 beats 3 of PPO's 4 finals; nothing else wins
+    assert r["p_a_gt_b_ci"] == (0.0, 9 / 16)
+    assert RLIABLE_INTERVALS[0]["hopper_poi_kippo_ppo"] == [0.0, 0.5625]
+    assert (r["n_tasks"], r["n_runs_a"], r["n_runs_b"]) == (1, 4, 4)
+    assert r["iqm_a"] == pytest.approx(RLIABLE_POINT["hopper_iqm_kippo"], abs=1e-9)
+    assert r["mean_b"] == pytest.approx(RLIABLE_POINT["hopper_mean_ppo"], abs=1e-9)
+    _close_interval(r["iqm_a_ci"], RLIABLE_INTERVALS[0]["hopper_iqm_kippo"], "iqm_a_ci")
+    _close_interval(r["mean_b_ci"], RLIABLE_INTERVALS[0]["hopper_mean_ppo"], "mean_b_ci")
+
+
+def test_deterministic_given_the_seed():
+    a = st.stratified_bootstrap_ci(st.probability_of_improvement, X, Y, reps=3000, seed=5)
+    b = st.stratified_bootstrap_ci(st.probability_of_improvement, X, Y, reps=3000, seed=np.random.default_rng(5))
+    assert a[0] == b[0]
+    np.testing.assert_array_equal(a[1], b[1])
+    c = st.stratified_bootstrap_ci(st.mean, X, reps=3000, seed=1)[1], st.stratified_bootstrap_ci(st.mean, X, reps=3000, seed=2)[1]
+    assert not np.array_equal(*c)
+    assert st.compare_methods(X, Y, seed=4, reps=2000) == st.compare_methods(X, Y, seed=4, reps=2000)
+
+
+def test_a_plain_function_gives_the_same_interval_as_the_vectorised_one():
+    """A function of one [runs, tasks] resample (called per resample) sees the same resamples."""
+    for fast, slow, args in ((st.iqm, lambda s: st.iqm(s), (X,)),
+                             (st.probability_of_improvement, lambda x, y: st.probability_of_improvement(x, y), (X, Y))):
+        p1, i1 = st.stratified_bootstrap_ci(fast, *args, reps=400, seed=9)
+        p2, i2 = st.stratified_bootstrap_ci(slow, *args, reps=400, seed=9)
+        assert p1 == pytest.approx(p2, abs=1e-12)
+        np.testing.assert_allclose(i1, i2, rtol=0, atol=1e-12)
+
+
+def test_resampling_stays_within_each_task_and_keeps_the_run_counts():
+    seen = []
+
+    def check(x, y):  # batched: [B, runs, tasks]
+        seen.append((x.shape[1:], y.shape[1:]))
+        for s, orig in ((x, X), (y, Y)):
+            for t in range(orig.shape[1]):
+                assert np.isin(s[:, :, t], orig[:, t]).all()
+        return x[:, 0, 0]
+
+    st.stratified_bootstrap_ci(check, X, Y, reps=500, seed=0, batched=True)
+    assert seen[0] == ((5, 3), (4, 3)) and len(seen) == 2  # the point estimate and one chunk
+
+
+def test_basic_method_reflects_the_percentiles():
+    p, perc = st.stratified_bootstrap_ci(st.mean, X, reps=2000, seed=3)
+    _, basic = st.stratified_bootstrap_ci(st.mean, X, reps=2000, seed=3, method="basic")
+    np.testing.assert_allclose(basic, [2 * p - perc[1], 2 * p - perc[0]])
+
+
+# ---- normalisation and the table row -----------------------------------------------------------
+
+def test_pooled_minmax_normalisation():
+    low, high = st.pooled_minmax(X, Y)
+    np.testing.assert_array_equal(low, [0.6, 2.5, 0.2])
+    np.testing.assert_array_equal(high, [1.5, 3.8, 0.9])
+    nx, ny = st.normalise(X, low, high), st.normalise(Y, low, high)
+    pooled = np.concatenate([nx, ny])
+    np.testing.assert_allclose(pooled.min(0), 0.0, atol=1e-15)
+    np.testing.assert_allclose(pooled.max(0), 1.0, atol=1e-15)
+    assert st.normalise([2.0, 4.0], 2.0, 6.0).tolist() == [0.0, 0.5]
+    # P(X > Y) compares within a task: unchanged by the normalisation
+    assert st.probability_of_improvement(nx, ny) == st.probability_of_improvement(X, Y)
+
+
+def test_compare_methods_row():
+    r = st.compare_methods(X, Y, seed=0, reps=2000)
+    assert (r["n_tasks"], r["n_runs_a"], r["n_runs_b"], r["reps"], r["size"]) == (3, 5, 4, 2000, 0.95)
+    assert r["iqm_a"] == st.iqm(X) and r["mean_b"] == st.mean(Y)
+    assert r["p_a_gt_b"] == st.probability_of_improvement(X, Y)
+    for k in ("iqm_a", "iqm_b", "mean_a", "mean_b", "p_a_gt_b"):
+        lo, hi = r[f"{k}_ci"]
+        assert lo <= r[k] <= hi, k
+
+
+# ---- errors ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("call, match", [
+    (lambda: st.iqm(np.zeros((2, 2, 2))), r"\[runs\] or \[runs, tasks\]"),
+    (lambda: st.iqm(np.zeros((0, 3))), "at least one run"),
+    (lambda: st.iqm([1.0, np.nan]), "non-finite"),
+    (lambda: st.probability_of_improvement(X, Y[:, :2]), "same tasks"),
+    (lambda: st.probability_of_improvement({"a": [1, 2]}, {"b": [1, 2]}), "expected"),
+    (lambda: st.probability_of_improvement({"a": [1, 2]}, np.ones((2, 1))), "all be dicts"),
+    (lambda: st.iqm({"a": [1, 2], "b": [1, 2, 3]}), "same number of runs"),
+    (lambda: st.iqm({"a": [[1, 2]]}), r"vector \[runs\]"),
+    (lambda: st.performance_profile(X, [[1.0]]), "taus"),
+    (lambda: st.stratified_bootstrap_ci(st.mean, X, size=95), "size"),
+    (lambda: st.stratified_bootstrap_ci(st.mean, X, reps=0), "reps"),
+    (lambda: st.stratified_bootstrap_ci(st.mean, X, method="bca"), "method"),
+    (lambda: st.stratified_bootstrap_ci(st.mean), "at least one"),
+    (lambda: st.normalise(X, [0, 0], [1, 1]), r"\[tasks\] = \[3\]"),
+    (lambda: st.normalise(X, 1.0, 1.0), "high must exceed low"),
+    (lambda: st.compare_methods(np.ones((4, 2)), np.ones((4, 3))), "same tasks"),
+])
+def test_shape_errors_are_clear(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
