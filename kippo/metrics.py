@@ -27,6 +27,21 @@ class EWMA:
         return self.value
 
 
+def ewma_readings(returns, alpha: float = EWMA_ALPHA) -> dict[str, float]:
+    """The final EWMA of a run's episodic returns (in episode order) under both readings of thesis
+    Eq. 4.1, EWMA_t = alpha EWMA_{t-1} + (1 - alpha) G_t with alpha = 0.05:
+    "ours" puts 0.05 on each new return (what the trainer logs: an average over ~40 episodes);
+    "eq41_as_printed" puts 0.05 on the past, 0.95 on the new return (nearly the last return)."""
+    r = np.asarray(returns, dtype=np.float64)
+    if r.size == 0:
+        return {"ours": float("nan"), "eq41_as_printed": float("nan")}
+    ours, printed = EWMA(alpha), EWMA(1 - alpha)
+    for g in r:
+        ours.update(float(g))
+        printed.update(float(g))
+    return {"ours": ours.value, "eq41_as_printed": printed.value}
+
+
 def step_errors(x_hat: np.ndarray, x: np.ndarray, mask: Optional[np.ndarray] = None) -> np.ndarray:
     """e(k) = mean over valid windows of mean_features |x_hat_k - x_k|, for k = 1..H.
     x_hat, x [N, H, d]; mask [N, H] (1 = valid). NaN where no window is valid at k."""

@@ -106,3 +106,24 @@ def test_a_switch_changes_the_representation_on_hopper(tiny, tmp_path, switch):
     a, b = _weights(tmp_path / "default"), _weights(tmp_path / "switched")
     assert not all(torch.equal(a["koopman"][k], b["koopman"][k]) for k in a["koopman"])
     assert ckpt_mod.load(str(tmp_path / "switched"))["config"][name] == value
+
+
+def test_both_ewma_readings_by_hand_and_ours_is_what_the_trainer_logs(tiny, tmp_path):
+    """Eq. 4.1 with alpha = 0.05 read both ways on returns 10, 20, 40: ours (0.05 on the new
+    return) 10 -> 10.5 -> 11.975; as printed (0.05 on the past) 10 -> 19.5 -> 38.975."""
+    import pandas as pd
+
+    from kippo.experiments.runner import _read_run
+    from kippo.metrics import ewma_readings, read_metrics
+    got = ewma_readings([10.0, 20.0, 40.0])
+    assert got["ours"] == pytest.approx(11.975, abs=1e-12)
+    assert got["eq41_as_printed"] == pytest.approx(38.975, abs=1e-12)
+    assert np.isnan(ewma_readings([])["ours"])
+    run = tmp_path / "run"
+    train(tiny(run_dir=str(run), algo="ppo", total_timesteps=256))
+    ep = pd.read_csv(run / "episodes.csv")
+    assert len(ep) > 3
+    assert ewma_readings(ep["episodic_return"])["ours"] == pytest.approx(read_metrics(str(run))["ewma_return"].iloc[-1],
+                                                                       rel=1e-12)
+    r = _read_run(str(run), 1, "read")
+    assert r.final_ewma_eq41 == pytest.approx(ewma_readings(ep["episodic_return"])["eq41_as_printed"], rel=1e-12)

@@ -92,6 +92,7 @@ class SeedRun:
     wall_s: float
     status: str  # "trained" | "resumed" | "skipped" | "read"
     global_step: int = 0  # the step its numbers were read at
+    final_ewma_eq41: float = float("nan")  # thesis Eq. 4.1 as printed (kippo.metrics.ewma_readings)
 
 
 @dataclass
@@ -251,7 +252,21 @@ def _read_run(run_dir: str, seed: int, status: str, at_step: Optional[int] = Non
         raise ExperimentError(f"{run_dir!r}: metrics.csv has no rows" + (f" up to step {at_step}" if at_step else ""))
     last = m.iloc[-1]
     return SeedRun(seed=seed, run_dir=run_dir, final_ewma=_f(last["ewma_return"]), cte=_f(last["cte"]),
-                   wall_s=_f(last["time_s"]), status=status, global_step=int(last["global_step"]))
+                   wall_s=_f(last["time_s"]), status=status, global_step=int(last["global_step"]),
+                   final_ewma_eq41=_eq41(run_dir, int(last["global_step"])))
+
+
+def _eq41(run_dir: str, at_step: int) -> float:
+    """The final EWMA under Eq. 4.1 as printed, from the episodes up to at_step (NaN without
+    episodes.csv: runs written before it existed)."""
+    import pandas as pd
+
+    from kippo.metrics import ewma_readings
+    path = os.path.join(run_dir, "episodes.csv")
+    if not os.path.exists(path):
+        return float("nan")
+    ep = pd.read_csv(path)
+    return ewma_readings(ep.loc[ep.global_step <= at_step, "episodic_return"])["eq41_as_printed"]
 
 
 def _f(x) -> float:

@@ -17,7 +17,7 @@ from kippo.experiments.runner import BatchResult, pct_diff
 SUMMARY_FIELDS = ["env", "method", "setting", "algo", "latent_dim", "horizon", "hidden_layers", "hidden_size",
                   "w_rec", "w_pred_latent", "w_pred_state", "final_ewma_mean", "final_ewma_std", "cte_mean",
                   "cte_std", "pct_diff_mean", "pct_diff_std", "seeds", "steps", "wall_s"]
-RUN_FIELDS = ["env", "label", "algo", "seed", "final_ewma", "cte", "wall_s", "status", "run_dir"]
+RUN_FIELDS = ["env", "label", "algo", "seed", "final_ewma", "final_ewma_eq41", "cte", "wall_s", "status", "run_dir"]
 
 
 def summary_row(res: BatchResult, setting: str, baseline: Optional[BatchResult]) -> dict:
@@ -62,7 +62,7 @@ def run_rows(results: list[BatchResult]) -> list[dict]:
     for res in results:
         for r in res.runs:
             out.append({"env": res.env_id, "label": res.label, "algo": res.cfg.algo, "seed": r.seed,
-                        "final_ewma": r.final_ewma, "cte": r.cte, "wall_s": r.wall_s, "status": r.status,
+                        "final_ewma": r.final_ewma, "final_ewma_eq41": r.final_ewma_eq41, "cte": r.cte, "wall_s": r.wall_s, "status": r.status,
                         "run_dir": r.run_dir})
     return out
 
