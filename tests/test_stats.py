@@ -4,13 +4,15 @@ The RLIABLE_* literals are the printed output of tests/data/rliable_reference.py
 outside the repo; see its docstring). Point estimates must equal rliable's to 1e-12.
 
 Interval tolerance: the bootstrap distributions of these tiny fixtures are discrete (4-5 runs per
-task), so an endpoint is either on a plateau (same value for any seed) or moves between neighbouring
-atoms. Over 30 seeds, our 10,000-resample endpoints deviated from their mean by at most 4.1 % of
-the interval's width (iqm_y; 0 % for all Hopper intervals), and rliable's own two seeds at 50,000
-resamples differ by at most RLIABLE_SEED_SPREAD (below). So ours (seed 0, default 10,000 resamples)
-must lie within 6 % of rliable's interval width of rliable's seed-0 endpoint: looser than both
-Monte-Carlo variations, still far tighter than any error in the definitions would be (resampling
-all runs together instead of per task, or y with x, moves endpoints by 10-40 % of the width).
+task), so an endpoint either sits on a plateau (the same value for any seed) or moves between
+neighbouring atoms. rliable's own two seeds at 50,000 resamples differ in one endpoint only
+(mean_x's upper, 1.7733 vs 1.7667: 2.0 % of the interval's width); over 30 seeds, our endpoints at
+the default 10,000 resamples deviated from their mean by at most 4.1 % of the width (iqm_y; 0 % for
+every Hopper interval). So ours (seed 0, 10,000 resamples) must lie within 6 % of rliable's width of
+rliable's seed-0 endpoint (REL_TOL). A wrong definition shows beyond that where it matters here:
+resampling whole runs (rows) instead of within each task moves iqm_x, mean_x and P(X > Y) by 10-20 %
+of the width, ignoring the tasks altogether by over 100 %; the per-task resampling is also checked
+directly (test_resampling_stays_within_each_task_and_keeps_the_run_counts).
 """
 
 import numpy as np
@@ -36,9 +38,53 @@ HOPPER_PPO = np.array([2385.35, 2397.53, 2226.08, 2745.19])
 HOPPER_KIPPO = np.array([1852.17, 1903.22, 2473.35, 1995.71])
 
 # ---- printed by tests/data/rliable_reference.py (rliable 1.2.0, arch 7.2.0, numpy 2.2.6) ---------
-RLIABLE_POINT = {}
+RLIABLE_POINT = {
+    'iqm_x': 1.3888888888888888,
+    'iqm_y': 1.1666666666666667,
+    'mean_x': 1.6066666666666667,
+    'mean_y': 1.425,
+    'poi_xy': 0.6666666666666666,
+    'poi_yx': 0.3333333333333333,
+    'poi_xx': 0.5,
+    'profile_x': [0.8666666666666667, 0.5333333333333333, 0.2, 0.13333333333333333],
+    'profile_y': [0.75, 0.4166666666666667, 0.16666666666666666, 0.0],
+    'hopper_poi_kippo_ppo': 0.1875,
+    'hopper_iqm_kippo': 1949.4650000000001,
+    'hopper_iqm_ppo': 2391.44,
+    'hopper_mean_kippo': 2056.1125,
+    'hopper_mean_ppo': 2438.5375,
+}
 RLIABLE_INTERVALS_REPS = 50_000
-RLIABLE_INTERVALS = {}
+RLIABLE_INTERVALS = {  # {seed: {name: [lower, upper]}}, profile_x: [[lower per tau], [upper per tau]]
+    0: {
+        'iqm_x': [1.2444444444444445, 1.5666666666666667],
+        'iqm_y': [0.9833333333333334, 1.3666666666666665],
+        'mean_x': [1.4466666666666665, 1.7733333333333332],
+        'mean_y': [1.3, 1.55],
+        'poi_xy': [0.43333333333333335, 0.875],
+        'profile_x': [[0.7333333333333333, 0.4, 0.06666666666666667, 0.0],
+                      [1.0, 0.6666666666666666, 0.3333333333333333, 0.26666666666666666]],
+        'hopper_poi_kippo_ppo': [0.0, 0.5625],
+        'hopper_iqm_kippo': [1852.17, 2473.35],
+        'hopper_iqm_ppo': [2226.08, 2745.19],
+        'hopper_mean_kippo': [1877.6950000000002, 2330.8175],
+        'hopper_mean_ppo': [2268.9425, 2655.23],
+    },
+    1: {
+        'iqm_x': [1.2444444444444445, 1.5666666666666667],
+        'iqm_y': [0.9833333333333334, 1.3666666666666665],
+        'mean_x': [1.4466666666666665, 1.7666666666666668],
+        'mean_y': [1.3, 1.55],
+        'poi_xy': [0.43333333333333335, 0.875],
+        'profile_x': [[0.7333333333333333, 0.4, 0.06666666666666667, 0.0],
+                      [1.0, 0.6666666666666666, 0.3333333333333333, 0.26666666666666666]],
+        'hopper_poi_kippo_ppo': [0.0, 0.5625],
+        'hopper_iqm_kippo': [1852.17, 2473.35],
+        'hopper_iqm_ppo': [2226.08, 2745.19],
+        'hopper_mean_kippo': [1877.6950000000002, 2330.8175],
+        'hopper_mean_ppo': [2268.9425, 2655.23],
+    },
+}
 
 REL_TOL = 0.06  # of rliable's interval width, see the module docstring
 
@@ -147,8 +193,9 @@ def test_deterministic_given_the_seed():
     b = st.stratified_bootstrap_ci(st.probability_of_improvement, X, Y, reps=3000, seed=np.random.default_rng(5))
     assert a[0] == b[0]
     np.testing.assert_array_equal(a[1], b[1])
-    c = st.stratified_bootstrap_ci(st.mean, X, reps=3000, seed=1)[1], st.stratified_bootstrap_ci(st.mean, X, reps=3000, seed=2)[1]
-    assert not np.array_equal(*c)
+    c1 = st.stratified_bootstrap_ci(st.mean, X, reps=3000, seed=1)[1]
+    c2 = st.stratified_bootstrap_ci(st.mean, X, reps=3000, seed=2)[1]
+    assert not np.array_equal(c1, c2)
     assert st.compare_methods(X, Y, seed=4, reps=2000) == st.compare_methods(X, Y, seed=4, reps=2000)
 
 

@@ -20,7 +20,7 @@ order). Two methods may have different numbers of runs but need the same tasks.
 Randomness is a numpy Generator (`seed`: an int, a Generator or None), so intervals are
 deterministic given a seed. The default is 10,000 resamples (rliable uses 50,000 for intervals):
 the Monte-Carlo error of a 95 % percentile endpoint is then about sqrt(5) times rliable's, well
-below the width of any interval over 4-10 seeds, and compare_methods stays in the milliseconds.
+below the width of any interval over 4-10 seeds, and compare_methods takes tens of milliseconds.
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ Seed = Union[int, np.random.Generator, None]
 
 DEFAULT_REPS = 10_000
 """bootstrap resamples (rliable: 50,000 for intervals, 2,000 for performance profiles)"""
-_CHUNK_ELEMENTS = 1 << 22
-"""elements of the largest temporary of one chunk of resamples (bounds memory, ~32 MB of float64)"""
+_CHUNK_ELEMENTS = 1 << 21
+"""elements of one chunk of resamples (bounds memory: a few temporaries of ~16 MB of float64)"""
 
 
 # ---- inputs ------------------------------------------------------------------------------------
@@ -116,12 +116,14 @@ def _mean_b(s: np.ndarray) -> np.ndarray:
 
 
 def _poi_b(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    # x [B, n, tasks], y [B, m, tasks] -> [B]. All n x m pairs per task: a win counts 1, a tie 1/2;
-    # their sum is the Mann-Whitney U of x, so this is U / (n m), averaged over tasks.
-    xa, yb = x[:, :, None, :], y[:, None, :, :]                  # [B, n, 1, T], [B, 1, m, T]
-    wins = (xa > yb) + 0.5 * (xa == yb)                           # [B, n, m, T]
-    per_task = wins.sum(axis=(1, 2)) / (x.shape[1] * y.shape[1])  # [B, T]
-    return per_task.mean(axis=1)
+    # x [B, n, tasks], y [B, m, tasks] -> [B]. Per task, the Mann-Whitney U of x: over all n x m
+    # pairs, a win counts 1 and a tie 1/2. From the rank sum of x in the pooled sample (average ranks
+    # for ties, as scipy.stats.mannwhitneyu), U = R_x - n (n + 1) / 2: O((n + m) log(n + m)) per
+    # task instead of the n m comparisons, and exact (half-integers). P = U / (n m), mean over tasks.
+    n, m = x.shape[1], y.shape[1]
+    ranks = scipy.stats.rankdata(np.concatenate([x, y], axis=1), method="average", axis=1)  # [B, n+m, T]
+    u = ranks[:, :n].sum(axis=1) - n * (n + 1) / 2                                           # [B, T]
+    return (u / (n * m)).mean(axis=1)
 
 
 def _profile_b(s: np.ndarray, taus: np.ndarray) -> np.ndarray:
@@ -156,12 +158,12 @@ def probability_of_improvement(x: Scores, y: Scores) -> float:
     return float(_poi_b(xs[None], ys[None])[0])
 
 
-def performance_profile(scores: Scores, taus: ArrayLike, *, ci: bool = False, reps: int = 2_000,
+def performance_profile(scores: Scores, taus: ArrayLike, *, ci: bool = False, reps: int = DEFAULT_REPS,
                         size: float = 0.95, seed: Seed = 0):
     """Run-score distribution, rliable's create_performance_profile (use_score_distribution=True):
     for each tau, the fraction of all runs x tasks with score > tau (strict). taus [k] -> profile [k].
-    With ci=True, returns (profile [k], interval [2, k]) from the stratified bootstrap (rliable's
-    default for profiles: 2,000 resamples)."""
+    With ci=True, returns (profile [k], interval [2, k]) from the stratified bootstrap (10,000
+    resamples by default; rliable's default for profiles is 2,000, for speed only)."""
     s, _ = _matrix(scores)
     t = np.asarray(taus, dtype=float)
     if t.ndim != 1 or t.size == 0:
@@ -193,6 +195,8 @@ def stratified_bootstrap_ci(func: Callable, *scores: Scores, reps: int = DEFAULT
     matrices returning a scalar or a vector (called once per resample: slower), or, with
     batched=True, a function of stacks [B, runs, tasks] returning [B] or [B, k].
     Returns (point: float or array [k], interval: array [2] or [2, k], row 0 lower, row 1 upper).
+    The same seed, scores and reps give the same interval (the resamples are drawn in chunks whose
+    size depends only on the shapes).
     """
     if not scores:
         raise ValueError("give at least one score matrix")
@@ -200,6 +204,7 @@ def stratified_bootstrap_ci(func: Callable, *scores: Scores, reps: int = DEFAULT
         raise ValueError(f"size must be strictly between 0 and 1, got {size}")
     if int(reps) != reps or reps < 1:
         raise ValueError(f"reps must be a positive integer, got {reps}")
+    reps = int(reps)
     if method not in ("percentile", "basic"):
         raise ValueError(f"method must be 'percentile' or 'basic', got {method!r}")
     mats, _ = _matrices(*scores, names=("x", "y") if len(scores) == 2 else None)
@@ -210,12 +215,12 @@ def stratified_bootstrap_ci(func: Callable, *scores: Scores, reps: int = DEFAULT
 
     rng = np.random.default_rng(seed)
     n_tasks = mats[0].shape[1]
-    per_rep = int(np.prod([m.shape[0] for m in mats])) * n_tasks  # largest temporary per resample
-    chunk = max(1, min(int(reps), _CHUNK_ELEMENTS // per_rep))
+    per_rep = sum(m.shape[0] for m in mats) * n_tasks  # elements of one resample of all matrices
+    chunk = max(1, min(reps, _CHUNK_ELEMENTS // per_rep))
     cols = np.arange(n_tasks)
     stats = []
-    for start in range(0, int(reps), chunk):
-        b = min(chunk, int(reps) - start)
+    for start in range(0, reps, chunk):
+        b = min(chunk, reps - start)
         # m [runs, tasks] -> [b, runs, tasks]: entry (r, i, t) is run idx[r, i, t] of task t
         res = [m[rng.integers(0, m.shape[0], size=(b, m.shape[0], n_tasks)), cols] for m in mats]
         if fast is not None:
