@@ -579,14 +579,15 @@ display(Image(cmp["png"]))"""),
     ("md", """## Per seed: how sure is the difference?
 
 Four seeds is what the thesis (and CleanRL's benchmarks) use, and four seeds carry little
-evidence: a mean difference can come from one lucky seed. The dots below are the seeds; Welch's
-t-test (unequal variances) and a bootstrap interval of the difference of the means say how far
-the difference stands above the seed-to-seed spread. Read them as a sanity check, not a verdict:
-with 2-4 seeds per method they are rough, and final EWMAs near a return ceiling (1000 on
-InvertedPendulum) are not normally distributed."""),
+evidence: a mean difference can come from one lucky seed. The dots below are the seeds. The
+numbers are rliable's (Agarwal et al. 2021), as `kippo.experiments.stats` computes them and as
+`docs/results/` reports them: the interquartile mean (IQM) of each method and the probability of
+improvement P(KIPPO > PPO) (the chance that a random KIPPO seed ends above a random PPO seed; 0.5
+is no difference), each with a stratified-bootstrap 95 % interval. An interval that holds 0.5
+says these seeds cannot tell the methods apart."""),
     ("code", """import matplotlib.pyplot as plt
 import numpy as np
-from scipy import stats
+from kippo.experiments.stats import compare_methods
 
 per_seed = {r.label.split()[-1].upper(): np.array([run.final_ewma for run in r.runs]) for r in cmp["results"]}
 fig, ax = plt.subplots(figsize=(4.5, 3.2))
@@ -600,17 +601,10 @@ ax.set_title(f"{ENV}: one dot per seed, line = mean")
 ax.grid(alpha=0.3)
 plt.show()
 
-ppo, kippo = per_seed["PPO"], per_seed["KIPPO"]
-rng = np.random.default_rng(0)
-boot = [rng.choice(kippo, len(kippo)).mean() - rng.choice(ppo, len(ppo)).mean() for _ in range(5000)]
-lo, hi = np.percentile(boot, [2.5, 97.5])
-print(f"KIPPO - PPO: {kippo.mean() - ppo.mean():+.2f} (bootstrap 95% interval {lo:+.2f} .. {hi:+.2f}, "
-      f"{len(kippo)} + {len(ppo)} seeds)")
-if len(kippo) > 1 and len(ppo) > 1 and (kippo.std() > 0 or ppo.std() > 0):
-    t = stats.ttest_ind(kippo, ppo, equal_var=False)
-    print(f"Welch's t-test: t = {t.statistic:.2f}, p = {t.pvalue:.3f}")
-else:
-    print("Welch's t-test: needs at least 2 seeds per method and some spread")"""),
+st = compare_methods(per_seed["KIPPO"], per_seed["PPO"], seed=0)
+ci = lambda k: f"[{st[k + '_ci'][0]:.2f}, {st[k + '_ci'][1]:.2f}]"
+print(f"IQM: KIPPO {st['iqm_a']:.2f} {ci('iqm_a')}, PPO {st['iqm_b']:.2f} {ci('iqm_b')}")
+print(f"P(KIPPO > PPO) = {st['p_a_gt_b']:.3f} {ci('p_a_gt_b')} over {st['n_runs_a']} + {st['n_runs_b']} seeds")"""),
     ("md", """## Ablate the representation's losses
 
 `ablate` trains the baseline and the three loss subsets of Table 4.7. A loss is switched off by

@@ -130,10 +130,21 @@ def test_compare_and_ablate_notebook_runs(tmp_path):
         "KIPPO_NB_ABLATE_OUT": str(abl_out)})
     print(f"04_compare_and_ablate.ipynb: {time.perf_counter() - t0:.1f} s")
     text = outputs_text(nb)
-    assert "KIPPO - PPO:" in text and "Welch's t-test" in text
+    # the notebook's statistics are kippo.experiments.stats' on the seeds compare wrote
+    import re
+
+    import numpy as np
+    import pandas as pd
+
+    from kippo.experiments.stats import compare_methods
+    m = re.search(r"P\(KIPPO > PPO\) = ([\d.]+) \[([\d.]+), ([\d.]+)\] over 2 \+ 2 seeds", text)
+    assert m and "IQM: KIPPO" in text, text[-2000:]
+    runs = pd.read_csv(cmp_out / "compare_runs.csv")
+    st = compare_methods(*(runs.loc[runs.algo == a, "final_ewma"].to_numpy() for a in ("kippo", "ppo")), seed=0)
+    assert float(m.group(1)) == round(st["p_a_gt_b"], 3)
+    assert np.allclose([float(m.group(2)), float(m.group(3))], np.round(st["p_a_gt_b_ci"], 2))
     for f in ("compare.csv", "compare.md", "compare_runs.csv", "curves.png"):
         assert (cmp_out / f).exists(), f
-    import pandas as pd
     abl = pd.read_csv(abl_out / "ablate.csv")
     assert list(abl["setting"]) == ["baseline", "L_rec", "L_rec + L_pred-ls", "L_rec + L_pred-ls + L_pred-ss"]
     assert list(pd.read_csv(cmp_out / "compare.csv")["method"]) == ["PPO", "KIPPO"]

@@ -1,6 +1,8 @@
 """Rebuild the six-row summary (thesis Table 4.3 vs this repo) from docs/results/<env>/compare_runs.csv
 and published_results.csv, into docs/results/README.md and the top-level README.md (between the
-`summary: begin/end` markers). Run after an environment's reproduction lands:
+`summary: begin/end` markers), and the statistics over every seed we have (seeds 1-4 of
+compare_runs.csv plus the fresh seeds of fresh_seeds/compare_runs.csv, where they landed) into
+docs/results/README.md (`stats: begin/end`). Run after an environment's runs land:
 
     uv run python docs/results/make_summary.py
 """
@@ -49,8 +51,8 @@ def pct(a: float, b: float) -> str:
 def table() -> str:
     th = thesis()
     rows = ["| environment | PPO (ours) | KIPPO (ours) | Δ mean / Δ std (ours) | CTE (ours) | PPO (thesis) | "
-            "KIPPO (thesis) | Δ mean / Δ std (thesis) | CTE (thesis) | agrees |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+            "KIPPO (thesis) | Δ mean / Δ std (thesis) | CTE (thesis) | agrees | P(KIPPO > PPO) [95 % CI], our seeds |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---|"]
     for env in ENVS:
         tp, tk = th[(THESIS_ID.get(env, env), "PPO")], th[(THESIS_ID.get(env, env), "KIPPO")]
         tpm, tps, tkm, tks = (float(tp["final_ewma_mean"]), float(tp["final_ewma_std"]),
@@ -59,7 +61,7 @@ def table() -> str:
                         f"{float(tk['cte_mean']):.3g}")
         o = ours(env)
         if o is None:
-            rows.append(f"| {env} | not yet reproduced | | | | {thesis_cells} | |")
+            rows.append(f"| {env} | not yet reproduced | | | | {thesis_cells} | | |")
             continue
         per, cte = o
         p, k = per["ppo"], per["kippo"]
@@ -68,7 +70,84 @@ def table() -> str:
                    "higher, not steadier" if higher else "steadier, not higher" if steadier else "no")
         rows.append(f"| {env} | {p.mean():.1f} ± {p.std():.1f} | {k.mean():.1f} ± {k.std():.1f} | "
                     f"{pct(k.mean(), p.mean())} / {pct(k.std(), p.std())} | {cte.mean():.3g} | {thesis_cells} | "
-                    f"{verdict} |")
+                    f"{verdict} | {poi_cell(env)} |")
+    return "\n".join(rows)
+
+
+def poi_cell(env: str) -> str:
+    """P(KIPPO > PPO) with its stratified-bootstrap interval over every seed both methods have."""
+    from kippo.experiments.stats import compare_methods
+
+    per = all_seeds(env)
+    seeds = sorted(set(per.get("ppo", {})) & set(per.get("kippo", {})))
+    p = np.array([float(per["ppo"][s]["final_ewma"]) for s in seeds])
+    k = np.array([float(per["kippo"][s]["final_ewma"]) for s in seeds])
+    st = compare_methods(k, p, seed=0)
+    return f"{_ci(st['p_a_gt_b'], st['p_a_gt_b_ci'], '.2f')}, {len(seeds)} seeds"
+
+
+def all_seeds(env: str) -> dict[str, dict[int, dict]]:
+    """algo -> seed -> its compare_runs.csv row, over seeds 1-4 and the fresh seeds."""
+    out: dict[str, dict[int, dict]] = {}
+    for path in (os.path.join(HERE, env, "compare_runs.csv"), os.path.join(HERE, env, "fresh_seeds", "compare_runs.csv")):
+        if os.path.exists(path):
+            with open(path) as f:
+                for r in csv.DictReader(f):
+                    out.setdefault(r["algo"], {})[int(r["seed"])] = r
+    return out
+
+
+def _ci(point: float, ci, fmt: str = ".1f") -> str:
+    return f"{point:{fmt}} [{ci[0]:{fmt}}, {ci[1]:{fmt}}]"
+
+
+def seeds_text(seeds: list[int]) -> str:
+    seeds = sorted(seeds)
+    runs, start = [], seeds[0]
+    for a, b in zip(seeds, seeds[1:] + [None]):
+        if b != a + 1:
+            runs.append(f"{start}" if start == a else f"{start}-{a}")
+            start = b
+    return ", ".join(runs)
+
+
+def stats_table() -> str:
+    """Per environment, rliable's statistics over every seed both methods have; then the six
+    environments together, on the seeds all of them share, each env's scores min-max normalised
+    over the pooled runs of both methods (kippo.experiments.stats.pooled_minmax)."""
+    from kippo.experiments.stats import compare_methods, normalise, pooled_minmax
+
+    rows = ["| environment | seeds | PPO mean ± std | KIPPO mean ± std | PPO IQM [95 % CI] | KIPPO IQM [95 % CI] | "
+            "P(KIPPO > PPO) [95 % CI] | Eq. 4.1 as printed: PPO / KIPPO |",
+            "|---|---|---:|---:|---:|---:|---:|---:|"]
+    shared: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    common = None
+    for env in ENVS:
+        per = all_seeds(env)
+        seeds = sorted(set(per.get("ppo", {})) & set(per.get("kippo", {})))
+        if len(seeds) < 2:
+            continue
+        p = np.array([float(per["ppo"][s]["final_ewma"]) for s in seeds])
+        k = np.array([float(per["kippo"][s]["final_ewma"]) for s in seeds])
+        st = compare_methods(k, p, seed=0)
+        eq = {a: [float(per[a][s].get("final_ewma_eq41") or "nan") for s in seeds] for a in ("ppo", "kippo")}
+        have = [i for i, s in enumerate(seeds) if np.isfinite(eq["ppo"][i]) and np.isfinite(eq["kippo"][i])]
+        eq_cell = (f"{np.mean([eq['ppo'][i] for i in have]):.1f} / {np.mean([eq['kippo'][i] for i in have]):.1f} "
+                   f"(seeds {seeds_text([seeds[i] for i in have])})" if have else "(episodes not kept)")
+        rows.append(f"| {env} | {seeds_text(seeds)} ({len(seeds)}) | {p.mean():.1f} ± {p.std():.1f} | "
+                    f"{k.mean():.1f} ± {k.std():.1f} | {_ci(st['iqm_b'], st['iqm_b_ci'])} | "
+                    f"{_ci(st['iqm_a'], st['iqm_a_ci'])} | {_ci(st['p_a_gt_b'], st['p_a_gt_b_ci'], '.2f')} | {eq_cell} |")
+        shared[env] = ({s: v for s, v in zip(seeds, p)}, {s: v for s, v in zip(seeds, k)})
+        common = set(seeds) if common is None else common & set(seeds)
+    if len(shared) == len(ENVS) and common and len(common) >= 2:
+        cs = sorted(common)
+        p = np.array([[shared[e][0][s] for e in ENVS] for s in cs])  # [runs, envs]
+        k = np.array([[shared[e][1][s] for e in ENVS] for s in cs])
+        low, high = pooled_minmax(p, k)
+        st = compare_methods(normalise(k, low, high), normalise(p, low, high), seed=0)
+        rows.append(f"| **all six** (min-max normalised per env) | {seeds_text(cs)} ({len(cs)} x 6) | "
+                    f"{st['mean_b']:.2f} (normalised mean) | {st['mean_a']:.2f} (normalised mean) | {_ci(st['iqm_b'], st['iqm_b_ci'], '.2f')} | "
+                    f"{_ci(st['iqm_a'], st['iqm_a_ci'], '.2f')} | {_ci(st['p_a_gt_b'], st['p_a_gt_b_ci'], '.2f')} | |")
     return "\n".join(rows)
 
 
@@ -79,3 +158,6 @@ if __name__ == "__main__":
     for p in (os.path.join(HERE, "README.md"), os.path.join(ROOT, "README.md")):
         write_section(p, "summary", body)
     print(body)
+    stats = stats_table()
+    write_section(os.path.join(HERE, "README.md"), "stats", stats)
+    print(stats)
