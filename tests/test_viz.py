@@ -544,7 +544,7 @@ def test_follow_a_live_training_in_browser(browser, tmp_path):
         _wait(lambda: shown() > first, 90, "the page to show a newer checkpoint")
         assert v.reloads >= 1 and set(v.server.get_clients()) == clients, "the browser was reconnected"
         with v.timeline._lock:  # the follower may reload meanwhile: read the place and the length together
-        assert (v.timeline.episode, v.timeline.frame) == (place[0], min(place[1], v.timeline.length - 1))
+            assert (v.timeline.episode, v.timeline.frame) == (place[0], min(place[1], v.timeline.length - 1))
 
         assert train.wait(timeout=180) == 0, train.stdout.read()
         _wait(lambda: shown() == LIVE_ITERS, 60, "the page to show the last checkpoint")
