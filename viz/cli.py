@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from typing import Annotated, Optional
@@ -133,5 +134,19 @@ def view(argv: list[str]) -> int:
     return 0
 
 
-view_main = view  # the `kippo.commands` entry point (pyproject.toml: view = "viz.cli:view_main")
+def view_main(argv: list[str]) -> int:
+    """`kippo view` as a command (the `kippo.commands` entry point, pyproject.toml: view =
+    "viz.cli:view_main"): view(), then the end of the process. When Ctrl-C stops the viewer a
+    panel may still be computing in native code (a baseline fit in torch releases the GIL), and
+    Python's teardown under a running native thread aborts the process ("terminate called
+    without an active exception", status -6). So, with such a thread still alive after the
+    viewer stopped, the command flushes its output and ends at once (os._exit): nothing is left
+    to save. In-process callers (notebooks, tests) call view() and keep their interpreter."""
+    code = view(argv)
+    if any(t.is_alive() and t.name.startswith("kippo-view") for t in threading.enumerate()):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
+
 COMMANDS = {"view": view}
