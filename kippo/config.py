@@ -163,6 +163,9 @@ class TrainConfig:
     terminal_target: Literal["kept", "masked"] = "kept"
     """kept (default): the transition into a terminal state is a prediction target; masked: it is
     dropped, as Algorithm 1 line 14's mask, the cumulative product of the done flags d_{t+1}.."""
+    grad: Literal["manual", "autograd"] = "manual"
+    """how the losses' gradients are computed: manual (default: hand-written, kippo.losses) or
+    autograd (torch.autograd through the same forward: the reference, ~2x slower on CPU)"""
 
     # derived by resolve() from the above: in config.json, not command-line options
     batch_size: Annotated[int, tyro.conf.Suppress] = 0
@@ -210,10 +213,12 @@ class TrainConfig:
         return cls(**d)
 
 
-# the thesis-reading switches: each field's choices, read from its Literal (our default first)
-SWITCHES: dict[str, tuple[str, ...]] = {
-    name: typing.get_args(typing.get_type_hints(TrainConfig)[name])
-    for name in ("km_actions", "grad_clip", "terminal_target")}
+# every field typed as a Literal: its choices (validate checks them for Python callers; tyro for the CLI)
+CHOICES: dict[str, tuple[str, ...]] = {
+    name: typing.get_args(hint) for name, hint in typing.get_type_hints(TrainConfig).items()
+    if typing.get_origin(hint) is Literal}
+# the thesis-reading switches (docs/results/README.md), our default first
+SWITCHES = {name: CHOICES[name] for name in ("km_actions", "grad_clip", "terminal_target")}
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -224,8 +229,7 @@ def validate(cfg: TrainConfig) -> None:
 
     if cfg.algo not in ALGOS:
         bad("algo", cfg.algo, f"choose one of {', '.join(ALGOS)}")
-    for name in ("km_actions", "grad_clip", "terminal_target"):  # tyro checks the CLI; Python callers too
-        choices = SWITCHES[name]
+    for name, choices in CHOICES.items():  # tyro checks the CLI; Python callers too
         if getattr(cfg, name) not in choices:
             bad(name, getattr(cfg, name), f"choose one of {', '.join(choices)}")
     if not isinstance(cfg.env_id, str) or not cfg.env_id:

@@ -9,6 +9,7 @@ from typing import Optional
 import torch
 
 from kippo.networks import ActorCritic, KoopmanModel
+from kippo.terms import TERMS  # noqa: F401 - the terms koopman_forward computes, named once
 
 
 @dataclass
@@ -24,115 +25,7 @@ class PPOTerms:
         return self.pg_loss - ent_coef * self.entropy + vf_coef * self.v_loss
 
 
-def ppo_loss(ac: ActorCritic, x: torch.Tensor, actions: torch.Tensor, old_logprob: torch.Tensor,
-             advantages: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor, *, clip_coef: float,
-             norm_adv: bool = True, clip_vloss: bool = True, rpo_noise: Optional[torch.Tensor] = None) -> PPOTerms:
-    """CleanRL ppo_continuous_action.py's minibatch loss for S trials.
-
-    x [S, M, in]; actions [S, M, A]; old_logprob, advantages, returns, old_values [S, M].
-    rpo_noise [S, M, A] (RPO): U(-alpha, alpha) added to the action mean, in the update only.
-    """
-    mean, logstd = ac.dist_params(x)
-    if rpo_noise is not None:
-        mean = mean + rpo_noise
-    newlogprob = ac.log_prob(actions, mean, logstd)
-    entropy = ac.entropy(logstd)
-    newvalue = ac.get_value(x)
-    logratio = newlogprob - old_logprob
-    ratio = logratio.exp()
-    with torch.no_grad():
-        old_approx_kl = (-logratio).mean(1)
-        approx_kl = ((ratio - 1) - logratio).mean(1)
-        clipfrac = ((ratio - 1.0).abs() > clip_coef).float().mean(1)
-    if norm_adv:  # per trial, per minibatch (unbiased std, as torch.std)
-        advantages = (advantages - advantages.mean(1, keepdim=True)) / (advantages.std(1, keepdim=True) + 1e-8)
-    pg_loss1 = -advantages * ratio
-    pg_loss2 = -advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)
-    pg_loss = torch.max(pg_loss1, pg_loss2).mean(1)
-    if clip_vloss:
-        v_loss_unclipped = (newvalue - returns) ** 2
-        v_clipped = old_values + torch.clamp(newvalue - old_values, -clip_coef, clip_coef)
-        v_loss_clipped = (v_clipped - returns) ** 2
-        v_loss = 0.5 * torch.max(v_loss_unclipped, v_loss_clipped).mean(1)
-    else:
-        v_loss = 0.5 * ((newvalue - returns) ** 2).mean(1)
-    return PPOTerms(pg_loss, v_loss, entropy.mean(1), old_approx_kl, approx_kl, clipfrac)
-
-
-@dataclass
-class KoopmanTerms:
-    rec: torch.Tensor  # [S]
-    pred_latent: torch.Tensor  # [S]
-    pred_state: torch.Tensor  # [S]
-    y0: torch.Tensor  # [S, M, L]: phi_x(x_t) of the window starts (for the policy, detached there)
-
-    def total(self, w_rec: float, w_pred_latent: float, w_pred_state: float) -> torch.Tensor:
-        return w_rec * self.rec + w_pred_latent * self.pred_latent + w_pred_state * self.pred_state
-
-
-def koopman_losses(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor,
-                   need_latent: bool = True, need_state: bool = True) -> KoopmanTerms:
-    """Thesis Eq. 3.3-3.6 for windows states [S, M, H+1, d], acts [S, M, H, A], mask [S, M, H].
-
-    L_rec = mean over batch and features of (phi_x^-1(phi_x(x_t)) - x_t)^2
-    L_pred-ls = mean over batch of (1/H) sum_h m_h * mean_features (y_hat_h - phi_x(x_{t+h}))^2
-    L_pred-ss = mean over batch of (1/H) sum_h m_h * mean_features (phi_x^-1(y_hat_h) - x_{t+h})^2
-    Masked terms count as zero and the batch mean divides by |B| (Algorithm 3, lines 11-16).
-    """
-    S, M, H1, d = states.shape
-    H = H1 - 1
-    zero = states.new_zeros(S)
-    if need_latent:  # the targets phi_x(x_{t+h}) need the encoder on every window state
-        y_all = model.encode(states.reshape(S, M * H1, d)).reshape(S, M, H1, -1)
-        y0 = y_all[:, :, 0]
-    else:
-        y_all = None
-        y0 = model.encode(states[:, :, 0])
-    if not (need_latent or need_state):
-        rec = ((model.decode(y0) - states[:, :, 0]) ** 2).mean((1, 2))
-        return KoopmanTerms(rec, zero, zero, y0)
-    y_hat = model.predict_latent(y0, acts)  # [S, M, H, L]
-    pred_latent = zero
-    if need_latent:
-        err = ((y_hat - y_all[:, :, 1:]) ** 2).mean(-1)  # [S, M, H]
-        pred_latent = (err * mask).sum(-1).div(H).mean(1)
-    if need_state:  # one decoder pass for the reconstruction and the H predictions
-        L = y0.shape[-1]
-        x_dec = model.decode(torch.cat([y0.unsqueeze(2), y_hat], 2).reshape(S, M * H1, L)).reshape(S, M, H1, d)
-        rec = ((x_dec[:, :, 0] - states[:, :, 0]) ** 2).mean((1, 2))
-        err = ((x_dec[:, :, 1:] - states[:, :, 1:]) ** 2).mean(-1)
-        pred_state = (err * mask).sum(-1).div(H).mean(1)
-    else:
-        rec = ((model.decode(y0) - states[:, :, 0]) ** 2).mean((1, 2))
-        pred_state = zero
-    return KoopmanTerms(rec, pred_latent, pred_state, y0)
-
-
-def clip_grad_norm_per_trial_(params: list[torch.Tensor], max_norm: float) -> torch.Tensor:
-    """torch.nn.utils.clip_grad_norm_ applied to each trial's slice separately.
-    Every param is [S, ...]. Returns the per-trial total norms [S] (before clipping)."""
-    grads = [p.grad for p in params if p.grad is not None]
-    S = grads[0].shape[0]
-    norms = torch.cat([g.reshape(S, -1) for g in grads], 1).norm(dim=1)  # one pass over all grads
-    coef = torch.clamp(max_norm / (norms + 1e-6), max=1.0)
-    if S == 1:  # a Python float: _foreach_mul_ with a tensor scalar goes the slow way on CPU
-        c = float(coef[0])
-        if c < 1.0:
-            torch._foreach_mul_(grads, c)
-    else:
-        for g in grads:
-            g.mul_(coef.view(S, *([1] * (g.dim() - 1))))
-    return norms
-
-
-# ---- the representation's losses with hand-written gradients -------------------------------------
-#
-# The same maths as `koopman_losses` (which stays the reference, and what the tests differentiate
-# with autograd). Why by hand: the representation's update is ~100 MFLOP per minibatch, which
-# MKL runs in ~1.4 ms here, but autograd's bookkeeping (a node, saved tensors and an engine step
-# for each of ~150 ops, then one AccumulateGrad per parameter) tripled that. Written out, the
-# backward is the matmuls and elementwise ops it needs and nothing else, and the gradients go
-# straight into the optimiser's flat buffer (the parameters' .grad views).
+# ---- the networks' forward, keeping what a hand-written backward needs ----------------------------
 
 def _mlp_forward(mlp, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """x [S, N, in] -> out [S, N, out] and each layer's input (the activations backward needs)."""
@@ -165,24 +58,122 @@ def _mlp_backward(mlp, inputs: list[torch.Tensor], d_out: torch.Tensor, need_inp
     return d if need_input_grad else None
 
 
-@torch.no_grad()
-def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor,
-                            w_rec: float, w_pred_latent: float, w_pred_state: float) -> KoopmanTerms:
-    """`koopman_losses` and the gradient of w_rec L_rec + w_pred_latent L_pred-ls + w_pred_state
-    L_pred-ss (per trial, summed over trials), added to the model's parameters' .grad.
+@dataclass
+class PPOForward:
+    """The forward's intermediates the hand-written gradient needs (ppo_loss_backward)."""
+    mean: torch.Tensor  # [S, M, A], with the RPO noise
+    logstd: torch.Tensor  # [S, M, A]
+    actor_acts: list  # the actor's layer inputs
+    critic_acts: list
+    newvalue: torch.Tensor  # [S, M]
+    ratio: torch.Tensor  # [S, M]
+    advantages: torch.Tensor  # [S, M], normalised when norm_adv
+    pg_loss1: torch.Tensor
+    pg_loss2: torch.Tensor
+    v_loss_unclipped: Optional[torch.Tensor]  # [S, M] (clip_vloss only)
+    v_loss_clipped: Optional[torch.Tensor]
+    v_clipped: Optional[torch.Tensor]
 
-    states [S, M, H+1, d], acts [S, M, H, A], mask [S, M, H]. Returns the terms, as koopman_losses.
+
+def ppo_forward(ac: ActorCritic, x: torch.Tensor, actions: torch.Tensor, old_logprob: torch.Tensor,
+                advantages: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor, *, clip_coef: float,
+                norm_adv: bool = True, clip_vloss: bool = True,
+                rpo_noise: Optional[torch.Tensor] = None) -> tuple[PPOTerms, PPOForward]:
+    """CleanRL ppo_continuous_action.py's minibatch loss for S trials: the one forward both
+    gradients use (autograd's through `ppo_loss`, and `ppo_loss_backward`'s by hand).
+
+    x [S, M, in]; actions [S, M, A]; old_logprob, advantages, returns, old_values [S, M].
+    rpo_noise [S, M, A] (RPO): U(-alpha, alpha) added to the action mean, in the update only.
+    """
+    mean, actor_acts = _mlp_forward(ac.actor_mean, x)
+    if rpo_noise is not None:
+        mean = mean + rpo_noise
+    logstd = ac.actor_logstd.expand_as(mean)
+    newlogprob = ac.log_prob(actions, mean, logstd)
+    entropy = ac.entropy(logstd)
+    value_out, critic_acts = _mlp_forward(ac.critic, x)
+    newvalue = value_out.squeeze(-1)
+    logratio = newlogprob - old_logprob
+    ratio = logratio.exp()
+    with torch.no_grad():
+        old_approx_kl = (-logratio).mean(1)
+        approx_kl = ((ratio - 1) - logratio).mean(1)
+        clipfrac = ((ratio - 1.0).abs() > clip_coef).float().mean(1)
+    if norm_adv:  # per trial, per minibatch (unbiased std, as torch.std)
+        advantages = (advantages - advantages.mean(1, keepdim=True)) / (advantages.std(1, keepdim=True) + 1e-8)
+    pg_loss1 = -advantages * ratio
+    pg_loss2 = -advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)
+    pg_loss = torch.max(pg_loss1, pg_loss2).mean(1)
+    v_loss_unclipped = v_loss_clipped = v_clipped = None
+    if clip_vloss:
+        v_loss_unclipped = (newvalue - returns) ** 2
+        v_clipped = old_values + torch.clamp(newvalue - old_values, -clip_coef, clip_coef)
+        v_loss_clipped = (v_clipped - returns) ** 2
+        v_loss = 0.5 * torch.max(v_loss_unclipped, v_loss_clipped).mean(1)
+    else:
+        v_loss = 0.5 * ((newvalue - returns) ** 2).mean(1)
+    terms = PPOTerms(pg_loss, v_loss, entropy.mean(1), old_approx_kl, approx_kl, clipfrac)
+    return terms, PPOForward(mean, logstd, actor_acts, critic_acts, newvalue, ratio, advantages, pg_loss1, pg_loss2,
+                             v_loss_unclipped, v_loss_clipped, v_clipped)
+
+
+def ppo_loss(ac: ActorCritic, x: torch.Tensor, actions: torch.Tensor, old_logprob: torch.Tensor,
+             advantages: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor, *, clip_coef: float,
+             norm_adv: bool = True, clip_vloss: bool = True, rpo_noise: Optional[torch.Tensor] = None) -> PPOTerms:
+    """`ppo_forward`'s terms, for autograd (--grad autograd, and the tests' reference)."""
+    return ppo_forward(ac, x, actions, old_logprob, advantages, returns, old_values, clip_coef=clip_coef,
+                       norm_adv=norm_adv, clip_vloss=clip_vloss, rpo_noise=rpo_noise)[0]
+
+
+@dataclass
+class KoopmanTerms:
+    rec: torch.Tensor  # [S]
+    pred_latent: torch.Tensor  # [S]
+    pred_state: torch.Tensor  # [S]
+    y0: torch.Tensor  # [S, M, L]: phi_x(x_t) of the window starts (for the policy, detached there)
+
+    def total(self, w_rec: float, w_pred_latent: float, w_pred_state: float) -> torch.Tensor:
+        return w_rec * self.rec + w_pred_latent * self.pred_latent + w_pred_state * self.pred_state
+
+
+@dataclass
+class KoopmanForward:
+    """The forward's intermediates the hand-written gradient needs (koopman_losses_backward)."""
+    y_enc: torch.Tensor  # [S, M*(H+1), L] encoded window states (or [S, M, L]: the starts only)
+    enc_acts: list
+    ys: Optional[list]  # y_0 .. y_H, each [S, M, L]
+    y_hat: Optional[torch.Tensor]  # [S, M, H, L]
+    v: Optional[torch.Tensor]  # [S, M*H, La] encoded actions
+    aenc_acts: Optional[list]
+    x_dec: torch.Tensor  # [S, M, H+1, d] decoded y_0, y_hat (or [S, M, d]: y_0 only)
+    dec_acts: list
+    r_rec: torch.Tensor  # [S, M, d] reconstruction residual
+    r_state: Optional[torch.Tensor]  # [S, M, H, d]
+    r_lat: Optional[torch.Tensor]  # [S, M, H, L]
+
+
+def koopman_forward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor,
+                    need_latent: bool = True, need_state: bool = True) -> tuple[KoopmanTerms, KoopmanForward]:
+    """Thesis Eq. 3.3-3.6 for windows states [S, M, H+1, d], acts [S, M, H, A], mask [S, M, H]: the
+    one forward both gradients use (autograd's through `koopman_losses`, and
+    `koopman_losses_backward`'s by hand).
+
+    L_rec = mean over batch and features of (phi_x^-1(phi_x(x_t)) - x_t)^2
+    L_pred-ls = mean over batch of (1/H) sum_h m_h * mean_features (y_hat_h - phi_x(x_{t+h}))^2
+    L_pred-ss = mean over batch of (1/H) sum_h m_h * mean_features (phi_x^-1(y_hat_h) - x_{t+h})^2
+    Masked terms count as zero and the batch mean divides by |B| (Algorithm 3, lines 11-16). A
+    term whose weight is 0 (need_latent / need_state False) is not computed: it is 0.
     """
     S, M, H1, d = states.shape
     H = H1 - 1
-    need_latent, need_state = w_pred_latent > 0, w_pred_state > 0
     zero = states.new_zeros(S)
-    # ---- forward ----
+    # the targets phi_x(x_{t+h}) need the encoder on every window state; else on the starts only
     enc_in = states.reshape(S, M * H1, d) if need_latent else states[:, :, 0]
     y_enc, enc_acts = _mlp_forward(model.encoder, enc_in)
     L = y_enc.shape[-1]
     y0 = y_enc.view(S, M, H1, L)[:, :, 0] if need_latent else y_enc  # [S, M, L]
-    if need_latent or need_state:
+    ys = y_hat = v = aenc_acts = r_state = r_lat = None
+    if need_latent or need_state:  # y_h = y_{h-1} K^T + B phi_u(u_{h-1})
         v, aenc_acts = _mlp_forward(model.action_encoder, acts.reshape(S, M * H, -1))  # [S, M*H, La]
         bv = torch.bmm(v, model.B.transpose(1, 2)).view(S, M, H, L)
         kt = model.K.transpose(1, 2)
@@ -198,8 +189,8 @@ def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: tor
         r_state = x_dec[:, :, 1:] - states[:, :, 1:]  # [S, M, H, d]
         pred_state = ((r_state ** 2).mean(-1) * mask).sum(-1).div(H).mean(1)
     else:
-        x_rec, dec_acts = _mlp_forward(model.decoder, y0)
-        r_rec = x_rec - states[:, :, 0]
+        x_dec, dec_acts = _mlp_forward(model.decoder, y0)
+        r_rec = x_dec - states[:, :, 0]
         pred_state = zero
     rec = (r_rec ** 2).mean((1, 2))
     pred_latent = zero
@@ -207,6 +198,40 @@ def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: tor
         y_tgt = y_enc.view(S, M, H1, L)[:, :, 1:]
         r_lat = y_hat - y_tgt  # [S, M, H, L]
         pred_latent = ((r_lat ** 2).mean(-1) * mask).sum(-1).div(H).mean(1)
+    return (KoopmanTerms(rec, pred_latent, pred_state, y0),
+            KoopmanForward(y_enc, enc_acts, ys, y_hat, v, aenc_acts, x_dec, dec_acts, r_rec, r_state, r_lat))
+
+
+def koopman_losses(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor,
+                   need_latent: bool = True, need_state: bool = True) -> KoopmanTerms:
+    """`koopman_forward`'s terms, for autograd (--grad autograd, and the tests' reference)."""
+    return koopman_forward(model, states, acts, mask, need_latent, need_state)[0]
+
+
+# ---- the representation's losses with hand-written gradients -------------------------------------
+#
+# The forward is `koopman_forward` / `ppo_forward`, shared with autograd's path; autograd through
+# it (--grad autograd) is the reference the tests compare these gradients with. Why by hand: the representation's update is ~100 MFLOP per minibatch, which
+# MKL runs in ~1.4 ms here, but autograd's bookkeeping (a node, saved tensors and an engine step
+# for each of ~150 ops, then one AccumulateGrad per parameter) tripled that. Written out, the
+# backward is the matmuls and elementwise ops it needs and nothing else, and the gradients go
+# straight into the optimiser's flat buffer (the parameters' .grad views).
+
+@torch.no_grad()
+def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor,
+                            w_rec: float, w_pred_latent: float, w_pred_state: float) -> KoopmanTerms:
+    """`koopman_losses` and the gradient of w_rec L_rec + w_pred_latent L_pred-ls + w_pred_state
+    L_pred-ss (per trial, summed over trials), added to the model's parameters' .grad.
+
+    states [S, M, H+1, d], acts [S, M, H, A], mask [S, M, H]. Returns the terms, as koopman_losses.
+    """
+    S, M, H1, d = states.shape
+    H = H1 - 1
+    L = model.K.shape[-1]
+    need_latent, need_state = w_pred_latent > 0, w_pred_state > 0
+    terms, f = koopman_forward(model, states, acts, mask, need_latent, need_state)
+    y_enc, enc_acts, ys, y_hat, v, aenc_acts = f.y_enc, f.enc_acts, f.ys, f.y_hat, f.v, f.aenc_acts
+    x_dec, dec_acts, r_rec, r_state, r_lat = f.x_dec, f.dec_acts, f.r_rec, f.r_state, f.r_lat
     # ---- backward: dL/d(everything) for L = sum over trials of the weighted terms ----
     d_rec = r_rec * (2.0 * w_rec / (M * d))  # dL/d x_dec[:, :, 0]: d/dr of w mean(r^2)
     if need_state:
@@ -241,7 +266,7 @@ def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: tor
         _mlp_backward(model.encoder, enc_acts, d_enc.view(S, M * H1, L), False)
     else:
         _mlp_backward(model.encoder, enc_acts, d_y0, False)
-    return KoopmanTerms(rec, pred_latent, pred_state, y0)
+    return terms
 
 
 @torch.no_grad()
@@ -255,32 +280,13 @@ def ppo_loss_backward(ac: ActorCritic, x: torch.Tensor, actions: torch.Tensor, o
     bookkeeping was most of the cost). Where autograd's subgradient has a choice it is followed:
     torch.max splits the gradient evenly on ties, torch.clamp passes it strictly inside (min, max)."""
     S, M, _ = x.shape
-    mean, actor_acts = _mlp_forward(ac.actor_mean, x)
-    if rpo_noise is not None:
-        mean = mean + rpo_noise
-    logstd = ac.actor_logstd.expand_as(mean)
-    newlogprob = ac.log_prob(actions, mean, logstd)
-    entropy = ac.entropy(logstd)
-    value_out, critic_acts = _mlp_forward(ac.critic, x)
-    newvalue = value_out.squeeze(-1)
-    logratio = newlogprob - old_logprob
-    ratio = logratio.exp()
-    old_approx_kl = (-logratio).mean(1)
-    approx_kl = ((ratio - 1) - logratio).mean(1)
-    clipfrac = ((ratio - 1.0).abs() > clip_coef).float().mean(1)
-    if norm_adv:
-        advantages = (advantages - advantages.mean(1, keepdim=True)) / (advantages.std(1, keepdim=True) + 1e-8)
+    terms, f = ppo_forward(ac, x, actions, old_logprob, advantages, returns, old_values, clip_coef=clip_coef,
+                           norm_adv=norm_adv, clip_vloss=clip_vloss, rpo_noise=rpo_noise)
+    mean, logstd, ratio, advantages, newvalue = f.mean, f.logstd, f.ratio, f.advantages, f.newvalue
+    pg_loss1, pg_loss2 = f.pg_loss1, f.pg_loss2
+    v_loss_unclipped, v_loss_clipped, v_clipped = f.v_loss_unclipped, f.v_loss_clipped, f.v_clipped
+    actor_acts, critic_acts = f.actor_acts, f.critic_acts
     lo, hi = 1 - clip_coef, 1 + clip_coef
-    pg_loss1 = -advantages * ratio
-    pg_loss2 = -advantages * torch.clamp(ratio, lo, hi)
-    pg_loss = torch.max(pg_loss1, pg_loss2).mean(1)
-    if clip_vloss:
-        v_loss_unclipped = (newvalue - returns) ** 2
-        v_clipped = old_values + torch.clamp(newvalue - old_values, -clip_coef, clip_coef)
-        v_loss_clipped = (v_clipped - returns) ** 2
-        v_loss = 0.5 * torch.max(v_loss_unclipped, v_loss_clipped).mean(1)
-    else:
-        v_loss = 0.5 * ((newvalue - returns) ** 2).mean(1)
     # ---- backward ----
     first = lambda a, b: torch.where(a > b, 1.0, torch.where(a == b, 0.5, 0.0))  # torch.max's share to a
     inside = lambda t, a, b: ((t > a) & (t < b)).float()  # torch.clamp passes the gradient strictly inside
@@ -300,4 +306,4 @@ def ppo_loss_backward(ac: ActorCritic, x: torch.Tensor, actions: torch.Tensor, o
     ac.actor_logstd.grad.add_(d_logstd)
     _mlp_backward(ac.actor_mean, actor_acts, d_mean, False)
     _mlp_backward(ac.critic, critic_acts, d_value.unsqueeze(-1), False)
-    return PPOTerms(pg_loss, v_loss, entropy.mean(1), old_approx_kl, approx_kl, clipfrac)
+    return terms

@@ -10,6 +10,8 @@ from typing import Optional
 
 import numpy as np
 
+from kippo.terms import TERMS
+
 EWMA_ALPHA = 0.05
 
 
@@ -77,7 +79,7 @@ def explained_variance(y_pred: np.ndarray, y_true: np.ndarray) -> float:
 METRIC_FIELDS = [
     "iteration", "global_step", "time_s", "sps", "rollout_s", "update_s", "learning_rate", "episodes", "episodic_return",
     "episodic_length", "ewma_return", "pg_loss", "value_loss", "entropy", "old_approx_kl", "approx_kl",
-    "clipfrac", "explained_variance", "rec_loss", "pred_latent_loss", "pred_state_loss", "cte",
+    "clipfrac", "explained_variance", *(t.metric for t in TERMS), "cte",
 ]
 
 # CleanRL's TensorBoard tags (plus koopman/...)
@@ -85,8 +87,7 @@ TB_TAGS = {
     "learning_rate": "charts/learning_rate", "sps": "charts/SPS", "ewma_return": "charts/ewma_return",
     "value_loss": "losses/value_loss", "pg_loss": "losses/policy_loss", "entropy": "losses/entropy",
     "old_approx_kl": "losses/old_approx_kl", "approx_kl": "losses/approx_kl", "clipfrac": "losses/clipfrac",
-    "explained_variance": "losses/explained_variance", "rec_loss": "koopman/rec_loss",
-    "pred_latent_loss": "koopman/pred_latent_loss", "pred_state_loss": "koopman/pred_state_loss",
+    "explained_variance": "losses/explained_variance", **{t.metric: f"koopman/{t.metric}" for t in TERMS},
     "cte": "koopman/cte",
     # from K's eigenvalues (kippo.latent_history), not in metrics.csv: old runs' columns stay as they are
     "spectral_radius": "koopman/spectral_radius", "unstable_eigenvalues": "koopman/unstable_eigenvalues",

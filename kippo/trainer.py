@@ -18,6 +18,7 @@ import dataclasses
 import math
 import os
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable, Optional
 
@@ -30,13 +31,17 @@ from kippo.config import ConfigError, TrainConfig, check_device
 from kippo.envs import check_env_id, control_dt
 from kippo.inference import NumpyPolicy, draw_action_noise
 from kippo.latent_history import HistoryWriter
-from kippo.losses import koopman_losses_backward, ppo_loss_backward
+from kippo.terms import TERMS
+from kippo.losses import PPOTerms, koopman_losses, koopman_losses_backward, ppo_loss, ppo_loss_backward
 from kippo.metrics import RunWriter, cte, explained_variance, step_errors
 from kippo.rollout import RolloutStorage, build_windows, compute_gae
 from kippo.optim import clip_grad_norm_joint_
 from kippo.state import TrainState, build_state
 
 Callback = Callable[[int, list[dict]], None]
+# --grad autograd accumulates into the optimisers' flat buffers (kippo.optim: each .grad is a
+# strided view); torch notes that the view's layout is not the one it would allocate: expected
+warnings.filterwarnings("ignore", message="grad and param do not obey the gradient layout contract")
 
 
 class DivergenceError(RuntimeError):
@@ -324,47 +329,75 @@ class UpdateStats:
 
 # the per-minibatch terms summed over an iteration (one op per minibatch; a NaN anywhere stays NaN)
 _PPO_SUMMED = ("clipfrac", "pg_loss", "value_loss")
-_KM_SUMMED = ("rec_loss", "pred_latent_loss", "pred_state_loss")
+_KM_SUMMED = tuple(term.metric for term in TERMS)
+
+
+@dataclass
+class UpdateBatch:
+    """An iteration's rollout as the update reads it, [S, T, ...] tensors (trial first)."""
+    obs: torch.Tensor  # [S, T, obs]
+    actions: torch.Tensor  # [S, T, A] the policy's samples (the PPO ratio's)
+    logprobs: torch.Tensor  # [S, T]
+    advantages: torch.Tensor  # [S, T]
+    returns: torch.Tensor  # [S, T]
+    values: torch.Tensor  # [S, T]
+    rpo_noise: Optional[torch.Tensor]  # [S, epochs, T, A] (RPO)
+    windows: Optional[tuple]  # the representation's: states [S, T, H+1, d], acts [S, T, H, A], mask [S, T, H]
+
+
+@dataclass
+class Minibatch:
+    """One minibatch of every trial, gathered from an UpdateBatch: the same fields, [S, M, ...]."""
+    obs: torch.Tensor
+    actions: torch.Tensor
+    logprobs: torch.Tensor
+    advantages: torch.Tensor
+    returns: torch.Tensor
+    values: torch.Tensor
+    rpo_noise: Optional[torch.Tensor]
+    windows: Optional[tuple]
+
+
+def update_batch(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, returns: np.ndarray) -> UpdateBatch:
+    cfg, dev, T = state.cfg, state.device, state.cfg.num_steps
+    t = lambda a: torch.from_numpy(a).to(dev)
+    rpo = None
+    if cfg.uses_rpo:  # [S, epochs, T, A]: one draw per trial per iteration
+        rpo = torch.stack([torch.empty(cfg.update_epochs, T, state.envs.act_dim).uniform_(
+            -cfg.rpo_alpha, cfg.rpo_alpha, generator=g) for g in state.gens]).to(dev)
+    windows = representation_windows(cfg, storage, dev) if state.km is not None else None
+    return UpdateBatch(t(storage.obs), t(storage.actions), t(storage.logprobs), t(advantages), t(returns),
+                       t(storage.values), rpo, windows)
+
+
+def gather(batch: UpdateBatch, mb: torch.Tensor, epoch: int, start: int) -> Minibatch:
+    """Rows mb [S, M] of each trial (trial s's rows mb[s]); the RPO noise of this epoch's slice."""
+    S, M = mb.shape
+    ar = torch.arange(S, device=mb.device)[:, None]  # [S, 1]: x[ar, mb] -> [S, M, ...]
+    windows = tuple(w[ar, mb] for w in batch.windows) if batch.windows is not None else None
+    rpo = batch.rpo_noise[:, epoch, start:start + M] if batch.rpo_noise is not None else None
+    return Minibatch(batch.obs[ar, mb], batch.actions[ar, mb], batch.logprobs[ar, mb], batch.advantages[ar, mb],
+                     batch.returns[ar, mb], batch.values[ar, mb], rpo, windows)
 
 
 def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, returns: np.ndarray) -> UpdateStats:
     """CleanRL's update epochs over shuffled minibatches, per trial, with the representation's
     losses (thesis Eq. 3.3-3.7) and its own optimiser beside the policy's: on each minibatch the
-    representation steps first and hands PPO its phi_x(x) (computed before its step, with the
-    stop-gradient: PPO never updates the representation)."""
+    representation's gradient, then PPO's on its phi_x(x) (computed before the representation's
+    step, with the stop-gradient: PPO never updates the representation), then both steps."""
     cfg, km, S, T = state.cfg, state.km, state.S, state.cfg.num_steps
-    dev = state.device
-    t = lambda a: torch.from_numpy(a).to(dev)
-    obs, actions, logprobs = t(storage.obs), t(storage.actions), t(storage.logprobs)
-    adv, rets, values = t(advantages), t(returns), t(storage.values)
-    rpo = None
-    if cfg.uses_rpo:  # [S, epochs, T, A]: one draw per trial per iteration
-        rpo = torch.stack([torch.empty(cfg.update_epochs, T, state.envs.act_dim).uniform_(
-            -cfg.rpo_alpha, cfg.rpo_alpha, generator=g) for g in state.gens]).to(dev)
-    windows = representation_windows(cfg, storage, dev) if km is not None else None
-    sums = torch.zeros(len(_PPO_SUMMED), S, device=dev)
-    km_sums = torch.zeros(len(_KM_SUMMED), S, device=dev)
+    batch = update_batch(state, storage, advantages, returns)
+    sums = torch.zeros(len(_PPO_SUMMED), S, device=state.device)
+    km_sums = torch.zeros(len(_KM_SUMMED), S, device=state.device)
     n_mb = 0
     M = cfg.minibatch_size
     for epoch in range(cfg.update_epochs):
-        perm = torch.from_numpy(np.stack([r.permutation(T) for r in state.np_rngs])).to(dev)  # [S, T]
+        perm = torch.from_numpy(np.stack([r.permutation(T) for r in state.np_rngs])).to(state.device)  # [S, T]
         for start in range(0, T, M):
-            mb = perm[:, start:start + M]  # [S, M]
-            joint = km is not None and cfg.grad_clip == "joint"
-            x_mb = (representation_step(state, windows, mb, km_sums, step=not joint) if km is not None
-                    else obs[ar_(S, dev), mb])
-            state.opt_ac.zero_grad()  # the loss and its gradients, written into opt_ac's buffer
-            pt = ppo_loss_backward(state.ac, x_mb, *(b[ar_(S, dev), mb] for b in (actions, logprobs, adv, rets,
-                                                                                  values)),
-                                   clip_coef=cfg.clip_coef, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
-                                   norm_adv=cfg.norm_adv, clip_vloss=cfg.clip_vloss,
-                                   rpo_noise=rpo[:, epoch, start:start + M] if rpo is not None else None)
-            if joint:  # one clip over both networks' gradients, then both steps (Algorithm 3 lines 19-21)
-                clip_grad_norm_joint_([state.opt_ac, state.opt_km], cfg.max_grad_norm)
-                state.opt_km.step()
-            else:
-                state.opt_ac.clip_grad_norm_per_trial_(cfg.max_grad_norm)
-            state.opt_ac.step()
+            mb = gather(batch, perm[:, start:start + M], epoch, start)
+            x = representation_grad(state, mb, km_sums) if km is not None else mb.obs
+            pt = ppo_grad(state, x, mb)
+            clip_and_step(state)
             sums += torch.stack([pt.clipfrac, pt.pg_loss, pt.v_loss])
             n_mb += 1
         if cfg.target_kl is not None and float(pt.approx_kl[0]) > cfg.target_kl:
@@ -379,7 +412,7 @@ def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, r
             ("entropy", pt.entropy), ("old_approx_kl", pt.old_approx_kl), ("approx_kl", pt.approx_kl))}
     if km is not None:
         with torch.inference_mode():
-            state.last_cte = rollout_cte(km, *windows)
+            state.last_cte = rollout_cte(km, *batch.windows)
     return UpdateStats(last, means)
 
 
@@ -393,30 +426,51 @@ def representation_windows(cfg: TrainConfig, storage: RolloutStorage, device) ->
                          keep_terminal=cfg.terminal_target == "kept")
 
 
-def ar_(S: int, device) -> torch.Tensor:
-    """[S, 1] trial indices: x[ar_(S), mb] gathers each trial's minibatch rows mb [S, M]."""
-    return torch.arange(S, device=device)[:, None]
-
-
-def representation_step(state: TrainState, windows, mb: torch.Tensor, sums: torch.Tensor,
-                        step: bool = True) -> torch.Tensor:
-    """One minibatch's representation update (losses with hand-written gradients, per-trial clip,
-    Adam); adds its (rec, pred_latent, pred_state) terms to `sums` [3, S] and returns phi_x(x_t)
-    of the window starts [S, M, L], from before the update. step=False (--grad-clip joint) leaves
-    the gradients in opt_km's buffer, for the caller's joint clip and step. PPO's loss reads only
-    the detached phi_x(x_t), so stepping before or after it gives the same numbers."""
+def representation_grad(state: TrainState, mb: Minibatch, sums: torch.Tensor) -> torch.Tensor:
+    """The representation's losses on one minibatch and their gradient in opt_km's buffer (by hand,
+    or with autograd under --grad autograd); adds the terms to `sums` [len(TERMS), S] and returns
+    phi_x(x_t) of the window starts [S, M, L], detached: the actor-critic's input."""
     cfg = state.cfg
-    w_states, w_acts, w_mask = windows
-    ar = ar_(state.S, state.device)
+    weights = [getattr(cfg, term.weight) for term in TERMS]
     state.opt_km.zero_grad()
-    kt = koopman_losses_backward(state.km, w_states[ar, mb], w_acts[ar, mb], w_mask[ar, mb],
-                                 cfg.w_rec, cfg.w_pred_latent, cfg.w_pred_state)
-    if step:
-        if cfg.koopman_max_grad_norm > 0:
-            state.opt_km.clip_grad_norm_per_trial_(cfg.koopman_max_grad_norm)
-        state.opt_km.step()
-    sums += torch.stack([kt.rec, kt.pred_latent, kt.pred_state])
-    return kt.y0
+    if cfg.grad == "manual":
+        kt = koopman_losses_backward(state.km, *mb.windows, *weights)
+    else:
+        kt = koopman_losses(state.km, *mb.windows, need_latent=cfg.w_pred_latent > 0, need_state=cfg.w_pred_state > 0)
+        kt.total(*weights).sum().backward()  # trials are independent: the sum's gradient is each one's
+    sums += torch.stack([getattr(kt, term.name).detach() for term in TERMS])
+    return kt.y0.detach()
+
+
+def ppo_grad(state: TrainState, x: torch.Tensor, mb: Minibatch) -> PPOTerms:
+    """CleanRL's PPO loss on one minibatch (x [S, M, in]: observations, or phi_x(x)) and its
+    gradient in opt_ac's buffer (by hand, or with autograd under --grad autograd)."""
+    cfg = state.cfg
+    args = (state.ac, x, mb.actions, mb.logprobs, mb.advantages, mb.returns, mb.values)
+    kw = dict(clip_coef=cfg.clip_coef, norm_adv=cfg.norm_adv, clip_vloss=cfg.clip_vloss, rpo_noise=mb.rpo_noise)
+    state.opt_ac.zero_grad()
+    if cfg.grad == "manual":
+        return ppo_loss_backward(*args, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef, **kw)
+    pt = ppo_loss(*args, **kw)
+    pt.total(cfg.ent_coef, cfg.vf_coef).sum().backward()
+    return PPOTerms(*(v.detach() for v in (pt.pg_loss, pt.v_loss, pt.entropy, pt.old_approx_kl, pt.approx_kl,
+                                           pt.clipfrac)))
+
+
+def clip_and_step(state: TrainState) -> None:
+    """The gradient-norm clips, per trial, then the Adam steps: by default the actor-critic to
+    --max-grad-norm and the representation to --koopman-max-grad-norm; --grad-clip joint clips
+    both together to --max-grad-norm (Algorithm 3 lines 19-21: one step on L_KI + L_PPO)."""
+    cfg, opt_km = state.cfg, state.opt_km
+    if opt_km is not None and cfg.grad_clip == "joint":
+        clip_grad_norm_joint_([state.opt_ac, opt_km], cfg.max_grad_norm)
+    else:
+        if opt_km is not None and cfg.koopman_max_grad_norm > 0:
+            opt_km.clip_grad_norm_per_trial_(cfg.koopman_max_grad_norm)
+        state.opt_ac.clip_grad_norm_per_trial_(cfg.max_grad_norm)
+    if opt_km is not None:
+        opt_km.step()
+    state.opt_ac.step()
 
 
 def rollout_cte(km, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor) -> list[float]:
@@ -452,7 +506,7 @@ def metric_rows(state: TrainState, storage: RolloutStorage, returns: np.ndarray,
             "explained_variance": explained_variance(storage.values[s], returns[s]),
             # the representation's losses: mean over the iteration's minibatches (less noisy)
             **{k: float(stats.means[k][s]) if koop else nan
-               for k in ("rec_loss", "pred_latent_loss", "pred_state_loss")},
+               for k in _KM_SUMMED},
             "cte": state.last_cte[s] if koop else nan,
         })
     return rows
@@ -485,8 +539,7 @@ def results(state: TrainState, snapshots: Optional[list[dict]], history: list[li
 
 def _diverged(state: TrainState, bad: list[tuple[str, int]]) -> None:
     """A loss was NaN or Inf in this iteration (train_group saves the last completed one)."""
-    names = {"pg_loss": "policy loss (pg)", "value_loss": "value loss", "rec_loss": "reconstruction loss",
-             "pred_latent_loss": "latent prediction loss", "pred_state_loss": "state prediction loss"}
+    names = {"pg_loss": "policy loss (pg)", "value_loss": "value loss", **{t.metric: t.what for t in TERMS}}
     which = ", ".join(f"{names[k]} of seed {state.seeds[s]}" for k, s in bad)
     raise DivergenceError(f"non-finite loss in iteration {state.iteration + 1}: {which}")
 

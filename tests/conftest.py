@@ -24,26 +24,9 @@ def tiny(tmp_path):
 
 
 # ---- markers: `uv run pytest -m "not slow"` is the quick subset; .ci/run runs everything -------
-# browser: drives Chromium; notebook: executes a notebook; ray: starts a local Ray; slow: any of
-# those, or a test that trains for more than a few seconds. The lists name tests by their
-# function name (parametrised cases share it).
-SLOW = {
-    "test_short_kippo_run_on_each_environment", "test_batched_and_split_seeds_equal_separate_runs_bit_for_bit",
-    "test_interrupt_then_resume_equals_uninterrupted", "test_target_kl_stops_the_epochs_as_cleanrl",
-    "test_kippo_learns_the_linear_system", "test_tiny_compare_writes_table_and_plot_and_a_rerun_trains_nothing",
-    "test_an_interrupted_batch_resumes_and_a_changed_plan_is_refused",
-    "test_jobs_split_the_seeds_over_processes_with_the_same_numbers",
-    "test_ppo_checkpoint_plays_without_latent_parts", "test_hopper_centred_and_ghost",
-    "test_saved_trajectories_and_analysis_panels", "test_bad_input_fails_before_any_server",
-    "test_viewer_errors_equal_evaluate_predictions_on_the_same_window",
-    # tests/test_faults.py: real `kippo train` processes killed, interrupted, filled up, doubled
-    "test_sigkill_at_random_moments_leaves_a_checkpoint_that_loads_and_resumes_bit_identically",
-    "test_sigint_then_resume_equals_uninterrupted_and_the_summary_is_the_checkpoints",
-    "test_full_disk_is_one_line_and_keeps_the_previous_checkpoint",
-    "test_two_trainers_started_at_once_on_one_run_directory_one_is_refused",
-}
-RAY = {"test_tiny_sweep_on_local_ray_then_a_rerun_skips_both_trials",
-       "test_a_ray_worker_that_dies_is_recorded_as_failed_and_the_sweep_goes_on"}
+# Each test carries its own marks (decorators): slow (it trains for more than a few seconds, or
+# is one of the below), browser (drives Chromium), notebook (executes a notebook), ray (starts a
+# local Ray). The hook below only checks them: a test using the browser fixture must say so.
 
 
 def pytest_configure(config):
@@ -55,15 +38,10 @@ def pytest_configure(config):
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        name = item.originalname if hasattr(item, "originalname") else item.name
-        marks = set()
-        if "browser" in getattr(item, "fixturenames", ()):
-            marks.add("browser")
-        if item.module.__name__.endswith("test_notebooks") and name.endswith("_runs") or "notebook_runs" in name:
-            marks.add("notebook")
-        if name in RAY:
-            marks.add("ray")
-        if marks or name in SLOW or "runs" in getattr(item, "fixturenames", ()):
-            marks.add("slow")
-        for m in marks:
-            item.add_marker(getattr(pytest.mark, m))
+        marks = {m.name for m in item.iter_markers()}
+        if "browser" in getattr(item, "fixturenames", ()) and "browser" not in marks:
+            raise pytest.UsageError(f"{item.nodeid} uses the browser fixture: mark it @pytest.mark.browser "
+                                    "and @pytest.mark.slow")
+        unmarked_slow = {"browser", "notebook", "ray"} & marks
+        if unmarked_slow and "slow" not in marks:
+            raise pytest.UsageError(f"{item.nodeid} is marked {sorted(unmarked_slow)}: mark it @pytest.mark.slow too")

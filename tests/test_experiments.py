@@ -104,6 +104,7 @@ def test_baseline_from_a_published_results_like_csv(tmp_path):
 
 # ---------------------------------------------------------------- tiny real runs
 
+@pytest.mark.slow
 def test_tiny_compare_writes_table_and_plot_and_a_rerun_trains_nothing(tmp_path, capsys):
     out = tmp_path / "cmp"
     code = cli_main(["compare", "--env", ENV, "--seeds", "1", "2", "--algos", "ppo", "kippo", "--steps", "128",
@@ -145,6 +146,7 @@ def test_tiny_compare_writes_table_and_plot_and_a_rerun_trains_nothing(tmp_path,
     assert {r: os.path.getmtime(os.path.join(r, "metrics.csv")) for r in runs["run_dir"]} == mtimes
 
 
+@pytest.mark.slow
 def test_an_interrupted_batch_resumes_and_a_changed_plan_is_refused(tmp_path):
     cfg = make_config(ENV, "kippo", [1, 2], 192, TINY)  # 3 iterations
 
@@ -166,6 +168,8 @@ def test_an_interrupted_batch_resumes_and_a_changed_plan_is_refused(tmp_path):
         run_batch(make_config(ENV, "kippo", [1, 2], 192, {**TINY, "latent_dim": 8}), base)
 
 
+@pytest.mark.ray
+@pytest.mark.slow
 def test_tiny_sweep_on_local_ray_then_a_rerun_skips_both_trials(tmp_path):
     space = tmp_path / "space.json"
     space.write_text(json.dumps({"latent_dim": [8, 16], "w_pred_latent": {"low": 0.0, "high": 0.5, "step": 0.25}}))
@@ -267,6 +271,8 @@ gym.register("OneFailsOneRuns-v0", entry_point=OneFailsOneRuns, max_episode_step
 """
 
 
+@pytest.mark.ray
+@pytest.mark.slow
 def test_a_ray_worker_that_dies_is_recorded_as_failed_and_the_sweep_goes_on(tmp_path, monkeypatch):
     mod_dir = tmp_path / "mods"
     mod_dir.mkdir()
@@ -292,6 +298,7 @@ def test_a_ray_worker_that_dies_is_recorded_as_failed_and_the_sweep_goes_on(tmp_
     assert set(read_results(str(out))["status"]) == {"ok", "failed"}
 
 
+@pytest.mark.slow
 def test_jobs_split_the_seeds_over_processes_with_the_same_numbers(tmp_path):
     """--jobs 2 trains seeds [1, 2] and [3] of every method in two processes; the runs equal the
     one-process batch exactly (batched trials == separate runs) and a re-run with --jobs 1 trains nothing."""

@@ -124,6 +124,7 @@ def wait_for_a_write_in_progress(run: Path, proc: subprocess.Popen, timeout: flo
     return False
 
 
+@pytest.mark.slow
 def test_sigkill_at_random_moments_leaves_a_checkpoint_that_loads_and_resumes_bit_identically(reference, tmp_path):
     """SIGKILL a run (one checkpoint per iteration) five times: twice at a random moment after one
     of its checkpoint writes (rollouts, updates and writes all get hit), three times the moment a
@@ -156,6 +157,7 @@ def test_sigkill_at_random_moments_leaves_a_checkpoint_that_loads_and_resumes_bi
     print(f"killed {len(seen)} times, at iterations {seen}; {mid_write} kills left a half-written temp file")
 
 
+@pytest.mark.slow
 def test_sigint_then_resume_equals_uninterrupted_and_the_summary_is_the_checkpoints(reference, tmp_path):
     run = tmp_path / "run"
     proc = launch(tmp_path, "sigint", "--run-dir", run, "--total-timesteps", STEPS * N_ITER, *CLI)
@@ -211,6 +213,7 @@ print(json.dumps({"rc": rc, "stderr": err.getvalue(), "kept": kept, "iteration":
 '''
 
 
+@pytest.mark.slow
 def test_full_disk_is_one_line_and_keeps_the_previous_checkpoint(reference, tmp_path):
     """A 4 MB tmpfs in a user and mount namespace of its own (`unshare -rm`: no root needed where
     unprivileged user namespaces are allowed), filled up to 48 KB: the resumed run's next
@@ -243,6 +246,7 @@ def test_full_disk_is_one_line_and_keeps_the_previous_checkpoint(reference, tmp_
     assert res["rc2"] == 0 and res["iteration2"] == N_ITER + 2, res
 
 
+@pytest.mark.slow
 def test_two_trainers_started_at_once_on_one_run_directory_one_is_refused(tmp_path):
     """Two `kippo train --run-dir D` started together (no checkpoint until the end, so only the
     lock can tell them apart): one exits 2 naming the other's pid; the other's metrics.csv holds

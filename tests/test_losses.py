@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from kippo.losses import clip_grad_norm_per_trial_, koopman_losses, ppo_loss
+from kippo.losses import koopman_losses, ppo_loss
 from kippo.networks import ActorCritic, KoopmanModel, trial_generators
 from kippo.rollout import build_windows, compute_gae
 
@@ -129,39 +129,66 @@ def test_gae_matches_cleanrl_loop():
     np.testing.assert_allclose(ret[0], ref + v[0], rtol=1e-5)
 
 
-def test_gradient_isolation_both_ways():
-    gens = trial_generators([3])
-    km = KoopmanModel(1, 4, 2, 6, 6, 1, 16, gens)
-    ac = ActorCritic(1, 6, 2, gens)
-    states, acts = torch.randn(1, 8, 4, 4), torch.randn(1, 8, 3, 2)
-    mask = torch.ones(1, 8, 3)
-    kt = koopman_losses(km, states, acts, mask)
-    pt = ppo_loss(ac, kt.y0.detach(), acts[:, :, 0], torch.zeros(1, 8), torch.randn(1, 8), torch.randn(1, 8),
-                  torch.randn(1, 8), clip_coef=0.2)
-    pt.total(0.0, 0.5).sum().backward(retain_graph=True)
-    assert all(p.grad is None for p in km.parameters()), "PPO loss reached the representation"
-    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in ac.parameters())
-    ac.zero_grad(set_to_none=True)
-    kt.total(0.75, 0.1, 0.5).sum().backward()
-    assert all(p.grad is None for p in ac.parameters()), "representation loss reached the actor-critic"
-    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in (km.K, km.encoder.layers[0].weight))
+def _real_minibatch(tmp_path, env_id: str = "Hopper-v4", seeds=(1, 2), **kw):
+    """A trainer state after one real rollout, and its first shuffled minibatch, gathered as the
+    trainer gathers it."""
+    from kippo.config import TrainConfig
+    from kippo.envs import check_env_id, control_dt
+    from kippo.inference import NumpyPolicy
+    from kippo.rollout import RolloutStorage, compute_gae
+    from kippo.state import build_state
+    from kippo.trainer import collect_rollout, gather, update_batch
+    cfg = TrainConfig(env_id=env_id, algo="kippo", seeds=list(seeds), num_steps=64, num_minibatches=4, update_epochs=1,
+                      hidden_size=32, progress=False, track_tensorboard=False, **kw).resolve()
+    probe = check_env_id(env_id)
+    state = build_state(cfg, [str(tmp_path / f"s{s}") for s in seeds], control_dt(probe))
+    probe.close()
+    storage = RolloutStorage(state.S, cfg.num_steps, state.envs.obs_dim, state.envs.act_dim)
+    policy = NumpyPolicy(state.ac, state.km)
+    policy.refresh()
+    collect_rollout(state, storage, policy)
+    adv, rets = compute_gae(storage.rewards, storage.values, storage.dones, policy.value(state.next_obs),
+                            state.next_done, cfg.gamma, cfg.gae_lambda)
+    batch = update_batch(state, storage, adv, rets)
+    perm = torch.stack([torch.randperm(cfg.num_steps, generator=torch.Generator().manual_seed(0))] * state.S)
+    return state, gather(batch, perm[:, :cfg.minibatch_size], 0, 0)
 
 
-def test_per_trial_grad_clipping_matches_torch():
-    torch.manual_seed(0)
-    p = torch.nn.Parameter(torch.zeros(2, 3, 4))
-    q = torch.nn.Parameter(torch.zeros(2, 5))
-    p.grad, q.grad = torch.randn(2, 3, 4) * 3, torch.randn(2, 5) * 3
-    ref = []
-    for s in range(2):
-        a, b = torch.nn.Parameter(p[s].detach().clone()), torch.nn.Parameter(q[s].detach().clone())
-        a.grad, b.grad = p.grad[s].clone(), q.grad[s].clone()
-        torch.nn.utils.clip_grad_norm_([a, b], 0.5)
-        ref.append((a.grad, b.grad))
-    clip_grad_norm_per_trial_([p, q], 0.5)
-    for s in range(2):
-        torch.testing.assert_close(p.grad[s], ref[s][0])
-        torch.testing.assert_close(q.grad[s], ref[s][1])
+@pytest.mark.parametrize("grad", ["manual", "autograd"])
+def test_gradient_isolation_both_ways_on_the_trainers_path(tmp_path, grad):
+    """On a real Hopper minibatch, through the trainer's own steps: the representation's gradient
+    touches only its optimiser's buffer, and PPO's (on phi_x(x), detached) only the actor-critic's."""
+    from kippo.trainer import ppo_grad, representation_grad
+    state, mb = _real_minibatch(tmp_path, grad=grad)
+    state.opt_ac.zero_grad()
+    sums = torch.zeros(3, state.S)
+    x = representation_grad(state, mb, sums)
+    assert not x.requires_grad and torch.all(state.opt_ac.grad == 0), "the representation's loss reached the actor-critic"
+    km_grad = state.opt_km.grad.clone()
+    assert (km_grad.abs().sum(1) > 0).all()
+    ppo_grad(state, x, mb)
+    assert torch.equal(state.opt_km.grad, km_grad), "PPO's loss reached the representation"
+    assert (state.opt_ac.grad.abs().sum(1) > 0).all()
+
+
+def test_manual_gradients_equal_autograd_on_a_real_hopper_minibatch(tmp_path):
+    """--grad manual (hand-written) and --grad autograd (the reference, through the same forward)
+    give the same terms and the same gradients on a real Hopper minibatch, per trial."""
+    from kippo.trainer import ppo_grad, representation_grad
+    got = {}
+    for grad in ("manual", "autograd"):
+        state, mb = _real_minibatch(tmp_path / grad, grad=grad)
+        sums = torch.zeros(3, state.S)
+        x = representation_grad(state, mb, sums)
+        pt = ppo_grad(state, x, mb)
+        got[grad] = (sums, x, pt, state.opt_km.grad.clone(), state.opt_ac.grad.clone())
+    (s1, x1, p1, k1, a1), (s2, x2, p2, k2, a2) = got["manual"], got["autograd"]
+    torch.testing.assert_close(s1, s2, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(x1, x2, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(p1.pg_loss, p2.pg_loss, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(k1, k2, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(a1, a2, rtol=1e-4, atol=1e-6)
+    assert k1.abs().max() > 1e-3 and a1.abs().max() > 1e-3  # gradients that say something
 
 
 def test_flat_adam_equals_torch_adam_and_clipping_bit_for_bit_and_resumes_from_its_slices():

@@ -73,6 +73,8 @@ def images(nb) -> int:
     return sum("image/png" in o.get("data", {}) for c in nb.cells for o in c.get("outputs", []))
 
 
+@pytest.mark.notebook
+@pytest.mark.slow
 def test_quickstart_notebook_runs(tmp_path):
     nb = execute("01_quickstart.ipynb", tmp_path, {"KIPPO_NB_RUN_DIR": str(tmp_path / "run"), "KIPPO_NB_STEPS": "128"})
     text = outputs_text(nb)
@@ -80,6 +82,8 @@ def test_quickstart_notebook_runs(tmp_path):
     assert os.path.exists(tmp_path / "run" / "checkpoints" / "latest.pt")
 
 
+@pytest.mark.notebook
+@pytest.mark.slow
 def test_audit_notebook_runs_and_prints_the_spectral_radius(tmp_path):
     """02 with its default CHECKPOINT audits the shipped InvertedPendulum KIPPO agent; the printed
     spectral radius is exactly koopman_tools' for the same checkpoint."""
@@ -100,6 +104,8 @@ def test_audit_notebook_runs_and_prints_the_spectral_radius(tmp_path):
     assert not list(tmp_path.glob("*.png"))  # koopman_tools' PNGs go to a temporary folder, not the notebook's
 
 
+@pytest.mark.notebook
+@pytest.mark.slow
 def test_sweep_analysis_notebook_runs_on_a_synthetic_sweep(tmp_path):
     """03 with a missing SWEEP_DIR writes a synthetic sweep in the sweep format and analyses it
     with kippo.experiments.analysis: importance, box and contour plots."""
@@ -120,6 +126,8 @@ def test_sweep_analysis_notebook_runs_on_a_synthetic_sweep(tmp_path):
     assert images(nb) >= 1 + len(boxes) + 1  # importance, every box plot, at least one contour plot
 
 
+@pytest.mark.notebook
+@pytest.mark.slow
 def test_compare_and_ablate_notebook_runs(tmp_path):
     """04 runs a tiny compare (PPO vs KIPPO) and ablation from Python; the tables and the figure
     are those of kippo compare / kippo ablate, in the folders it was given."""

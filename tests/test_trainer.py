@@ -33,6 +33,7 @@ SIX = ["InvertedPendulum-v4", "Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Lun
        "BipedalWalker-v3"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id", SIX)
 def test_short_kippo_run_on_each_environment(tiny, env_id):
     (res,) = train(tiny(env_id=env_id))
@@ -94,6 +95,7 @@ def test_same_seed_twice_gives_identical_metrics(tiny, tmp_path):
     assert rows(a.run_dir) != rows(c.run_dir)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["kippo", "ppo"])
 def test_interrupt_then_resume_equals_uninterrupted(tiny, tmp_path, algo):
     kw = dict(algo=algo, total_timesteps=64 * 4)
@@ -123,6 +125,7 @@ def test_interrupt_then_resume_equals_uninterrupted(tiny, tmp_path, algo):
         np.testing.assert_array_equal(getattr(hp, f.name), getattr(hf, f.name), err_msg=f.name)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["ppo", "kippo"])
 def test_batched_and_split_seeds_equal_separate_runs_bit_for_bit(tiny, tmp_path, algo):
     """A seed's numbers do not depend on how many trials share its process or how the seeds are
@@ -153,6 +156,7 @@ def test_batched_and_split_seeds_equal_separate_runs_bit_for_bit(tiny, tmp_path,
     assert rows(batched[0].run_dir) != rows(batched[1].run_dir)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["kippo", "ppo"])
 def test_target_kl_stops_the_epochs_as_cleanrl(tiny, tmp_path, algo):
     """approx_kl of the last minibatch is > 0 once the policy has moved: a tiny target stops
@@ -168,6 +172,7 @@ def test_target_kl_stops_the_epochs_as_cleanrl(tiny, tmp_path, algo):
     assert drop(rows(tiny_kl.run_dir)) != drop(rows(off.run_dir))
 
 
+@pytest.mark.slow
 def test_kippo_learns_the_linear_system(tiny):
     """On x' = A x + B u the latent model can be exact: the state prediction loss must fall a lot."""
     (res,) = train(tiny(env_id="kippo/LinearSystem-v0", total_timesteps=256 * 10, num_steps=256,

@@ -172,6 +172,8 @@ def _last_screenshot_and_close(page, v, external: list, name: str) -> None:
     page.close()
 
 
+@pytest.mark.browser
+@pytest.mark.slow
 def test_mujoco_viewer_in_browser(runs, browser):
     v = _viewer(runs["ip"], episodes=2, baselines=False)
     port = v.port
@@ -210,6 +212,8 @@ def test_mujoco_viewer_in_browser(runs, browser):
     _wait(lambda: _port_is_free(port), 10, "the viewer's port to be released after stop()")
 
 
+@pytest.mark.browser
+@pytest.mark.slow
 def test_box2d_viewer_in_browser(runs, browser):
     v = _viewer(runs["ll"], episodes=1, baselines=False)
     port = v.port
@@ -236,6 +240,8 @@ def test_box2d_viewer_in_browser(runs, browser):
     _wait(lambda: _port_is_free(port), 10, "the port to be released")
 
 
+@pytest.mark.browser
+@pytest.mark.slow
 def test_kippo_view_cli_busy_port_and_time_to_first_frame(runs, browser):
     """The real command in a subprocess: a busy port moves on and the printed URL is the real
     one; time from `kippo view` start to the first rendered frame in the browser is recorded."""
@@ -281,6 +287,7 @@ def test_kippo_view_cli_busy_port_and_time_to_first_frame(runs, browser):
 
 # ---- without a browser ---------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_ppo_checkpoint_plays_without_latent_parts(runs):
     v = _viewer(runs["ip_ppo"], episodes=1)
     try:
@@ -297,6 +304,7 @@ def test_ppo_checkpoint_plays_without_latent_parts(runs):
         v.stop()
 
 
+@pytest.mark.slow
 def test_hopper_centred_and_ghost(runs):
     """Locomotion: the scene keeps the torso centred (--center-agent); obs = [qpos[1:], clipped qvel] is recognised, so
     the predicted state is drawn as a ghost with the actual frame's root x."""
@@ -319,6 +327,7 @@ def test_hopper_centred_and_ghost(runs):
         v.stop()
 
 
+@pytest.mark.slow
 def test_saved_trajectories_and_analysis_panels(runs, tmp_path):
     """--trajectories shows a saved rollout; the spectrum and error-vs-horizon panels come from
     koopman_tools (without the EDMDc baseline here: importing pykoopman alone takes 10-30 s on a
@@ -338,6 +347,7 @@ def test_saved_trajectories_and_analysis_panels(runs, tmp_path):
         v.stop()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["missing", "not_a_checkpoint", "dir_without_checkpoint", "bad_trajectories"])
 def test_bad_input_fails_before_any_server(runs, tmp_path, capsys, monkeypatch, kind):
     import viser
@@ -446,6 +456,7 @@ def test_error_chart_caps_a_diverging_baseline():
         s.stop()
 
 
+@pytest.mark.slow
 def test_viewer_errors_equal_evaluate_predictions_on_the_same_window(runs, tmp_path):
     """The viewer's prediction (ghost, curves, error chart) is koopman_tools' learned predictor fed
     the applied actions: its per-step errors on a window are exactly the ones evaluate_predictions
@@ -503,6 +514,8 @@ def vdata_predict(v, e, t, H):
 LIVE_ITERS, LIVE_LATENT = 40, 8
 
 
+@pytest.mark.browser
+@pytest.mark.slow
 def test_follow_a_live_training_in_browser(browser, tmp_path):
     """`kippo train` in the background (a checkpoint every 4 iterations of 64 steps), `--follow`
     attached to it and a Chromium page on it: the page moves on to newer checkpoints without the
@@ -618,6 +631,7 @@ def test_training_panel_figures_from_a_history():
     assert stride == 3 and 7 in idx and 999 in idx and len(idx) * 48 <= tp.MAX_POINTS + 2 * 48
 
 
+@pytest.mark.slow
 def test_viewing_never_imports_pykoopman(runs):
     """`kippo view` with its defaults, first frame and the latent-dynamics analysis included,
     imports neither pykoopman (5-20 s of CPU on 2 cores; only --baselines' EDMDc needs it) nor
@@ -642,6 +656,7 @@ print(json.dumps({{"done": bool(done), "errors": v.errors,
     assert res["imported"] == [], res
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["ip", "ll", "ip_ppo"])
 def test_reload_swaps_the_rollouts_in_place(runs, which):
     """Viewer.reload (what --follow calls) on a MuJoCo, a Box2D and a PPO run: the new episodes

@@ -13,6 +13,7 @@ from kippo.experiments.common import (PASS_THROUGH, Batch, ExperimentOptions, ex
                                       validate_options)
 from kippo.experiments.runner import make_config
 from kippo.experiments.tables import ewma_cte_markdown, summary_row, write_outputs
+from kippo.terms import TERMS
 
 # (label, losses included) in the order of Table 4.7
 SUBSETS = [
@@ -20,8 +21,8 @@ SUBSETS = [
     ("rec_latent", ("w_rec", "w_pred_latent")),
     ("rec_latent_state", ("w_rec", "w_pred_latent", "w_pred_state")),
 ]
-LOSSES = ("w_rec", "w_pred_latent", "w_pred_state")
-LOSS_NAMES = {"w_rec": "L_rec", "w_pred_latent": "L_pred-ls", "w_pred_state": "L_pred-ss"}
+LOSSES = tuple(t.weight for t in TERMS)
+LOSS_NAMES = {t.weight: t.label for t in TERMS}
 
 
 @dataclass
