@@ -83,6 +83,7 @@ def _same(a: dict, b: dict) -> bool:
     return all(torch.equal(a[n][k], b[n][k]) for n in ("actor_critic", "koopman") for k in a[n])
 
 
+@pytest.mark.slow
 def test_joint_clip_equals_separate_when_no_clip_binds_and_differs_when_one_does(tiny, tmp_path):
     """With both limits out of reach the joint path (both steps after both backwards) gives the
     separate path's numbers bit for bit; at CleanRL's 0.5 the clips bind and the runs differ."""
@@ -96,6 +97,7 @@ def test_joint_clip_equals_separate_when_no_clip_binds_and_differs_when_one_does
     assert not _same(_weights(tmp_path / "sep05"), _weights(tmp_path / "joint05"))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("switch", [("km_actions", "sampled"), ("terminal_target", "masked")])
 def test_a_switch_changes_the_representation_on_hopper(tiny, tmp_path, switch):
     """On Hopper (sampled actions leave the [-1, 1] box often; early episodes end in a few dozen
@@ -108,6 +110,7 @@ def test_a_switch_changes_the_representation_on_hopper(tiny, tmp_path, switch):
     assert ckpt_mod.load(str(tmp_path / "switched"))["config"][name] == value
 
 
+@pytest.mark.slow
 def test_both_ewma_readings_by_hand_and_ours_is_what_the_trainer_logs(tiny, tmp_path):
     """Eq. 4.1 with alpha = 0.05 read both ways on returns 10, 20, 40: ours (0.05 on the new
     return) 10 -> 10.5 -> 11.975; as printed (0.05 on the past) 10 -> 19.5 -> 38.975."""
