@@ -1,7 +1,7 @@
 """The one table of algorithms. Everything that names an algorithm reads it: the CLI choices
 (`--algo`), `TrainConfig.uses_koopman` / `uses_rpo`, the trainer, and the experiments (compare,
 ablate, grid, sweep, tables). Adding an algorithm is one entry here (plus its loss in
-kippo.losses if it has a new one)."""
+kippo.algo.losses if it has a new one)."""
 
 from __future__ import annotations
 

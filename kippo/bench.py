@@ -12,10 +12,10 @@ measurement in the same run, so before/after is a ratio taken minutes apart unde
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import tempfile
@@ -23,7 +23,18 @@ import time
 from dataclasses import dataclass, field
 from typing import Optional
 
+import gymnasium as gym
 import numpy as np
+import torch
+import tyro
+from rich.console import Console
+
+from kippo.envs import TrialEnvs, check_env_id
+from kippo.errors import ConfigError
+from kippo.run.atomic import write_text
+
+# the measuring code of one training, run as a script on either checkout's packages (PYTHONPATH)
+ONE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "bench_one.py")
 
 
 @dataclass
@@ -48,10 +59,6 @@ class BenchConfig:
 
 
 def env_only(env_id: str, steps: int, mode: str) -> float:
-    import gymnasium as gym
-
-    from kippo.envs import TrialEnvs
-
     rng = np.random.default_rng(0)
     if mode == "kippo":
         envs = TrialEnvs(env_id, 1, 0.99)
@@ -80,37 +87,6 @@ def env_only(env_id: str, steps: int, mode: str) -> float:
     return steps / (time.perf_counter() - t)
 
 
-def _one(env_id: str, algo: str, seeds: int, iterations: int) -> dict:
-    """Runs in a child process: train a few iterations, report steady-state SPS and peak RSS.
-    With several seeds the trainer splits them over worker processes: the aggregate SPS is the sum
-    of the workers' (each row's sps is its own process's) and the peak RSS this process's plus
-    the workers' (each worker counted at the largest worker's peak)."""
-    from kippo.config import TrainConfig
-    from kippo.trainer import train
-    try:  # this function also measures older checkouts (bench --against), whose trainer had no workers
-        from kippo.trainer import n_workers
-        from kippo.workers import split
-    except ImportError:
-        n_workers, split = (lambda cfg: 1), None
-
-    with tempfile.TemporaryDirectory() as d:
-        cfg = TrainConfig(env_id=env_id, algo=algo, total_timesteps=2048 * iterations, run_dir=os.path.join(d, "r"),
-                          seeds=list(range(1, seeds + 1)) if seeds > 1 else None, progress=False,
-                          track_tensorboard=False, checkpoint_every=10**9)
-        t = time.perf_counter()
-        res = train(cfg)
-        wall = time.perf_counter() - t
-    workers = n_workers(cfg)
-    groups = split(list(range(len(res))), workers) if workers > 1 else [list(range(len(res)))]
-    med = lambda i, k: float(np.median([r[k] for r in (res[i].history[1:] or res[i].history)]))
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    if workers > 1:  # every worker counted at the largest one's peak; shared pages counted in each
-        rss += workers * resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    return {"sps": sum(med(g[0], "sps") for g in groups), "wall_s": wall, "rollout_s": med(0, "rollout_s"),
-            "update_s": med(0, "update_s"), "peak_rss_mb": rss, "pss_mb": getattr(res[0], "memory_mb", float("nan")),
-            "workers": workers}
-
-
 def training(env_id: str, algo: str, seeds: int, iterations: int, root: Optional[str] = None) -> dict:
     """One measurement in a fresh process, of this checkout or of the checkout at `root`."""
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
@@ -118,7 +94,7 @@ def training(env_id: str, algo: str, seeds: int, iterations: int, root: Optional
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     # this file's measuring code, run on the other checkout's packages (PYTHONPATH): every checkout
     # is measured the same way, whatever its own bench did
-    cmd = [sys.executable, os.path.abspath(__file__), "--one", env_id, algo, str(seeds), str(iterations)]
+    cmd = [sys.executable, ONE, env_id, algo, str(seeds), str(iterations)]
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=root)
     if out.returncode != 0:
         raise RuntimeError(f"benchmark child failed: {' '.join(cmd)} (in {root or 'this checkout'})\n{out.stderr[-2000:]}")
@@ -133,7 +109,6 @@ class Worktree:
         git = lambda *a: subprocess.run(["git", "-C", repo, *a], capture_output=True, text=True)
         sha = git("rev-parse", "--short", rev)
         if sha.returncode != 0:
-            from kippo.config import ConfigError
             raise ConfigError(f"--against {rev!r}: not a git revision of {repo} ({sha.stderr.strip()}); "
                               "give a branch, tag or commit, e.g. --against main")
         self.rev, self.sha, self.repo, self.git = rev, sha.stdout.strip(), repo, git
@@ -170,7 +145,6 @@ def machine() -> str:
             cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
     except (OSError, StopIteration):
         pass
-    import torch
     return (f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, torch {torch.__version__} "
             f"({torch.backends.cpu.get_cpu_capability()}), torch threads {torch.get_num_threads()} default / 1 used")
 
@@ -189,7 +163,6 @@ def write_section(path: str, name: str, body: str) -> None:
         text = text[:text.index(begin)] + section + text[text.index(end) + len(end):]
     else:
         text = text.rstrip("\n") + "\n\n" + section + "\n"
-    from kippo.atomic import write_text
     write_text(path, text)
 
 
@@ -223,10 +196,6 @@ def _fmt(v: Optional[float], unit: str) -> str:
 
 
 def run(cfg: BenchConfig) -> str:
-    import contextlib
-
-    from rich.console import Console
-
     console = Console()
     lines = []
     started = time.strftime("%Y-%m-%d %H:%M")
@@ -329,10 +298,7 @@ def _targets_block(r: dict, sides: list, cleanrl_sps: Optional[float], seeds: in
 
 
 def main(argv: list[str]) -> int:
-    import tyro
-
     cfg = tyro.cli(BenchConfig, args=argv, prog="kippo bench")
-    from kippo.envs import check_env_id
     for env_id in cfg.envs:  # a clear one-line error for an unknown id, before any measurement
         check_env_id(env_id).close()
     run(cfg)
@@ -342,10 +308,4 @@ def main(argv: list[str]) -> int:
 if __name__ == "__main__":
     if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
         sys.path.pop(0)  # run as a file (bench --against): kippo's modules are not top-level modules
-    if sys.argv[1:2] == ["--one"]:
-        env_id, algo, seeds, iterations = sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
-        import warnings
-        warnings.filterwarnings("ignore")
-        print(json.dumps(_one(env_id, algo, seeds, iterations)))
-    else:
-        sys.exit(main(sys.argv[1:]))
+    sys.exit(main(sys.argv[1:]))

@@ -3,14 +3,26 @@ config with tyro and calls a function a notebook could call too."""
 
 from __future__ import annotations
 
+import errno
 import os
+import shlex
 import sys
+import warnings
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 
+import gymnasium  # noqa: F401 - its import puts a DeprecationWarning filter first: import it before ours
 import tyro
+from rich.console import Console
+from rich.table import Table
 
-from kippo.config import ConfigError
+from kippo import zoo
+from kippo.bench import main as bench_main
+from kippo.config import TrainConfig
+from kippo.errors import CheckpointError, ConfigError, DivergenceError, EnvError
+from kippo.evaluate import EvalConfig, evaluate
+from kippo.experiments.cli import COMMANDS
+from kippo.training import train
 
 USAGE = """usage: kippo <command> [options]
 
@@ -32,9 +44,6 @@ commands:
 
 
 def _train(argv: list[str]) -> int:
-    from kippo.config import TrainConfig
-    from kippo.trainer import train
-
     cfg = tyro.cli(TrainConfig, args=argv, prog="kippo train")
     results = train(cfg)
     _print_summary(results)
@@ -44,11 +53,6 @@ def _train(argv: list[str]) -> int:
 def _print_summary(results) -> None:
     """The table, then the full checkpoint paths (never cut to the terminal's width) and the
     commands a user runs next on them."""
-    import shlex
-
-    from rich.console import Console
-    from rich.table import Table
-
     table = Table(title="kippo train: summary")
     for col in ("seed", "steps", "episodes", "final EWMA", "CTE", "SPS", "wall s"):
         table.add_column(col)
@@ -73,8 +77,6 @@ def _print_summary(results) -> None:
 
 
 def _eval(argv: list[str]) -> int:
-    from kippo.evaluate import EvalConfig, evaluate
-
     cfg = tyro.cli(EvalConfig, args=argv, prog="kippo eval")
     rets = evaluate(cfg.checkpoint, cfg.episodes, cfg.seed, cfg.stochastic, cfg.device,
                     allow_env_module=cfg.allow_env_module)
@@ -96,8 +98,6 @@ class ExportConfig:
 
 
 def _export(argv: list[str]) -> int:
-    from kippo import zoo
-
     cfg = tyro.cli(ExportConfig, args=argv, prog="kippo export")
     if os.path.isdir(cfg.out):
         raise ConfigError(f"--out {cfg.out!r} is a directory; give a file name, e.g. {os.path.join(cfg.out, 'agent.pt')}")
@@ -118,11 +118,6 @@ class ZooConfig:
 
 
 def _zoo(argv: list[str]) -> int:
-    from rich.console import Console
-    from rich.table import Table
-
-    from kippo import zoo
-
     cfg = tyro.cli(ZooConfig, args=argv, prog="kippo zoo")
     if cfg.episodes < 1:
         raise ConfigError(f"--episodes {cfg.episodes}: evaluate at least 1 episode")
@@ -148,12 +143,10 @@ def _zoo(argv: list[str]) -> int:
 
 
 def _bench(argv: list[str]) -> int:
-    from kippo.bench import main as bench_main
     return bench_main(argv)
 
 
 def _experiment_commands() -> dict:
-    from kippo.experiments.cli import COMMANDS  # compare, ablate, grid, sweep, analyze
     return COMMANDS
 
 
@@ -169,10 +162,6 @@ THIRD_PARTY_NOISE = (
 def quiet_third_party_warnings() -> None:
     """Filter THIRD_PARTY_NOISE, keeping kippo's own warnings. Also for child processes (workers,
     Ray), through PYTHONWARNINGS (category-level only: that syntax takes no module regex)."""
-    import os
-    import warnings
-
-    import gymnasium  # noqa: F401 - its import puts a DeprecationWarning filter first: import it before ours
     for category, module, message in THIRD_PARTY_NOISE:
         warnings.filterwarnings("ignore", message=message, category=category, module=module)
     warnings.filterwarnings("default", module=r"kippo|koopman_tools|viz")
@@ -193,9 +182,6 @@ def main(argv: list[str] | None = None) -> int:
     if cmd not in handlers:
         print(f"kippo: unknown command {cmd!r}\n\n{USAGE}", file=sys.stderr)
         return 2
-    from kippo.checkpoint import CheckpointError
-    from kippo.envs import EnvError
-    from kippo.trainer import DivergenceError
 
     handler = handlers[cmd]
     if hasattr(handler, "load"):  # an entry point: import its package only when it is asked for
@@ -206,7 +192,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"kippo {cmd}: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:
-        import errno
         if e.errno not in (errno.ENOSPC, errno.EDQUOT):
             raise
         print(f"kippo {cmd}: error: no space left on the device ({e.filename or 'writing a file'}); the last "

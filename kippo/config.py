@@ -14,6 +14,7 @@ from typing import Annotated, Literal, Optional
 import tyro
 
 from kippo.algorithms import ALGO_NAMES, ALGORITHMS, AlgoName
+from kippo.errors import ConfigError, first_line  # noqa: F401 - raised and used by config's readers
 
 # Best latent dimension / horizon per environment (thesis Tables 4.5 and 4.6).
 ENV_DEFAULTS: dict[str, dict[str, int]] = {
@@ -29,27 +30,12 @@ GENERIC_DEFAULTS = {"latent_dim": 48, "horizon": 3}
 ALGOS = ALGO_NAMES  # the table in kippo.algorithms
 
 
-class ConfigError(ValueError):
-    """A configuration value is invalid; the message names the field and the fix."""
-
-
-def first_line(e: BaseException | str, limit: int = 200) -> str:
-    """The first non-empty line of an exception's text (or its type name), cut to `limit`
-    characters: third-party messages can span many lines (yaml, torch), and kippo's errors are
-    one line."""
-    text = str(e) if not isinstance(e, str) else e
-    line = next((ln.strip() for ln in text.splitlines() if ln.strip()), "")
-    if not line and isinstance(e, BaseException):
-        line = type(e).__name__
-    return line if len(line) <= limit else line[:limit - 3] + "..."
-
-
 def check_device(device: str) -> None:
     """--device: cpu, or a CUDA device torch can see (else one ConfigError line, not torch's trace)."""
     if not isinstance(device, str) or not (device == "cpu" or re.fullmatch(r"cuda(:\d+)?", device)):
         raise ConfigError(f"--device {device!r}: use cpu or cuda[:N]")
     if device.startswith("cuda"):
-        import torch
+        import torch  # lazy: torch takes seconds to import, and every command's --help reads this module
         if not torch.cuda.is_available():
             raise ConfigError(f"--device {device}: no CUDA device is visible to torch; use --device cpu")
 
@@ -164,7 +150,7 @@ class TrainConfig:
     """kept (default): the transition into a terminal state is a prediction target; masked: it is
     dropped, as Algorithm 1 line 14's mask, the cumulative product of the done flags d_{t+1}.."""
     grad: Literal["manual", "autograd"] = "manual"
-    """how the losses' gradients are computed: manual (default: hand-written, kippo.losses) or
+    """how the losses' gradients are computed: manual (default: hand-written, kippo.algo.losses) or
     autograd (torch.autograd through the same forward: the reference, ~2x slower on CPU)"""
 
     # derived by resolve() from the above: in config.json, not command-line options

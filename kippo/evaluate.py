@@ -12,6 +12,8 @@ import torch
 import tyro
 
 from kippo import checkpoint as ckpt_mod
+from kippo.config import check_device, check_seed
+from kippo.errors import ConfigError
 
 
 @dataclass
@@ -62,8 +64,6 @@ class Policy:
 def evaluate(checkpoint: str, episodes: int = 10, seed: int = 12345, stochastic: bool = False,
              device: str = "cpu", ckpt: Optional[dict] = None, allow_env_module=()) -> np.ndarray:
     """Raw episodic returns of `episodes` episodes (episode i reset with seed + i)."""
-    from kippo.config import ConfigError, check_device, check_seed
-
     if episodes < 1:
         raise ConfigError(f"--episodes {episodes}: evaluate at least one episode")
     check_seed(seed)

@@ -3,7 +3,7 @@
 One process steps its trials' envs and runs their networks on one core, so a second core stays
 idle however the work inside a process is arranged. Here the seeds are split into contiguous
 groups ([1, 2, 3, 4] on 2 workers: [1, 2] and [3, 4]), each group trained batched by
-`kippo.trainer.train_group` in a child process; the parent shows one progress bar (steps/s
+`kippo.training.loop.train_group` in a child process; the parent shows one progress bar (steps/s
 summed over the workers) and calls the user's callback once per iteration with every seed's row.
 On Linux the workers are forked: they share the parent's imported torch (~570 MB resident per
 process here, most of it the same pages) instead of loading their own. Elsewhere they are
@@ -27,11 +27,18 @@ import queue as queue_mod
 import signal
 import sys
 import time
+import warnings
 from typing import Optional
 
+import gymnasium  # noqa: F401 - its import resets the DeprecationWarning filter: before ours
 import numpy as np
+from threadpoolctl import threadpool_limits
 
+from kippo import checkpoint as ckpt_mod
 from kippo.config import TrainConfig
+from kippo.run.progress import Progress
+from kippo.run.results import TrialResult
+from kippo.run.procs import memory_mb
 
 
 def split(items: list, n: int) -> list[list]:
@@ -40,23 +47,13 @@ def split(items: list, n: int) -> list[list]:
     return [[items[i] for i in g] for g in idx if len(g)]
 
 
-def _worker(j: int, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]], q,
+def _worker(target, j: int, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]], q,
             acks=None) -> None:
-    import warnings
-
-    import gymnasium  # noqa: F401 - its import resets the DeprecationWarning filter: import it first
     warnings.simplefilter("ignore", DeprecationWarning)
     # a parent started with SIGINT ignored (a background job) passes that on: the parent's stop
     # request (SIGINT) must still raise KeyboardInterrupt here
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        from threadpoolctl import threadpool_limits
-        threadpool_limits(cfg.torch_threads)  # numpy's BLAS: one core per worker, as torch
-    except ImportError:  # pragma: no cover
-        pass
-    from kippo import checkpoint as ckpt_mod
-    from kippo.trainer import train_group
-
+    threadpool_limits(cfg.torch_threads)  # numpy's BLAS: one core per worker, as torch
     try:
         ckpts = [ckpt_mod.load(p, allow_env_module=cfg.allow_env_module) for p in resume] if resume else None
         def report(iteration: int, rows: list[dict]) -> None:
@@ -64,7 +61,7 @@ def _worker(j: int, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list
             if acks is not None and acks.get() == "stop":  # in step with the parent's callback
                 raise KeyboardInterrupt
 
-        res = train_group(cfg, run_dirs, ckpts, callback=report)
+        res = target(cfg, run_dirs, ckpts, callback=report)
         q.put(("done", j, res, memory_mb()))
     except KeyboardInterrupt:  # before the loop started: nothing to save
         q.put(("interrupted", j, None))
@@ -78,10 +75,11 @@ def _worker(j: int, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list
         q.put(("exit", j, None))
 
 
-def train_on_workers(cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]], workers: int,
+def train_on_workers(target, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]], workers: int,
                      callback=None) -> list:
-    """Train cfg.trial_seeds (resolved cfg) on `workers` processes; TrialResults in seed order."""
-    from kippo.trainer import Progress, TrialResult
+    """Train cfg.trial_seeds (resolved cfg) on `workers` processes, each running
+    `target(cfg, run_dirs, ckpts, callback)` (kippo.training.loop.train_group, passed in so that
+    this module needs nothing of the training); TrialResults in seed order."""
 
     seeds = cfg.trial_seeds
     groups = split(list(range(len(seeds))), workers)
@@ -95,11 +93,10 @@ def train_on_workers(cfg: TrainConfig, run_dirs: list[str], resume: Optional[lis
     ctx = mp.get_context("fork" if sys.platform == "linux" else "spawn")
     q = ctx.Queue()
     acks = [ctx.Queue() for _ in jobs] if callback is not None else [None] * len(jobs)
-    procs = [ctx.Process(target=_worker, args=(j, *job, q, acks[j]), name=f"kippo-worker{j}")
+    procs = [ctx.Process(target=_worker, args=(target, j, *job, q, acks[j]), name=f"kippo-worker{j}")
              for j, job in enumerate(jobs)]
     start_it = 0
     if resume:
-        from kippo import checkpoint as ckpt_mod
         start_it = min(int(ckpt_mod.load(p, allow_env_module=cfg.allow_env_module)["iteration"]) for p in resume)
     progress = Progress(cfg, len(seeds), start_it) if cfg.progress else None
     t0 = time.time()
@@ -171,17 +168,6 @@ def train_on_workers(cfg: TrainConfig, run_dirs: list[str], resume: Optional[lis
     if len(out) != len(seeds):  # a worker stopped before its loop: report what exists
         raise KeyboardInterrupt
     return out
-
-
-def memory_mb() -> float:
-    """This process's proportional set size (MB): its private pages plus its share of the pages it
-    shares (forked workers share most of torch), so summing it over processes counts each page
-    once. NaN where /proc has no smaps_rollup."""
-    try:
-        with open("/proc/self/smaps_rollup") as f:
-            return next(int(line.split()[1]) for line in f if line.startswith("Pss:")) / 1024
-    except (OSError, StopIteration, ValueError):
-        return float("nan")
 
 
 def _interrupt(procs, exited: set[int]) -> None:

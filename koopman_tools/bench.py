@@ -29,7 +29,7 @@ CONFIGS = (("defaults", []), ("--baselines all", ["--baselines", "all"]))
 
 def _checkpoint(tmp: str) -> str:
     from kippo.config import TrainConfig
-    from kippo.trainer import train
+    from kippo.training import train
 
     cfg = TrainConfig(env_id="InvertedPendulum-v4", algo="kippo", total_timesteps=8 * 2048,
                       run_dir=os.path.join(tmp, "ip"), progress=False, track_tensorboard=False)

@@ -66,7 +66,7 @@ def default_out_dir(checkpoint: str) -> str:
 def inspect_main(argv: list[str]) -> int:
     import torch
 
-    from kippo.config import ConfigError
+    from kippo.errors import ConfigError
     from koopman_tools.report import inspect
 
     cfg = tyro.cli(InspectConfig, args=argv, prog="kippo inspect")

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from kippo import checkpoint as ckpt_mod
-from kippo.checkpoint import CheckpointError  # noqa: F401 - re-exported (koopman_tools.loading.CheckpointError)
+from kippo.errors import CheckpointError  # noqa: F401 - re-exported (koopman_tools.loading.CheckpointError)
 
 
 class NoLatentModelError(ValueError):

@@ -1,5 +1,5 @@
 """How well does each predictor predict k = 1..H_max steps ahead, open loop, from real states and
-the actions actually applied? Per-step error e(k) and CTE(H) (thesis Eq. 4.2, from kippo.metrics,
+the actions actually applied? Per-step error e(k) and CTE(H) (thesis Eq. 4.2, from kippo.algo.metrics,
 the one definition) for the learned model and the baselines, on the same held-out windows
 (koopman_tools.windows), every model through the one predictor interface
 (koopman_tools.predictors).
@@ -17,7 +17,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from kippo.metrics import cte_curve, step_errors
+from kippo.algo.metrics import cte_curve, step_errors
 from koopman_tools.loading import LoadedModel
 from koopman_tools.predictors import DEFAULT_BASELINES, LEARNED, PREDICTORS, fit_predictors
 from koopman_tools.trajectories import Trajectories

@@ -22,7 +22,7 @@ from typing import Optional, Protocol, Sequence
 
 import numpy as np
 
-from kippo.metrics import cte, step_errors
+from kippo.algo.metrics import cte, step_errors
 from koopman_tools.loading import LoadedModel
 from koopman_tools.regression import AffineFit, choose_ridge, condition_note, fit_affine
 from koopman_tools.trajectories import Trajectories

@@ -381,7 +381,7 @@ def _write_html(path: str, s: dict, files: dict) -> None:
               f"<p>Baselines fitted on episodes {_fmt(pr['train_episodes'])} (EDMDc's ridge chosen on a validation "
               f"split of them), everything scored on the windows of episodes {_fmt(pr['test_episodes'])} (normalised "
               "observations, applied actions; windows never cross an episode end). e(k) = mean |x̂_k − x_k|; CTE(H) "
-              "from kippo.metrics (thesis Eq. 4.2). The float32 floor row is the error of a prediction one float32 "
+              "from kippo.algo.metrics (thesis Eq. 4.2). The float32 floor row is the error of a prediction one float32 "
               f"spacing off at every true value: numbers within {FLOOR_TIE:g}× of it are round-off and are marked "
               "'at floor'; rankings clip at it and tie the models there.</p>",
               "".join(f"<p class=warn>{_fmt(n)}</p>" for n in pr["notes"]),

@@ -1,6 +1,6 @@
 """Prediction windows of a rollout and the episode splits every predictor is fitted and scored on.
 
-Windows come from kippo.rollout.build_windows (the trainer's windows): a window starting at t
+Windows come from kippo.algo.rollout.build_windows (the trainer's windows): a window starting at t
 holds x_t..x_{t+H} and u_t..u_{t+H-1}; step k is masked once the episode has ended, so no window
 crosses an episode boundary. Episodes are split in order: the first `train_frac` fit the
 baselines, the rest are scored; a predictor that tunes itself splits its training episodes once
@@ -16,7 +16,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from kippo.rollout import build_windows
+from kippo.algo.rollout import build_windows
 from koopman_tools.trajectories import Trajectories
 
 

@@ -30,7 +30,7 @@ trains one (about a minute on 2 CPU cores with the default budget)."""),
 RUN_DIR = os.environ.get("KIPPO_NB_RUN_DIR", "runs/notebook_quickstart")
 TOTAL_TIMESTEPS = int(os.environ.get("KIPPO_NB_STEPS", "20480"))  # 10 iterations of 2048 steps"""),
     ("code", """from kippo.config import TrainConfig
-from kippo.trainer import train
+from kippo.training import train
 from kippo import checkpoint
 
 if not os.path.exists(checkpoint.checkpoint_path(RUN_DIR)):
@@ -55,7 +55,7 @@ print(f"evaluation return: mean {returns.mean():.1f}, std {returns.std():.1f}")"
 CTE (thesis Eq. 4.2) measures how well the latent model predicts the next H normalised
 observations. A falling CTE means the linear latent model is learning the dynamics."""),
     ("code", """import matplotlib.pyplot as plt
-from kippo.metrics import read_metrics
+from kippo.run.logs import read_metrics
 
 m = read_metrics(RUN_DIR)
 fig, ax = plt.subplots(1, 3, figsize=(13, 3.2))
@@ -114,7 +114,7 @@ else:
     ckpt_file = checkpoint.checkpoint_path(CHECKPOINT)
 if not os.path.exists(ckpt_file):
     from kippo.config import TrainConfig
-    from kippo.trainer import train
+    from kippo.training import train
     small = TRAIN_STEPS < 2048  # a tiny budget, for a quick try
     cfg = TrainConfig(env_id="InvertedPendulum-v4", algo="kippo", total_timesteps=TRAIN_STEPS,
                       run_dir=CHECKPOINT, progress=False,

@@ -5,7 +5,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from kippo.envs import EnvError, TrialEnvs, check_env_id, control_dt
+from kippo.errors import EnvError
+from kippo.envs import TrialEnvs, check_env_id, control_dt
 
 
 def cleanrl_stack(env_id, gamma):

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from kippo.metrics import read_metrics
+from kippo.run.logs import read_metrics
 
 from kippo import checkpoint as ckpt_mod
 from kippo.cli import main as cli_main

@@ -27,7 +27,7 @@ import torch
 
 from kippo import checkpoint as ckpt_mod
 from kippo.config import TrainConfig
-from kippo.trainer import train
+from kippo.training import train
 
 REPO = Path(__file__).resolve().parents[1]
 N_ITER = 30
@@ -108,7 +108,7 @@ def assert_same_run(run: Path, ref: Path) -> None:
 
 
 def wait_for_a_write_in_progress(run: Path, proc: subprocess.Popen, timeout: float = 60) -> bool:
-    """Until a checkpoint's temp file exists (kippo.atomic writes it, then renames it over
+    """Until a checkpoint's temp file exists (kippo.run.atomic writes it, then renames it over
     latest.pt): True, or False when `proc` exits or none was seen in time."""
     ckdir = run / "checkpoints"
     t0 = time.time()

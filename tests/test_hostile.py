@@ -59,7 +59,7 @@ FIX = re.compile(r"\b(pass|use|choose|give|delete|wait|stop|free|retrain|install
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> Path:
     """One tiny KIPPO run (2 iterations of 64 steps): every crafted checkpoint starts from it."""
-    from kippo.trainer import train
+    from kippo.training import train
 
     root = tmp_path_factory.mktemp("hostile_trained")
     (res,) = train(tiny_config(root))
@@ -96,8 +96,8 @@ class Ctx:
         return p
 
     def hold(self, directory: Path) -> int:
-        """Another process holds `directory` (kippo.locking), as a running kippo would; its pid."""
-        code = ("import sys, time\nfrom kippo.locking import acquire\nacquire(sys.argv[1], 'directory')\n"
+        """Another process holds `directory` (kippo.run.locking), as a running kippo would; its pid."""
+        code = ("import sys, time\nfrom kippo.run.locking import acquire\nacquire(sys.argv[1], 'directory')\n"
                 "print('held', flush=True)\ntime.sleep(300)\n")
         p = subprocess.Popen([sys.executable, "-c", code, str(directory)], stdout=subprocess.PIPE, text=True,
                              cwd=REPO)
@@ -498,10 +498,10 @@ def run_command(spec, capsys) -> tuple[int, str, str]:
     whose kippo errors count as exit status 2 with the message on stderr). A Python exception
     escaping is a traceback: it fails the case. A command that runs on (a viewer that starts
     serving) is stopped after 120 s and fails the case."""
-    from kippo.checkpoint import CheckpointError
+    from kippo.errors import CheckpointError
     from kippo.cli import main
-    from kippo.config import ConfigError
-    from kippo.envs import EnvError
+    from kippo.errors import ConfigError
+    from kippo.errors import EnvError
 
     def too_long(*_):
         raise _TooLong("the command was still running after 120 s: the input was accepted")
@@ -607,7 +607,7 @@ def test_orphan_temp_files_are_removed_by_the_next_writer(trained, tmp_path):
     (here a resume that trains one more iteration) removes them, and only then."""
     from kippo import checkpoint as ckpt_mod
     from kippo.config import TrainConfig
-    from kippo.trainer import train
+    from kippo.training import train
 
     run = tmp_path / "run"
     shutil.copytree(trained, run)
@@ -648,7 +648,7 @@ def test_interrupted_summary_reports_the_checkpoint_not_the_partial_iteration(ti
     """Ctrl-C mid-iteration: the summary's numbers are those of the checkpoint (the last completed
     iteration), CTE included."""
     from kippo import checkpoint as ckpt_mod
-    from kippo.trainer import train
+    from kippo.training import train
 
     calls = {"n": 0}
 
@@ -724,10 +724,10 @@ def test_a_killed_holder_leaves_no_stale_lock_and_clearing_keeps_the_lock(tmp_pa
     """The lock dies with its process, however it dies: while a holder runs, a second acquire is
     refused naming its pid; after SIGKILL the directory is free at once. Within a process the lock
     is re-entrant, and clear_directory empties a held directory but keeps its lock file."""
-    from kippo import locking
+    from kippo.run import locking
 
     d = tmp_path / "run"
-    code = "import sys, time\nfrom kippo.locking import acquire\nacquire(sys.argv[1], 'x')\nprint('held', flush=True)\n" \
+    code = "import sys, time\nfrom kippo.run.locking import acquire\nacquire(sys.argv[1], 'x')\nprint('held', flush=True)\n" \
            "time.sleep(300)\n"
     holder = subprocess.Popen([sys.executable, "-c", code, str(d)], stdout=subprocess.PIPE, text=True, cwd=REPO)
     try:
@@ -753,9 +753,9 @@ def test_a_corrupt_latent_history_is_a_value_error_and_a_resume_replaces_it(trai
     checkpoint's iteration instead of failing."""
     import numpy as np
 
-    from kippo import latent_history
+    from kippo.run import latent_history
     from kippo.config import TrainConfig
-    from kippo.trainer import train
+    from kippo.training import train
 
     run = tmp_path / "run"
     shutil.copytree(trained, run)

@@ -15,10 +15,10 @@ import torch
 
 import koopman_tools as kt
 from kippo import checkpoint as ckpt_mod
-from kippo.checkpoint import CheckpointError
+from kippo.errors import CheckpointError
 from kippo.config import TrainConfig
-from kippo.linear_env import DEFAULT_A, DEFAULT_B
-from kippo.trainer import train
+from kippo.envs.linear import DEFAULT_A, DEFAULT_B
+from kippo.training import train
 from koopman_tools.loading import load_checkpoint
 
 A = np.asarray(DEFAULT_A)

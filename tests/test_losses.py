@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from kippo.losses import koopman_losses, ppo_loss
-from kippo.networks import ActorCritic, KoopmanModel, trial_generators
-from kippo.rollout import build_windows, compute_gae
+from kippo.algo.losses import koopman_losses, ppo_loss
+from kippo.algo.networks import ActorCritic, KoopmanModel, trial_generators
+from kippo.algo.rollout import build_windows, compute_gae
 
 
 def linear_model(enc=2.0, dec=0.25, act=1.0, K=0.5, B=1.0) -> KoopmanModel:
@@ -134,10 +134,10 @@ def _real_minibatch(tmp_path, env_id: str = "Hopper-v4", seeds=(1, 2), **kw):
     trainer gathers it."""
     from kippo.config import TrainConfig
     from kippo.envs import check_env_id, control_dt
-    from kippo.inference import NumpyPolicy
-    from kippo.rollout import RolloutStorage, compute_gae
-    from kippo.state import build_state
-    from kippo.trainer import collect_rollout, gather, update_batch
+    from kippo.algo.inference import NumpyPolicy
+    from kippo.algo.rollout import RolloutStorage, compute_gae
+    from kippo.algo.state import build_state
+    from kippo.training.loop import collect_rollout, gather, update_batch
     cfg = TrainConfig(env_id=env_id, algo="kippo", seeds=list(seeds), num_steps=64, num_minibatches=4, update_epochs=1,
                       hidden_size=32, progress=False, track_tensorboard=False, **kw).resolve()
     probe = check_env_id(env_id)
@@ -158,7 +158,7 @@ def _real_minibatch(tmp_path, env_id: str = "Hopper-v4", seeds=(1, 2), **kw):
 def test_gradient_isolation_both_ways_on_the_trainers_path(tmp_path, grad):
     """On a real Hopper minibatch, through the trainer's own steps: the representation's gradient
     touches only its optimiser's buffer, and PPO's (on phi_x(x), detached) only the actor-critic's."""
-    from kippo.trainer import ppo_grad, representation_grad
+    from kippo.training.loop import ppo_grad, representation_grad
     state, mb = _real_minibatch(tmp_path, grad=grad)
     state.opt_ac.zero_grad()
     sums = torch.zeros(3, state.S)
@@ -174,7 +174,7 @@ def test_gradient_isolation_both_ways_on_the_trainers_path(tmp_path, grad):
 def test_manual_gradients_equal_autograd_on_a_real_hopper_minibatch(tmp_path):
     """--grad manual (hand-written) and --grad autograd (the reference, through the same forward)
     give the same terms and the same gradients on a real Hopper minibatch, per trial."""
-    from kippo.trainer import ppo_grad, representation_grad
+    from kippo.training.loop import ppo_grad, representation_grad
     got = {}
     for grad in ("manual", "autograd"):
         state, mb = _real_minibatch(tmp_path / grad, grad=grad)
@@ -192,11 +192,11 @@ def test_manual_gradients_equal_autograd_on_a_real_hopper_minibatch(tmp_path):
 
 
 def test_flat_adam_equals_torch_adam_and_clipping_bit_for_bit_and_resumes_from_its_slices():
-    """kippo.optim.FlatAdam (parameters in one padded buffer, torch's fused kernel called once):
+    """kippo.algo.optim.FlatAdam (parameters in one padded buffer, torch's fused kernel called once):
     the same numbers as torch.optim.Adam(fused=True) with clip_grad_norm_, per trial, and the same
     again after its state went through the checkpoint's per-trial slices."""
-    from kippo.networks import BMLP
-    from kippo.optim import FlatAdam
+    from kippo.algo.networks import BMLP
+    from kippo.algo.optim import FlatAdam
 
     torch.manual_seed(0)
     S, sizes = 3, [5, 7, 3]
@@ -265,7 +265,7 @@ def test_flat_adam_equals_torch_adam_and_clipping_bit_for_bit_and_resumes_from_i
 def test_hand_written_koopman_gradients_equal_autograd(hidden_layers, horizon, weights, obs_dim):
     """koopman_losses_backward's terms equal koopman_losses', and its gradients equal autograd's
     through koopman_losses, for every parameter, trial by trial (masks with ended episodes)."""
-    from kippo.losses import koopman_losses_backward
+    from kippo.algo.losses import koopman_losses_backward
 
     S, M, A, L = 2, 6, 2, 4
     gens = trial_generators([3, 4])
@@ -298,7 +298,7 @@ def test_hand_written_koopman_gradients_equal_autograd(hidden_layers, horizon, w
 def test_hand_written_ppo_gradients_equal_autograd(norm_adv, clip_vloss, rpo, ent_coef):
     """ppo_loss_backward's terms equal ppo_loss', and its gradients equal autograd's, with ratios
     and values on both sides of the clip range (and exactly at the clip's edge)."""
-    from kippo.losses import ppo_loss_backward
+    from kippo.algo.losses import ppo_loss_backward
 
     S, M, d, A = 2, 16, 5, 3
     ref = ActorCritic(S, d, A, trial_generators([5, 6]))

@@ -8,10 +8,12 @@ import pytest
 import torch
 
 from kippo import checkpoint as ckpt_mod
-from kippo.config import ConfigError, SWITCHES, TrainConfig
-from kippo.optim import FlatAdam, clip_grad_norm_joint_
-from kippo.rollout import RolloutStorage, build_windows
-from kippo.trainer import representation_windows, train
+from kippo.errors import ConfigError
+from kippo.config import SWITCHES, TrainConfig
+from kippo.algo.optim import FlatAdam, clip_grad_norm_joint_
+from kippo.algo.rollout import RolloutStorage, build_windows
+from kippo.training.loop import representation_windows
+from kippo.training import train
 
 
 def test_each_switch_defaults_to_our_reading_and_refuses_other_values():
@@ -117,7 +119,8 @@ def test_both_ewma_readings_by_hand_and_ours_is_what_the_trainer_logs(tiny, tmp_
     import pandas as pd
 
     from kippo.experiments.runner import _read_run
-    from kippo.metrics import ewma_readings, read_metrics
+    from kippo.algo.metrics import ewma_readings
+    from kippo.run.logs import read_metrics
     got = ewma_readings([10.0, 20.0, 40.0])
     assert got["ours"] == pytest.approx(11.975, abs=1e-12)
     assert got["eq41_as_printed"] == pytest.approx(38.975, abs=1e-12)

@@ -10,12 +10,13 @@ import pytest
 import torch
 
 from kippo import checkpoint as ckpt_mod
-from kippo import latent_history
+from kippo.run import latent_history
 from kippo.cli import main as cli_main
-from kippo.config import ConfigError
-from kippo.envs import EnvError
+from kippo.errors import ConfigError
+from kippo.errors import EnvError
 from kippo.evaluate import evaluate
-from kippo.trainer import DivergenceError, train
+from kippo.errors import DivergenceError
+from kippo.training import train
 
 TIME_COLS = {"time_s", "sps", "rollout_s", "update_s"}
 
@@ -189,7 +190,7 @@ def test_ppo_does_not_touch_the_representation_when_its_losses_are_off(tiny):
     cfg0 = tiny(run_dir=res.run_dir + "_init", total_timesteps=64, w_rec=0.0, w_pred_latent=0.0, w_pred_state=0.0,
                 update_epochs=1)
     # the same seed's initial weights: an untrained model built the way the trainer builds it
-    from kippo.networks import KoopmanModel, trial_generators
+    from kippo.algo.networks import KoopmanModel, trial_generators
     cfg0 = cfg0.resolve()
     gens = trial_generators([1])
     km0 = KoopmanModel(1, 4, 1, cfg0.latent_dim, cfg0.latent_action_dim, cfg0.hidden_layers, cfg0.hidden_size, gens)
@@ -260,7 +261,7 @@ def test_bad_config_stops_before_work_with_a_clear_error(tmp_path, capsys, args,
 
 
 def test_nan_loss_stops_with_the_loss_named_and_keeps_the_last_checkpoint(tiny, monkeypatch):
-    import kippo.trainer as trainer_mod
+    import kippo.training.loop as trainer_mod
     real = trainer_mod.koopman_losses_backward
     calls = {"n": 0}
 

@@ -34,7 +34,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def _train(run_dir: Path, env_id: str, algo: str = "kippo") -> str:
     from kippo.config import TrainConfig
-    from kippo.trainer import train
+    from kippo.training import train
 
     cfg = TrainConfig(env_id=env_id, algo=algo, total_timesteps=256, num_steps=256, num_minibatches=2,
                       update_epochs=1, run_dir=str(run_dir), progress=False, track_tensorboard=False,
@@ -606,7 +606,7 @@ def test_training_panel_figures_from_a_history():
     """The eigenvalue-path figure from a synthetic history: one marker per record and eigenvalue,
     paths that follow an eigenvalue when two magnitudes cross (the file sorts them by magnitude),
     and every k-th record past MAX_POINTS."""
-    from kippo.latent_history import HistoryWriter, LatentHistory
+    from kippo.run.latent_history import HistoryWriter, LatentHistory
     from viz import training_plots as tp
 
     w = HistoryWriter.__new__(HistoryWriter)

@@ -9,9 +9,10 @@ import pytest
 from kippo import checkpoint as ckpt_mod
 from kippo import zoo
 from kippo.cli import main as cli_main
-from kippo.config import ConfigError, TrainConfig
+from kippo.errors import ConfigError
+from kippo.config import TrainConfig
 from kippo.evaluate import evaluate
-from kippo.trainer import train
+from kippo.training import train
 
 
 def test_an_export_reads_like_its_checkpoint_and_refuses_resume(tiny, tmp_path, capsys):

@@ -56,7 +56,7 @@ def _free_port() -> int:
 
 def _checkpoint(tmp: str) -> str:
     from kippo.config import TrainConfig
-    from kippo.trainer import train
+    from kippo.training import train
 
     cfg = TrainConfig(env_id="InvertedPendulum-v4", algo="kippo", total_timesteps=4 * 2048,
                       run_dir=os.path.join(tmp, "ip"), progress=False, track_tensorboard=False)

@@ -97,9 +97,9 @@ def build_viewer(cfg: ViewConfig):
 def view(argv: list[str]) -> int:
     t0 = time.monotonic()
     cfg = tyro.cli(ViewConfig, args=argv, prog="kippo view")
-    from kippo.checkpoint import CheckpointError
-    from kippo.config import ConfigError
-    from kippo.envs import EnvError
+    from kippo.errors import CheckpointError
+    from kippo.errors import ConfigError
+    from kippo.errors import EnvError
     from viz.data import ViewError
     from viz.net import exposure_warning, listen_urls
 

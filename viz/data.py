@@ -36,7 +36,7 @@ def get_trajectories(model, episodes: int, seed: int, trajectories_file: Optiona
         try:
             traj = kt_traj.Trajectories.load(trajectories_file)
         except Exception as e:  # zip/npz errors, missing arrays
-            from kippo.config import first_line
+            from kippo.errors import first_line
             raise ViewError(f"--trajectories {trajectories_file!r} is not a saved Trajectories file "
                             f"({type(e).__name__}: {first_line(e, 150)}); save one with "
                             "koopman_tools.trajectories.collect(...).save(path), or leave the option out") from None

@@ -76,7 +76,7 @@ class CheckpointFollower:
 
     def check(self) -> bool:
         """One poll: True when a newer checkpoint was swapped in."""
-        from kippo.checkpoint import CheckpointError
+        from kippo.errors import CheckpointError
         from viz import data as vdata
 
         stamp = file_stamp(self.path)

@@ -1,4 +1,4 @@
-"""The training panel's two figures (plotly), from a run's latent history (kippo.latent_history):
+"""The training panel's two figures (plotly), from a run's latent history (kippo.run.latent_history):
 K's eigenvalues in the complex plane at every recorded iteration, coloured by iteration and joined
 into paths, with the unit circle and the selected iteration's eigenvalues ringed; and the CTE and
 EWMA over the iterations with the checkpoint on screen marked. Plain functions of the history:

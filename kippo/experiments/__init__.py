@@ -1,4 +1,4 @@
-"""Experiment workflows of the thesis' Chapter 4, on top of `kippo.trainer.train`:
+"""Experiment workflows of the thesis' Chapter 4, on top of `kippo.training.train`:
 
 - `compare`  PPO vs KIPPO (vs RPO / KIRPO) over seeds: Table 4.3 and Figure 4.2
 - `ablate`   KIPPO's loss subsets: Table 4.7

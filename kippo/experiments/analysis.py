@@ -25,9 +25,14 @@ from dataclasses import dataclass
 from typing import Annotated, Literal, Optional
 
 import numpy as np
+import pandas as pd
 import tyro
 
-from kippo.experiments.runner import ExperimentError
+from kippo.experiments import plots
+from kippo.experiments.reporter import Reporter
+from kippo.experiments.runner import ExperimentError, train_field_names
+from kippo.experiments.sweep import read_results, results_path
+from kippo.experiments.tables import fmt, markdown
 
 META = {"trial_id", "kind", "algo", "env", "status", "final_ewma_mean", "final_ewma_std", "cte_mean", "cte_std",
         "wall_s", "seeds", "steps", "finished_at", "error"}
@@ -64,7 +69,6 @@ DESCRIPTION = ("Section 4.3 of the thesis on a sweep: per-env standardisation ag
 
 def load_sweep(sweep_dir: str):
     """(results DataFrame of the last row per trial and env, hyperparameter names)."""
-    from kippo.experiments.sweep import read_results, results_path
     if not os.path.isdir(sweep_dir):
         raise ExperimentError(f"{sweep_dir!r} is not a directory; pass the --out of a kippo sweep")
     if not os.path.exists(results_path(sweep_dir)):
@@ -78,7 +82,6 @@ def load_sweep(sweep_dir: str):
         with open(spec_path) as f:
             params = list(json.load(f)["param_names"])
     else:
-        from kippo.experiments.runner import train_field_names
         names = set(train_field_names())
         params = [c for c in df.columns if c not in META and c in names]
     if not params:
@@ -92,7 +95,6 @@ def _norm_env(env: str) -> str:
 
 def baseline_table(df, cfg: AnalyzeConfig) -> tuple[dict, list[str]]:
     """{env of the sweep: (mu_b, sigma_b)} and notes on how it was chosen."""
-    import pandas as pd
     envs = list(dict.fromkeys(df["env"]))
     notes = []
     if cfg.baseline is not None:
@@ -145,7 +147,6 @@ def baseline_table(df, cfg: AnalyzeConfig) -> tuple[dict, list[str]]:
 def standardise(df, params: list[str], baseline: dict):
     """One row per trial: its hyperparameters, z_mean and z_std averaged over the envs with a
     baseline (only trials with an ok row on every such env), and the per-env values."""
-    import pandas as pd
     t = df[(df["kind"] != "baseline") & (df["status"] == "ok") & df["env"].isin(list(baseline))].copy()
     for p in params:  # integer hyperparameters read back as floats next to the baseline's blanks
         v = pd.to_numeric(t[p], errors="coerce")
@@ -172,8 +173,7 @@ def standardise(df, params: list[str], baseline: dict):
 def importance(std_df, params: list[str], n_estimators: int = 500, random_state: int = 0):
     """Impurity importance (sums to 1) of each hyperparameter in a random forest predicting
     z_mean, and one predicting z_std (Figure 4.3)."""
-    import pandas as pd
-    from sklearn.ensemble import RandomForestRegressor
+    from sklearn.ensemble import RandomForestRegressor  # lazy: scikit-learn (~1 s) only for the importances
     X = _design(std_df, params)
     out = {}
     for metric in ("z_mean", "z_std"):
@@ -203,10 +203,6 @@ def _design(std_df, params: list[str]) -> np.ndarray:
 
 def analyze(cfg: AnalyzeConfig) -> dict:
     """Write the analysis; returns {"importance", "standardized", "md", "pngs", ...paths}."""
-    from kippo.experiments import plots
-    from kippo.experiments.tables import fmt, markdown
-    from kippo.experiments.reporter import Reporter
-
     df, params = load_sweep(cfg.sweep_dir)
     base, notes = baseline_table(df, cfg)
     std_df = standardise(df, params, base)

@@ -9,7 +9,10 @@ import tempfile
 import time
 from dataclasses import dataclass
 
+import numpy as np
+
 from kippo.bench import machine, write_section
+from kippo.experiments.compare import CompareConfig, compare
 
 
 @dataclass
@@ -26,7 +29,6 @@ class JobsBenchConfig:
 
 
 def _time_compare(env: str, steps: int, jobs: int) -> tuple[float, list[float]]:
-    from kippo.experiments.compare import CompareConfig, compare
     with tempfile.TemporaryDirectory() as d:
         t = time.perf_counter()
         res = compare(CompareConfig(env=(env,), seeds=(1, 2, 3, 4), algos=("ppo", "kippo"), steps=steps,
@@ -36,7 +38,6 @@ def _time_compare(env: str, steps: int, jobs: int) -> tuple[float, list[float]]:
 
 
 def run(cfg: JobsBenchConfig) -> str:
-    import numpy as np
     started = time.strftime("%Y-%m-%d %H:%M")
     w1, e1 = _time_compare(cfg.env, cfg.steps, 1)
     wn, en = _time_compare(cfg.env, cfg.steps, cfg.jobs)

@@ -69,10 +69,10 @@ def probe_envs(env_ids) -> None:
 
 def experiment_lock(opts, read_only: bool = False):
     """One writer per experiment directory: `with experiment_lock(opts):` holds --out for the
-    whole command (kippo.locking; a second command on it gets a one-line error naming the
+    whole command (kippo.run.locking; a second command on it gets a one-line error naming the
     holder). --report-only takes no lock: it only reads the runs (it is meant for runs still
     going) and writes its tables atomically."""
-    from kippo import locking
+    from kippo.run import locking
 
     if read_only:
         return contextlib.nullcontext()

@@ -8,8 +8,16 @@ from dataclasses import dataclass
 from typing import Optional
 
 from kippo.algorithms import AlgoName, label
-from kippo.experiments.common import (PASS_THROUGH, Batch, ExperimentOptions, experiment_lock, parse, run_plan,
-                                      validate_options)
+from kippo.experiments.common import (
+    PASS_THROUGH,
+    Batch,
+    ExperimentOptions,
+    experiment_lock,
+    parse,
+    run_plan,
+    validate_options,
+)
+from kippo.experiments.plots import training_curves
 from kippo.experiments.runner import ExperimentError, make_config
 from kippo.experiments.tables import compare_markdown, summary_row, write_outputs
 
@@ -33,8 +41,6 @@ DESCRIPTION = ("PPO vs KIPPO (vs RPO / KIRPO) over the same seeds: Table 4.3 (me
 def compare(cfg: CompareConfig) -> dict:
     """Train (or continue) every method on every env; write the table and the figure.
     Returns {"rows", "results", "csv", "runs_csv", "md", "png"}."""
-    from kippo.experiments.plots import training_curves
-
     if not cfg.algos:
         raise ExperimentError("give at least one method (--algos)")
     if len(set(cfg.algos)) != len(cfg.algos):

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import warnings
 
+import matplotlib
 import numpy as np
+from matplotlib.cm import ScalarMappable
 from matplotlib.colors import TwoSlopeNorm
 from matplotlib.figure import Figure
 
@@ -185,10 +187,8 @@ def contour_plot(df, px: str, py: str, path: str) -> str:
 
 
 def _cmap(name: str):
-    import matplotlib
     return matplotlib.colormaps[name]
 
 
 def _colorbar(fig, ax, cmap, norm) -> None:
-    from matplotlib.cm import ScalarMappable
     fig.colorbar(ScalarMappable(norm=norm, cmap=cmap), ax=ax, shrink=0.9)

@@ -14,7 +14,8 @@ from typing import Callable, Optional
 import numpy as np
 
 from kippo import checkpoint as ckpt_mod
-from kippo.config import ConfigError, TrainConfig
+from kippo.errors import ConfigError
+from kippo.config import TrainConfig
 
 # Standard deviation over seeds: numpy's population std (ddof=0). The thesis does not say which;
 # with 4 seeds the sample std (ddof=1) would be 1.155 times larger.
@@ -92,7 +93,7 @@ class SeedRun:
     wall_s: float
     status: str  # "trained" | "resumed" | "skipped" | "read"
     global_step: int = 0  # the step its numbers were read at
-    final_ewma_eq41: float = float("nan")  # thesis Eq. 4.1 as printed (kippo.metrics.ewma_readings)
+    final_ewma_eq41: float = float("nan")  # thesis Eq. 4.1 as printed (kippo.algo.metrics.ewma_readings)
 
 
 @dataclass
@@ -122,7 +123,7 @@ class BatchResult:
     def curves(self):
         """Long DataFrame: seed, global_step, ewma_return (from each run's metrics.csv)."""
         import pandas as pd
-        from kippo.metrics import read_metrics
+        from kippo.run.logs import read_metrics
         frames = []
         for r in self.runs:
             m = read_metrics(r.run_dir)[["global_step", "ewma_return"]].copy()
@@ -200,8 +201,8 @@ def run_batch(cfg: TrainConfig, base_dir: str, label: str = "",
     """Train the seeds of `cfg` into base_dir/s<seed>, continuing what a previous call left:
     finished seeds are skipped, seeds with a checkpoint resume from it, the rest train batched.
     A Ctrl-C in training saves the checkpoints and is raised again (KeyboardInterrupt)."""
-    from kippo import locking
-    from kippo.trainer import train
+    from kippo.run import locking
+    from kippo.training import train
 
     # every seed directory is held from the first look into it to the end of its training, so no
     # other process writes, clears or reads half of it meanwhile (the trainer re-enters the lock)
@@ -210,7 +211,7 @@ def run_batch(cfg: TrainConfig, base_dir: str, label: str = "",
 
 
 def _run_batch_held(cfg: TrainConfig, base_dir: str, label: str, callback, train) -> BatchResult:
-    from kippo.locking import clear_directory
+    from kippo.run.locking import clear_directory
 
     n_iter = planned_iterations(cfg)
     state = batch_state(cfg, base_dir)
@@ -244,7 +245,7 @@ def _run_batch_held(cfg: TrainConfig, base_dir: str, label: str, callback, train
 
 def _read_run(run_dir: str, seed: int, status: str, at_step: Optional[int] = None) -> SeedRun:
     """A run's final numbers: its last metrics row, or the last one at or before `at_step`."""
-    from kippo.metrics import read_metrics
+    from kippo.run.logs import read_metrics
     m = read_metrics(run_dir)
     if at_step is not None:
         m = m[m.global_step <= at_step]
@@ -261,7 +262,7 @@ def _eq41(run_dir: str, at_step: int) -> float:
     episodes.csv: runs written before it existed)."""
     import pandas as pd
 
-    from kippo.metrics import ewma_readings
+    from kippo.algo.metrics import ewma_readings
     path = os.path.join(run_dir, "episodes.csv")
     if not os.path.exists(path):
         return float("nan")

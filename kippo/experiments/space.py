@@ -18,8 +18,10 @@ import os
 import typing
 
 import numpy as np
+import yaml
 
 from kippo.config import TrainConfig
+from kippo.errors import first_line
 from kippo.experiments.runner import CONTROLLED, ExperimentError
 
 # Table 4.8
@@ -152,12 +154,10 @@ def load_space(path: str | None) -> dict:
         text = f.read()
     try:
         if path.endswith((".yaml", ".yml")):
-            import yaml
             data = yaml.safe_load(text)
         else:
             data = json.loads(text)
     except Exception as e:  # json.JSONDecodeError, yaml.YAMLError
-        from kippo.config import first_line
         raise ExperimentError(f"--space {path!r}: cannot parse it as {'YAML' if path.endswith(('.yaml', '.yml')) else 'JSON'} "
                               f"({first_line(e, 150)}); write {{name: [values] | {{low, high, step}} | value}}") from None
     return normalise(data)

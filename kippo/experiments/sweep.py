@@ -40,7 +40,7 @@ from typing import Annotated, Optional
 import tyro
 
 from kippo.algorithms import KoopmanAlgoName, baseline_of
-from kippo.atomic import write_json
+from kippo.run.atomic import write_json
 from kippo.experiments.runner import (CONTROLLED, ExperimentError, check_overrides, make_config,
                                       overrides_from_argv)
 from kippo.experiments.space import load_space, sample, trial_id
@@ -265,7 +265,7 @@ def trainable(config: dict) -> None:
 def sweep(cfg: SweepConfig) -> dict:
     """Run (or continue) the sweep. Returns {"sweep_dir", "results", "trials", "todo", "rows",
     "trained"}: rows = rows written now, trained = those for which some training ran."""
-    from kippo import locking
+    from kippo.run import locking
 
     sweep_dir = os.path.abspath(cfg.out)
     check_inputs(cfg)

@@ -5,14 +5,13 @@ the thesis' Tables 4.3, 4.5/4.6 and 4.7."""
 from __future__ import annotations
 
 import csv
-import dataclasses
 import math
 import os
 from typing import Optional
 
 from kippo.algorithms import label as method_name
-from kippo.atomic import atomic_open
 from kippo.experiments.runner import BatchResult, pct_diff
+from kippo.run.atomic import atomic_open
 
 SUMMARY_FIELDS = ["env", "method", "setting", "algo", "latent_dim", "horizon", "hidden_layers", "hidden_size",
                   "w_rec", "w_pred_latent", "w_pred_state", "final_ewma_mean", "final_ewma_std", "cte_mean",

@@ -68,7 +68,7 @@ def run(name: str, root: str) -> dict:
 
     from kippo import checkpoint as ckpt_mod
     from kippo.config import TrainConfig
-    from kippo.trainer import train
+    from kippo.training import train
 
     fields = dict(RUNS[name])
     seeds = fields.get("seeds") or [fields["seed"]]

@@ -33,7 +33,7 @@ class TrainingPanel(Panel):
     def __init__(self, viewer) -> None:
         super().__init__(viewer)
         gui = viewer.server.gui
-        self.history = None  # kippo.latent_history.LatentHistory up to the checkpoint on screen
+        self.history = None  # kippo.run.latent_history.LatentHistory up to the checkpoint on screen
         self.checkpoint_iteration: Optional[int] = None
         self.selected = 0  # index of the scrubbed record
         self.eig_plot = self.curve_plot = None  # viser plotly handles, made on the first draw
@@ -91,7 +91,7 @@ class TrainingPanel(Panel):
     def _load(self) -> None:
         """The history up to the checkpoint on screen; the slider stays where the user left it, or
         at the end if it was there."""
-        from kippo import latent_history
+        from kippo.run import latent_history
         from kippo.checkpoint import run_dir_of
 
         model = self.viewer.model

@@ -20,7 +20,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from kippo.networks import LOG_SQRT_2PI, ActorCritic, BMLP, KoopmanModel
+from kippo.algo.networks import BMLP, LOG_SQRT_2PI, ActorCritic, KoopmanModel
 
 
 def _layers(mlp: BMLP) -> list[tuple[np.ndarray, np.ndarray, bool]]:

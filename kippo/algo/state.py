@@ -1,5 +1,5 @@
 """TrainState: everything a training of S trials carries from one iteration to the next, named
-once. The trainer's steps (kippo.trainer) are plain functions of it; kippo.checkpoint.snapshot /
+once. The trainer's steps (kippo.training.loop) are plain functions of it; kippo.checkpoint.snapshot /
 restore turn one trial of it into a checkpoint and back.
 
 Every trial is independent: its own env and seed, initial weights, Adam state (Adam is
@@ -16,11 +16,11 @@ from typing import Optional
 import numpy as np
 import torch
 
+from kippo.algo.metrics import EWMA
+from kippo.algo.networks import ActorCritic, KoopmanModel, trial_generators
+from kippo.algo.optim import FlatAdam
 from kippo.config import TrainConfig
 from kippo.envs import TrialEnvs
-from kippo.metrics import EWMA
-from kippo.networks import ActorCritic, KoopmanModel, trial_generators
-from kippo.optim import FlatAdam
 
 
 @dataclass
@@ -33,7 +33,7 @@ class TrainState:
     envs: TrialEnvs
     ac: ActorCritic
     km: Optional[KoopmanModel]  # None for PPO / RPO
-    opt_ac: FlatAdam  # its parameters live in its flat buffer (kippo.optim)
+    opt_ac: FlatAdam  # its parameters live in its flat buffer (kippo.algo.optim)
     opt_km: Optional[FlatAdam]
     gens: list[torch.Generator]  # per trial: init, then action noise and RPO noise
     np_rngs: list[np.random.Generator]  # per trial: minibatch shuffles

@@ -1,5 +1,5 @@
 """The representation's loss terms, named once (thesis Eq. 3.3-3.6): each term's field of
-kippo.losses.KoopmanTerms, its weight in TrainConfig, its metrics.csv column (TensorBoard:
+kippo.algo.losses.KoopmanTerms, its weight in TrainConfig, its metrics.csv column (TensorBoard:
 koopman/<metric>), its name in tables and plots, and its name in messages. No imports: the
 trainer, the metrics, the experiments and the viewer all read it."""
 

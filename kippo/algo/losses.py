@@ -8,8 +8,8 @@ from typing import Optional
 
 import torch
 
-from kippo.networks import ActorCritic, KoopmanModel
-from kippo.terms import TERMS  # noqa: F401 - the terms koopman_forward computes, named once
+from kippo.algo.networks import ActorCritic, KoopmanModel
+from kippo.algo.terms import TERMS  # noqa: F401 - the terms koopman_forward computes, named once
 
 
 @dataclass

@@ -6,7 +6,7 @@ the eigenvalues settle, whether the unstable modes are there from the start) is 
 metrics.csv has the scalars but not the eigenvalues, and its columns are fixed for old runs. The
 format is documented with the checkpoint's, in kippo.checkpoint's docstring.
 
-The file is rewritten whole (kippo.atomic: temp file + rename) just before each checkpoint, with
+The file is rewritten whole (kippo.run.atomic: temp file + rename) just before each checkpoint, with
 every iteration up to the checkpoint's, so a reader (`kippo view --follow`) sees a complete file
 that reaches the checkpoint it is about to load. A crash between the two writes can leave records
 past the checkpoint; a resume drops them (as metrics.csv's rows). Size: 8 bytes per eigenvalue
@@ -17,10 +17,13 @@ iterations) takes about 0.2 MB. It is output only: nothing in training reads it 
 from __future__ import annotations
 
 import os
+import zipfile
 from dataclasses import dataclass, fields
 from typing import Optional
 
 import numpy as np
+
+from kippo.run.atomic import atomic_open
 
 HISTORY_NAME = "latent_history.npz"
 FORMAT = "kippo-latent-history"
@@ -84,7 +87,6 @@ class LatentHistory:
 
 def write(run_dir: str, history: LatentHistory) -> None:
     """Replace the run's history file atomically."""
-    from kippo.atomic import atomic_open
     with atomic_open(history_path(run_dir), "wb") as f:
         np.savez(f, format=np.array(FORMAT), format_version=np.array(FORMAT_VERSION),
                  **{fl.name: getattr(history, fl.name) for fl in fields(history)})
@@ -96,7 +98,6 @@ def read(run_dir: str) -> Optional[LatentHistory]:
     path = history_path(run_dir)
     if not os.path.exists(path):
         return None
-    import zipfile
     try:
         with np.load(path, allow_pickle=False) as z:
             if str(z.get("format", "")) != FORMAT or int(z.get("format_version", -1)) != FORMAT_VERSION:

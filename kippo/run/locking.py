@@ -6,7 +6,7 @@ lock when the holding process ends, however it ends (SIGKILL included), so there
 lock to clear by hand; a second process gets BusyError naming the holder's pid.
 
 Within one process the lock is re-entrant (counted per directory): an experiment holding its
-seed directories calls `kippo.trainer.train`, which takes the same locks again. Forked worker
+seed directories calls `kippo.training.train`, which takes the same locks again. Forked worker
 processes inherit the open lock file, so a directory stays held while any of them still runs.
 Spawned processes (experiments' --jobs, Ray trials) do not inherit it (the descriptor is
 close-on-exec): each takes the locks of the directories it writes itself. Nothing may delete a held
@@ -18,13 +18,14 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import os
 import shutil
 import sys
 import time
 from typing import Iterator
 
-from kippo.config import ConfigError
+from kippo.errors import ConfigError
 
 LOCK_NAME = ".kippo.lock"
 
@@ -51,8 +52,6 @@ def holder(directory: str) -> str:
 def acquire(directory: str, what: str) -> None:
     """Lock `directory` (created if missing) for this process; BusyError if another holds it.
     `what` names the directory in the message (e.g. "run directory")."""
-    import fcntl
-
     if _key(directory) in _held:
         _held[_key(directory)][1] += 1
         return
@@ -137,7 +136,7 @@ def clear_directory(directory: str) -> None:
     """Delete everything in a directory this process holds, except its lock file (deleting that
     would let a second writer lock a new file while this one still writes)."""
     if not is_held_here(directory):
-        raise RuntimeError(f"clear_directory({directory!r}): lock it first (kippo.locking.hold)")
+        raise RuntimeError(f"clear_directory({directory!r}): lock it first (kippo.run.locking.hold)")
     for name in os.listdir(directory):
         if name == LOCK_NAME:
             continue

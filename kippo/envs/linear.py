@@ -52,5 +52,5 @@ class LinearSystemEnv(gym.Env):
 
 def register() -> None:
     if "kippo/LinearSystem-v0" not in gym.registry:
-        gym.register("kippo/LinearSystem-v0", entry_point="kippo.linear_env:LinearSystemEnv",
+        gym.register("kippo/LinearSystem-v0", entry_point="kippo.envs.linear:LinearSystemEnv",
                      max_episode_steps=200)

@@ -1,10 +1,10 @@
 """The training loop: CleanRL's ppo_continuous_action.py, read top to bottom, for S trials at once
 (S = 1 for one seed), with KIPPO's representation learned beside the policy.
 
-`train()` prepares the run directories, then either trains the seeds here (`train_group`) or
-splits them over worker processes (kippo.workers, one per core by default). `train_group` is the
-loop: collect a rollout, compute advantages, update, write the metrics rows, checkpoint. Each step
-is a plain function of one TrainState (kippo.state).
+`train_group` is the loop: collect a rollout, compute advantages, update, write the metrics rows,
+checkpoint. Each step is a plain function of one TrainState (kippo.algo.state), defined below it
+in the order the loop calls them. `kippo.training.train` prepares and locks the run directories
+(kippo.training.resume checks them), then runs this loop here or on worker processes.
 
 Every trial is independent (its own env, weights, Adam state, RNG streams, statistics) and every
 op computes a trial's numbers with the same arithmetic whatever S is, so a seed gives the same
@@ -14,198 +14,37 @@ numbers bit for bit alone, batched with others, or in another worker process
 
 from __future__ import annotations
 
-import dataclasses
-import math
 import os
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Optional
 
 import numpy as np
 import torch
 
 from kippo import checkpoint as ckpt_mod
-from kippo.atomic import write_json
-from kippo.config import ConfigError, TrainConfig, check_device
+from kippo.algo.inference import NumpyPolicy, draw_action_noise
+from kippo.algo.losses import PPOTerms, koopman_losses, koopman_losses_backward, ppo_loss, ppo_loss_backward
+from kippo.algo.metrics import cte, explained_variance, step_errors
+from kippo.algo.optim import clip_grad_norm_joint_
+from kippo.algo.rollout import RolloutStorage, build_windows, compute_gae
+from kippo.algo.state import TrainState, build_state
+from kippo.algo.terms import TERMS
+from kippo.config import TrainConfig
 from kippo.envs import check_env_id, control_dt
-from kippo.inference import NumpyPolicy, draw_action_noise
-from kippo.latent_history import HistoryWriter
-from kippo.terms import TERMS
-from kippo.losses import PPOTerms, koopman_losses, koopman_losses_backward, ppo_loss, ppo_loss_backward
-from kippo.metrics import RunWriter, cte, explained_variance, step_errors
-from kippo.rollout import RolloutStorage, build_windows, compute_gae
-from kippo.optim import clip_grad_norm_joint_
-from kippo.state import TrainState, build_state
+from kippo.errors import CheckpointError, DivergenceError, first_line
+from kippo.run.atomic import write_json
+from kippo.run.latent_history import HistoryWriter
+from kippo.run.logs import RunWriter
+from kippo.run.procs import memory_mb
+from kippo.run.progress import Progress
+from kippo.run.results import TrialResult
 
 Callback = Callable[[int, list[dict]], None]
-# --grad autograd accumulates into the optimisers' flat buffers (kippo.optim: each .grad is a
+# --grad autograd accumulates into the optimisers' flat buffers (kippo.algo.optim: each .grad is a
 # strided view); torch notes that the view's layout is not the one it would allocate: expected
 warnings.filterwarnings("ignore", message="grad and param do not obey the gradient layout contract")
-
-
-class DivergenceError(RuntimeError):
-    """A loss became NaN or Inf; the last good checkpoint is kept."""
-
-
-@dataclass
-class TrialResult:
-    seed: int
-    run_dir: str
-    checkpoint: str
-    global_step: int
-    final_ewma: Optional[float]
-    cte: Optional[float]
-    episodes: int
-    wall_s: float
-    sps: float
-    interrupted: bool = False
-    history: list = field(default_factory=list, repr=False)  # the metrics rows
-    memory_mb: float = float("nan")  # proportional set size of the training's processes at its end
-
-
-# ---------------------------------------------------------------------------------------------
-# train(): prepare, then here or on worker processes
-# ---------------------------------------------------------------------------------------------
-
-def train(cfg: TrainConfig, callback: Optional[Callback] = None) -> list[TrialResult]:
-    """Train and return one TrialResult per seed. `callback(iteration, rows)` runs after each
-    iteration with one metrics row per seed (a notebook can plot from it; raising
-    KeyboardInterrupt there stops like Ctrl-C).
-
-    Each run directory is locked for the whole training (kippo.locking: one writer per run
-    directory; forked workers inherit the lock), and what is in it is checked under the lock."""
-    from kippo import locking
-
-    cfg, run_dirs, resume = _prepare(cfg)
-    check_env_id(cfg.env_id).close()  # a clear error for unknown ids / discrete actions, before work
-    check_device(cfg.device)
-    with locking.hold(run_dirs, "run directory"):
-        ckpts = _check_run_dirs(cfg, run_dirs, resume)
-        workers = n_workers(cfg)
-        if workers > 1:
-            from kippo.workers import train_on_workers
-            return train_on_workers(cfg, run_dirs, resume, workers, callback)
-        return train_group(cfg, run_dirs, ckpts, callback)
-
-
-def _check_run_dirs(cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]]) -> Optional[list[dict]]:
-    """Under the run directories' locks: a fresh run refuses a directory holding a checkpoint or
-    the metrics of an earlier run (appending would mix two runs); a resumed one re-reads its
-    checkpoints (another process may have written them since `_prepare`). Temp files a killed
-    writer left are removed. Returns the checkpoints to resume from."""
-    for d in run_dirs:
-        ckpt_mod.remove_orphan_temps(d)
-    if resume:
-        return [ckpt_mod.load(p, allow_env_module=cfg.allow_env_module) for p in resume]
-    for d in run_dirs:
-        if os.path.exists(ckpt_mod.checkpoint_path(d)):
-            raise ConfigError(f"{d!r} already holds a checkpoint; continue it with --resume {d} "
-                              "or choose another --run-dir")
-        stale = [n for n in ("metrics.csv", "episodes.csv") if _has_rows(os.path.join(d, n))]
-        if stale:
-            raise ConfigError(f"{d!r} holds {' and '.join(stale)} of a run that stopped before its first checkpoint; "
-                              f"delete them (or the directory) to start afresh there, or choose another --run-dir")
-    return None
-
-
-def _has_rows(path: str) -> bool:
-    """Whether a CSV file holds more than its header line."""
-    try:
-        with open(path, "rb") as f:
-            return len([ln for ln in f.read(1 << 16).splitlines() if ln.strip()]) > 1
-    except FileNotFoundError:
-        return False
-
-
-def n_workers(cfg: TrainConfig) -> int:
-    """--workers, or one process per core (at most one per seed)."""
-    if cfg.workers is not None:
-        return min(cfg.workers, len(cfg.trial_seeds))
-    return max(1, min(len(cfg.trial_seeds), cores()))
-
-
-def _default_run_dir(cfg: TrainConfig, seed: int) -> str:
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    return os.path.join(cfg.runs_root, f"{cfg.env_id.replace('/', '_')}__{cfg.algo}__s{seed}__{stamp}")
-
-
-_NOT_CONFIG = ("seed", "seeds", "run_dir", "resume", "workers", "allow_env_module")
-
-
-def _export_refused(d: str) -> ConfigError:
-    return ConfigError(f"--resume {d}: an exported checkpoint (no optimiser or RNG state) cannot be resumed; "
-                       "resume the run directory it was exported from, or train anew with its options")
-
-
-def _resume_target(d: str, cfg: TrainConfig) -> tuple[str, str]:
-    """kippo.checkpoint.resume_target, except that a loose export is named as what it is."""
-    try:
-        return ckpt_mod.resume_target(d)
-    except ConfigError:
-        if os.path.isfile(d) and ckpt_mod.is_export(ckpt_mod.load(d, allow_env_module=cfg.allow_env_module)):
-            raise _export_refused(d) from None
-        raise
-
-
-def _prepare(cfg: TrainConfig) -> tuple[TrainConfig, list[str], Optional[list[str]]]:
-    """The resolved config, the run directories and (on resume) the checkpoint paths, before any
-    work (nothing is written here)."""
-    if not cfg.resume:
-        new = cfg.resolve()
-        seeds = new.trial_seeds
-        if new.run_dir is not None:
-            run_dirs = [new.run_dir] if len(seeds) == 1 else [f"{new.run_dir.rstrip('/')}/s{s}" for s in seeds]
-        else:
-            run_dirs = [_default_run_dir(new, s) for s in seeds]
-        for d in run_dirs:
-            if os.path.exists(d) and not os.path.isdir(d):
-                raise ConfigError(f"--run-dir {d!r} is a file, not a directory; choose another --run-dir")
-            if os.path.exists(ckpt_mod.checkpoint_path(d)):
-                raise ConfigError(f"{d!r} already holds a checkpoint; continue it with --resume {d} "
-                                  "or choose another --run-dir")
-        return new, run_dirs, None
-    targets = [_resume_target(d, cfg) for d in cfg.resume]
-    run_dirs, paths = [t[0] for t in targets], [t[1] for t in targets]
-    ckpts = [ckpt_mod.load(p, allow_env_module=cfg.allow_env_module) for p in paths]
-    saved = [c["config"] for c in ckpts]
-    for d, ck in zip(cfg.resume, ckpts):
-        if ckpt_mod.is_export(ck):
-            raise _export_refused(d)
-    base = {k: v for k, v in saved[0].items() if k not in _NOT_CONFIG}
-    for d, sv in zip(cfg.resume[1:], saved[1:]):
-        if {k: v for k, v in sv.items() if k not in _NOT_CONFIG} != base:
-            raise ConfigError(f"--resume: {d!r} was trained with another config than {cfg.resume[0]!r}; "
-                              "resume runs of one batch (same config, different seeds) together")
-    if len(set(run_dirs)) != len(run_dirs):
-        raise ConfigError(f"--resume {' '.join(cfg.resume)}: the same run directory twice; give each run once")
-    seeds = [sv["seed"] for sv in saved]
-    if len(set(seeds)) != len(seeds):
-        raise ConfigError(f"--resume: the runs {' '.join(cfg.resume)} have the same seed {seeds}; resume them one "
-                          "at a time")
-    trained = max(int(c["global_step"]) for c in ckpts)
-    if cfg.total_timesteps is not None and cfg.total_timesteps < trained:
-        raise ConfigError(f"--total-timesteps {cfg.total_timesteps}: {cfg.resume[0]!r} has already trained {trained} "
-                          "steps; give a larger budget to continue, or leave it out (the saved run's)")
-    fields = {k: v for k, v in saved[0].items() if k != "allow_env_module"}
-    new = dataclasses.replace(
-        TrainConfig.from_dict(fields), seed=seeds[0], seeds=seeds if len(seeds) > 1 else None,
-        total_timesteps=cfg.total_timesteps if cfg.total_timesteps is not None else saved[0]["total_timesteps"],
-        device=cfg.device, progress=cfg.progress, torch_threads=cfg.torch_threads, workers=cfg.workers,
-        resume=list(cfg.resume), allow_env_module=tuple(cfg.allow_env_module)).resolve()
-    return new, run_dirs, paths
-
-
-# ---------------------------------------------------------------------------------------------
-# the loop
-# ---------------------------------------------------------------------------------------------
-
-def cores() -> int:
-    """CPU cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
 
 
 def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict]] = None,
@@ -220,8 +59,7 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
             ckpt_mod.restore(state, ckpts)
         except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as e:
             state.envs.close()
-            from kippo.config import first_line
-            raise ckpt_mod.CheckpointError(
+            raise CheckpointError(
                 f"{run_dirs[0]!r}: its checkpoint does not fit a {cfg.env_id} training ({type(e).__name__}: "
                 f"{first_line(e, 150)}); it was edited or made with another env version: retrain") from None
     for s, d in enumerate(run_dirs):
@@ -524,8 +362,6 @@ def results(state: TrainState, snapshots: Optional[list[dict]], history: list[li
             interrupted: bool, ctes: Optional[list] = None) -> list[TrialResult]:
     """One TrialResult per trial, every number from the last completed iteration (what the
     checkpoint holds), never from an iteration a Ctrl-C cut short."""
-    from kippo.workers import memory_mb
-
     wall = time.time() - state.t_start
     sps = completed * state.cfg.num_steps * state.S / wall if wall > 0 else float("nan")
     mem = memory_mb()
@@ -542,28 +378,3 @@ def _diverged(state: TrainState, bad: list[tuple[str, int]]) -> None:
     names = {"pg_loss": "policy loss (pg)", "value_loss": "value loss", **{t.metric: t.what for t in TERMS}}
     which = ", ".join(f"{names[k]} of seed {state.seeds[s]}" for k, s in bad)
     raise DivergenceError(f"non-finite loss in iteration {state.iteration + 1}: {which}")
-
-
-class Progress:
-    """rich progress bar: step, SPS, running EWMA (mean over trials), CTE."""
-
-    def __init__(self, cfg: TrainConfig, S: int, start_iteration: int):
-        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
-        from rich.progress import Progress as RichProgress
-        self.p = RichProgress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                              TextColumn("{task.fields[info]}"), TimeRemainingColumn(), transient=False)
-        self.p.start()
-        self.task = self.p.add_task(f"{cfg.algo} {cfg.env_id} x{S}", total=cfg.num_iterations * cfg.num_steps,
-                                    completed=start_iteration * cfg.num_steps, info="")
-
-    def update(self, global_step: int, rows: list[dict], sps: Optional[float] = None) -> None:
-        ew = [r["ewma_return"] for r in rows if not math.isnan(r["ewma_return"])]
-        sps = rows[0]["sps"] if sps is None else sps
-        info = f"SPS {sps:.0f}  EWMA {np.mean(ew):.1f}" if ew else f"SPS {sps:.0f}"
-        ctes = [r["cte"] for r in rows if not math.isnan(r["cte"])]
-        if ctes:
-            info += f"  CTE {np.mean(ctes):.4f}"
-        self.p.update(self.task, completed=global_step, info=info)
-
-    def close(self) -> None:
-        self.p.stop()

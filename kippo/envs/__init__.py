@@ -14,23 +14,22 @@ pairs a terminal observation with a reset one and no fake zero-reward step enter
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Optional
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 
-from kippo import linear_env
+from kippo.envs import linear as linear_env
+from kippo.errors import EnvError, first_line
 
 linear_env.register()
 
 OBS_CLIP = 10.0
 REWARD_CLIP = 10.0
 NORM_EPS = 1e-8  # gymnasium NormalizeObservation / NormalizeReward epsilon
-
-
-class EnvError(ValueError):
-    """The environment id cannot be trained here; the message says why and what to do."""
 
 
 def env_module(env_id: str) -> Optional[str]:
@@ -43,7 +42,6 @@ def check_env_id(env_id: str, env_kwargs: Optional[dict] = None) -> gym.Env:
     """Make the env once to check it exists and has a Box action space; returns it (caller closes).
     An id `mod:Env-v0` imports `mod`: kippo passes such ids here only when the user typed them
     (or allowed the module by name for an id read from a checkpoint, kippo.checkpoint.load)."""
-    from kippo.config import first_line
 
     if not isinstance(env_id, str) or env_id.count(":") > 1:
         raise EnvError(f"{env_id!r} is not a gymnasium environment id (use Name-vN, namespace/Name-vN "
@@ -88,7 +86,6 @@ def control_dt(env: gym.Env) -> float:
     fps = u.metadata.get("render_fps")
     if fps:
         return 1.0 / float(fps)
-    import warnings
     warnings.warn(f"{env.spec.id if env.spec else env} has no `dt` attribute and no metadata['render_fps']: "
                   "taking dt = 1.0, so continuous-time eigenvalues and frequencies are per step, not per "
                   "second (give the env a `dt` property to fix this)", stacklevel=2)
@@ -301,7 +298,6 @@ def snapshot_env(env: gym.Env) -> Optional[dict]:
     base = {"elapsed_steps": int(tl._elapsed_steps) if tl is not None and tl._elapsed_steps is not None else 0,
             "np_random": _rng_state(u)}
     if hasattr(u, "model") and hasattr(u, "data") and type(u.model).__module__.startswith("mujoco"):
-        import mujoco
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         buf = np.empty(mujoco.mj_stateSize(u.model, spec), dtype=np.float64)
         mujoco.mj_getState(u.model, u.data, buf, spec)
@@ -320,7 +316,6 @@ def restore_env(env: gym.Env, st: dict) -> None:
         tl._elapsed_steps = int(st["elapsed_steps"])
     u.np_random.bit_generator.state = st["np_random"]
     if "mujoco_state" in st:
-        import mujoco
         mujoco.mj_setState(u.model, u.data, np.asarray(st["mujoco_state"], dtype=np.float64),
                            mujoco.mjtState.mjSTATE_INTEGRATION)
     elif "linear_state" in st:

@@ -1,0 +1,55 @@
+"""Adding agents to the zoo (maintainers): export a run's checkpoint into this folder, evaluate
+it with frozen statistics, and rewrite index.json. Looking agents up is kippo.zoo."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from typing import Optional
+
+from kippo import checkpoint as ckpt_mod
+from kippo.evaluate import evaluate
+from kippo.run.atomic import write_json
+from kippo.zoo import HERE, INDEX, file_name, index
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE,
+                              timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def export_run(run: str, out: str, commit: Optional[str] = None) -> dict:
+    """Write run's checkpoint (a run directory or .pt) as an export to `out`; returns the export."""
+    path = ckpt_mod.resolve_path(run)
+    exp = ckpt_mod.export(ckpt_mod.load(path), source=os.path.abspath(path),
+                          commit=git_commit() if commit is None else commit)
+    ckpt_mod.save(exp, out)
+    return exp
+
+
+def add(runs: list[str], episodes: int = 10, seed: int = 12345) -> list[dict]:
+    """Export runs into the zoo (replacing an agent of the same env and algo), evaluate each with
+    frozen statistics, and rewrite the index."""
+    agents = {(a["env"], a["algo"]): a for a in index()}
+    added = []
+    for run in runs:
+        ck = ckpt_mod.load(run)
+        env, algo = ck["env"]["id"], ck["algo"]
+        name = file_name(env, algo)
+        out = os.path.join(HERE, name)
+        export_run(run, out)
+        rets = evaluate(out, episodes=episodes, seed=seed)
+        ts = ck.get("train_state") or {}
+        entry = {"env": env, "algo": algo, "seed": ck["config"]["seed"], "steps": int(ck["global_step"]),
+                 "final_ewma": None if ts.get("ewma") is None else round(float(ts["ewma"]), 3),
+                 "eval": {"episodes": episodes, "seed": seed, "mean": round(float(rets.mean()), 3),
+                          "std": round(float(rets.std()), 3), "returns": [round(float(r), 3) for r in rets]},
+                 "commit": git_commit(), "file": name, "bytes": os.path.getsize(out)}
+        agents[(env, algo)] = entry
+        added.append(entry)
+    ordered = sorted(agents.values(), key=lambda a: (a["env"], a["algo"]))
+    write_json(INDEX, {"about": "agents shipped with kippo; see kippo/zoo/__init__.py", "agents": ordered})
+    return added

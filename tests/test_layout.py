@@ -1,0 +1,176 @@
+"""The house plan, checked: no import cycle among kippo, koopman_tools and viz; no first-party
+import hidden inside a function (where cycles hide); every other import inside a function says
+why on its line (only optional or heavy third-party modules are imported late); and each layer of
+kippo imports only the layers below it (README, "Where things are").
+
+Reads the source with `ast` (nothing is imported), so it sees every import, also those a test
+run never reaches."""
+
+from __future__ import annotations
+
+import ast
+import functools
+import pathlib
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+PACKAGES = ("kippo", "koopman_tools", "viz")
+
+# kippo's layers, bottom first: a module may import its own layer and those below, never above
+KIPPO_LAYERS = [
+    ("kippo.errors", "kippo.algorithms"),  # the error types, the algorithm table
+    ("kippo.config",),  # TrainConfig: the CLI's options and the per-env defaults
+    ("kippo.envs",),  # CleanRL's wrappers, per-trial normalisation, the linear test system
+    ("kippo.algo",),  # the algorithm: networks, losses, terms, optimiser, inference, rollout, state, metrics
+    ("kippo.run", "kippo.zoo"),  # the run's plumbing (files, locks, logs, progress); the zoo's lookup
+    ("kippo.checkpoint",),  # the format, its paths, io, validation, snapshot/restore, models
+    ("kippo.training", "kippo.workers", "kippo.evaluate", "kippo.zoo.publish"),  # the loop and what runs it
+    ("kippo.experiments",),  # compare, ablate, grid, sweep, analyze
+    ("kippo.bench", "kippo.bench_one", "kippo.experiments.bench", "kippo.cli"),  # the commands
+]
+
+
+def _modules() -> dict[str, pathlib.Path]:
+    out = {}
+    for pkg in PACKAGES:
+        for p in sorted((ROOT / pkg).rglob("*.py")):
+            parts = p.relative_to(ROOT).with_suffix("").parts
+            out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = p
+    return out
+
+
+MODULES = _modules()
+
+
+def _imports(path: pathlib.Path):
+    """(line, target modules, inside a function?, the source line) for every import statement."""
+    tree = ast.parse(path.read_text(), str(path))
+    lines = path.read_text().splitlines()
+
+    def walk(node, in_fn: bool):
+        for ch in ast.iter_child_nodes(node):
+            fn = in_fn or isinstance(ch, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda))
+            if isinstance(ch, ast.Import):
+                yield ch.lineno, [a.name for a in ch.names], in_fn, lines[ch.lineno - 1]
+            elif isinstance(ch, ast.ImportFrom) and ch.level == 0 and ch.module:
+                # `from pkg import name`: the submodule pkg.name where there is one, else pkg
+                yield ch.lineno, [f"{ch.module}.{a.name}" if f"{ch.module}.{a.name}" in MODULES else ch.module
+                                  for a in ch.names], in_fn, lines[ch.lineno - 1]
+            yield from walk(ch, fn)
+
+    yield from walk(tree, False)
+
+
+def _first_party(name: str) -> bool:
+    return name.split(".")[0] in PACKAGES
+
+
+@functools.cache
+def _edges() -> dict[str, set[str]]:
+    """module -> the first-party modules its imports run: the target and the packages above it
+    (importing a.b.c runs a/__init__ and a/b/__init__ first), except the importer's own packages,
+    which are already running."""
+    graph: dict[str, set[str]] = {m: set() for m in MODULES}
+    for mod, path in MODULES.items():
+        own = {".".join(mod.split(".")[:i]) for i in range(1, mod.count(".") + 1)}
+        for _, targets, _, _ in _imports(path):
+            for t in targets:
+                if not _first_party(t):
+                    continue
+                parts = t.split(".")
+                for i in range(1, len(parts) + 1):
+                    m = ".".join(parts[:i])
+                    if m in MODULES and m not in own and m != mod:
+                        graph[mod].add(m)
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan)."""
+    index, low, stack, on, out, counter = {}, {}, [], set(), [], [0]
+
+    def visit(v):
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_the_walk_sees_the_packages_and_their_imports():
+    """The test below could pass by reading nothing: it reads every module, and knows real edges."""
+    assert {"kippo.training.loop", "kippo.checkpoint.io", "koopman_tools.loading", "viz.app"} <= set(MODULES)
+    g = _edges()
+    assert "kippo.algo.state" in g["kippo.training.loop"]
+    assert "kippo.checkpoint" in g["koopman_tools.loading"]
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert _cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_import_cycle():
+    cycles = _cycles(_edges())
+    assert not cycles, "import cycles: " + "; ".join(" <-> ".join(c) for c in cycles)
+
+
+def test_no_first_party_import_inside_a_function():
+    """An import inside a function is where a cycle hides: first-party imports live at the top."""
+    hidden = [f"{path.relative_to(ROOT)}:{line}: {src.strip()}"
+              for mod, path in MODULES.items() for line, targets, in_fn, src in _imports(path)
+              if in_fn and any(_first_party(t) for t in targets)]
+    assert not hidden, "first-party imports inside functions:\n" + "\n".join(hidden)
+
+
+def test_every_late_import_says_why():
+    """A third-party import inside a function (an optional or heavy dependency: Ray, pykoopman,
+    plotly, matplotlib, ...) carries a comment on its line that says why it is late."""
+    silent = [f"{path.relative_to(ROOT)}:{line}: {src.strip()}"
+              for mod, path in MODULES.items() for line, targets, in_fn, src in _imports(path)
+              if in_fn and "#" not in src]
+    assert not silent, "imports inside functions without a reason on their line:\n" + "\n".join(silent)
+
+
+def _layer(mod: str) -> int | None:
+    best = None
+    for i, names in enumerate(KIPPO_LAYERS):
+        for n in names:
+            if (mod == n or mod.startswith(n + ".")) and (best is None or len(n) > best[1]):
+                best = (i, len(n))
+    return None if best is None else best[0]
+
+
+@pytest.mark.parametrize("mod", [m for m in MODULES if m.startswith("kippo.")])
+def test_kippo_layers_import_only_downward(mod):
+    assert _layer(mod) is not None, f"{mod} is in no layer of KIPPO_LAYERS: place it (and say so in the README)"
+    up = sorted(t for t in _edges()[mod] if t.startswith("kippo.") and _layer(t) > _layer(mod))
+    assert not up, f"{mod} (layer {_layer(mod)}) imports layers above it: {up}"
+
+
+def test_kippo_never_imports_koopman_tools_or_viz_and_koopman_tools_never_viz():
+    g = _edges()
+    bad = [(m, t) for m in g for t in g[m]
+           if (m.startswith("kippo") and not t.startswith("kippo")) or (m.startswith("koopman_tools") and t.startswith("viz"))]
+    assert not bad, f"imports against the flow viz -> koopman_tools -> kippo: {bad}"
