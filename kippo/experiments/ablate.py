@@ -10,15 +10,8 @@ from typing import Optional
 from kippo.algo.terms import TERMS
 from kippo.algorithms import BaselineAlgoName, KoopmanAlgoName, baseline_of
 from kippo.config import TrainConfig
-from kippo.experiments.common import (
-    PASS_THROUGH,
-    Batch,
-    ExperimentOptions,
-    experiment_lock,
-    parse,
-    run_plan,
-    validate_options,
-)
+from kippo.experiments.common import (PASS_THROUGH, Batch, ExperimentOptions, experiment_lock, parse, run_plan,
+                                      validate_options)
 from kippo.experiments.runner import make_config
 from kippo.experiments.tables import ewma_cte_markdown, summary_row, write_outputs
 

@@ -8,15 +8,8 @@ from dataclasses import dataclass
 from typing import Optional
 
 from kippo.algorithms import AlgoName, label
-from kippo.experiments.common import (
-    PASS_THROUGH,
-    Batch,
-    ExperimentOptions,
-    experiment_lock,
-    parse,
-    run_plan,
-    validate_options,
-)
+from kippo.experiments.common import (PASS_THROUGH, Batch, ExperimentOptions, experiment_lock, parse, run_plan,
+                                      validate_options)
 from kippo.experiments.plots import training_curves
 from kippo.experiments.runner import ExperimentError, make_config
 from kippo.experiments.tables import compare_markdown, summary_row, write_outputs
