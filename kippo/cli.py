@@ -17,6 +17,7 @@ from rich.console import Console
 from rich.table import Table
 
 from kippo import zoo
+from kippo.zoo import publish
 from kippo.bench import main as bench_main
 from kippo.config import TrainConfig
 from kippo.errors import CheckpointError, ConfigError, DivergenceError, EnvError
@@ -101,7 +102,7 @@ def _export(argv: list[str]) -> int:
     cfg = tyro.cli(ExportConfig, args=argv, prog="kippo export")
     if os.path.isdir(cfg.out):
         raise ConfigError(f"--out {cfg.out!r} is a directory; give a file name, e.g. {os.path.join(cfg.out, 'agent.pt')}")
-    zoo.export_run(cfg.run, cfg.out)
+    publish.export_run(cfg.run, cfg.out)
     print(f"wrote {os.path.abspath(cfg.out)} ({os.path.getsize(cfg.out) / 1024:.0f} kB)")
     return 0
 
@@ -122,7 +123,7 @@ def _zoo(argv: list[str]) -> int:
     if cfg.episodes < 1:
         raise ConfigError(f"--episodes {cfg.episodes}: evaluate at least 1 episode")
     if cfg.add:
-        zoo.add(list(cfg.add), episodes=cfg.episodes)
+        publish.add(list(cfg.add), episodes=cfg.episodes)
     agents = zoo.index()
     n = sorted({a["eval"]["episodes"] for a in agents})
     table = Table(title=f"kippo zoo: shipped agents (EWMA: end of training; eval: {'/'.join(map(str, n))} "
