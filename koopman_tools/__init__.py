@@ -8,8 +8,8 @@ from koopman_tools.control import (BaselineLQRController, LatentLQRController, N
 from koopman_tools.loading import LoadedModel, NoLatentModelError, load
 from koopman_tools.modes import ModeEvidence, latent_modes, linear_modes, match_modes, mode_evidence
 from koopman_tools.prediction import evaluate_predictions, plot_errors
-from koopman_tools.predictors import (BASELINES, DEFAULT_BASELINES, LEARNED, PREDICTORS, Predictor, fit_predictors,
-                                      make_predictor)
+from koopman_tools.predictors import (BASELINES, DEFAULT_BASELINES, LEARNED, LEARNED_PREDICTORS, PREDICTORS, BasePredictor,
+                                      Predictor, fit_predictors, learned_predictors, make_predictor)
 from koopman_tools.regression import fit_affine
 from koopman_tools.report import inspect
 from koopman_tools.spectrum import Spectrum, plot_spectrum, spectrum
@@ -17,9 +17,10 @@ from koopman_tools.trajectories import Trajectories, collect, latent_pca
 from koopman_tools.windows import make_windows, split_episodes
 
 __all__ = [
-    "BASELINES", "BaselineLQRController", "DEFAULT_BASELINES", "LEARNED", "LatentLQRController", "LoadedModel",
+    "BASELINES", "BaselineLQRController", "BasePredictor", "DEFAULT_BASELINES", "LEARNED", "LEARNED_PREDICTORS",
+    "LatentLQRController", "LoadedModel",
     "ModeEvidence", "NoLatentModelError", "NotStabilisableError", "PREDICTORS", "Predictor", "Spectrum",
     "Trajectories", "collect", "controllability", "evaluate_predictions", "fit_affine", "fit_predictors", "inspect",
-    "latent_modes", "latent_pca", "linear_modes", "load", "lqr", "make_predictor", "make_windows", "match_modes",
+    "latent_modes", "latent_pca", "learned_predictors", "linear_modes", "load", "lqr", "make_predictor", "make_windows", "match_modes",
     "mode_evidence", "plot_errors", "plot_spectrum", "run_controller", "spectrum", "split_episodes",
 ]

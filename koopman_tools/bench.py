@@ -24,13 +24,14 @@ import sys
 import tempfile
 import time
 
+from kippo.bench import write_section
+from kippo.config import TrainConfig
+from kippo.trainer import train
+
 CONFIGS = (("defaults", []), ("--baselines all", ["--baselines", "all"]))
 
 
 def _checkpoint(tmp: str) -> str:
-    from kippo.config import TrainConfig
-    from kippo.trainer import train
-
     cfg = TrainConfig(env_id="InvertedPendulum-v4", algo="kippo", total_timesteps=8 * 2048,
                       run_dir=os.path.join(tmp, "ip"), progress=False, track_tensorboard=False)
     return train(cfg)[0].checkpoint
@@ -50,8 +51,6 @@ def time_inspect(checkpoint: str, out: str, extra: list, env: dict) -> tuple[flo
 
 
 def main(argv: list[str]) -> int:
-    from kippo.bench import write_section
-
     out_md = "docs/benchmarks.md"
     base = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     parts = ["## kippo inspect", "",

@@ -9,7 +9,12 @@ import os
 from dataclasses import dataclass
 from typing import Literal, Optional
 
+import torch
 import tyro
+
+from kippo.config import ConfigError, check_device, check_seed
+from koopman_tools.predictors import BASELINES
+from koopman_tools.report import inspect
 
 
 @dataclass
@@ -64,22 +69,15 @@ def default_out_dir(checkpoint: str) -> str:
 
 
 def inspect_main(argv: list[str]) -> int:
-    import torch
-
-    from kippo.config import ConfigError
-    from koopman_tools.report import inspect
-
     cfg = tyro.cli(InspectConfig, args=argv, prog="kippo inspect")
     for name in ("episodes", "h_max", "torch_threads") + (("control_episodes",) if cfg.control_episodes is not None
                                                            else ()):
         if getattr(cfg, name) < 1:
             raise ConfigError(f"--{name.replace('_', '-')} {getattr(cfg, name)}: must be a positive integer")
-    from kippo.config import check_device, check_seed
     check_seed(cfg.seed)
     check_device(cfg.device)
     if not 0 < cfg.train_frac < 1:  # NaN fails this too
         raise ConfigError(f"--train-frac {cfg.train_frac}: must be in (0, 1)")
-    from koopman_tools.predictors import BASELINES
     baselines = BASELINES if "all" in cfg.baselines else tuple(dict.fromkeys(cfg.baselines))
     unknown = [b for b in baselines if b not in BASELINES]
     if unknown:

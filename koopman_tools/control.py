@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from koopman_tools.loading import LoadedModel
+from koopman_tools.trajectories import run_lockstep
 
 
 class NotStabilisableError(ValueError):
@@ -55,7 +56,7 @@ def controllability(source: Union[LoadedModel, np.ndarray], B: Optional[np.ndarr
                     tol: Optional[float] = None) -> Controllability:
     """Controllability rank (control.ctrb) and the PBH test per eigenvalue. `tol` is the
     singular-value threshold for the ranks (numpy's default: largest s * max(shape) * eps)."""
-    import control
+    import control  # python-control, heavy (scipy.signal...): only the LQR analyses import it, never the viewer
 
     K, B = _matrices(source, B, "the controllability analysis")
     n = K.shape[0]
@@ -109,7 +110,7 @@ def lqr(source: Union[LoadedModel, np.ndarray], B: Optional[np.ndarray] = None, 
     """Discrete-time LQR of y' = K y + B v: minimises sum y'Qy + v'Rv with v = -G y.
     Q, R: matrices or scalars (times I); default I. Raises NotStabilisableError (naming the
     offending modes) before python-control would fail inside scipy."""
-    import control
+    import control  # python-control, heavy (scipy.signal...): only the LQR analyses import it, never the viewer
 
     K, B = _matrices(source, B, "LQR")
     Q, R = _weights(Q, R, K.shape[0], B.shape[1])
@@ -243,8 +244,6 @@ class ControllerReport:
 def _run_episodes(model: LoadedModel, act, episodes: int, seed: int, target: np.ndarray, max_steps: Optional[int]):
     """Returns, lengths and |x_raw - target| per step (initial state included) of `episodes`
     episodes run side by side (koopman_tools.trajectories.run_lockstep)."""
-    from koopman_tools.trajectories import run_lockstep
-
     recs = run_lockstep(model, act, episodes, seed, max_steps)
     rets = np.asarray([float(np.sum(r["rewards"])) for r in recs])
     lens = np.asarray([len(r["rewards"]) for r in recs])

@@ -20,7 +20,7 @@ def plain(text: str) -> str:
 def plot_pca(traj, path: str) -> Optional[str]:
     if traj.latents is None or len(traj) < 3:
         return None
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # lazy heavy dep: only the report's plots need matplotlib
 
     p = latent_pca(traj.latents, n=3)
     fig = Figure(figsize=(10, 4))
@@ -49,7 +49,7 @@ def plot_control(reps: dict, normalize: Callable[[np.ndarray], np.ndarray], path
 def control_figure(reps: dict, normalize: Callable[[np.ndarray], np.ndarray], names: Optional[list] = None,
                    episode: int = 0):
     """The matplotlib Figure plot_control saves."""
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # lazy heavy dep: only the report's plots need matplotlib
 
     first = next(iter(reps.values()))
     target = normalize(np.asarray(first.target, dtype=np.float64)[None])[0].astype(np.float64)

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from kippo import checkpoint as ckpt_mod
+from kippo.evaluate import Policy
 from kippo.checkpoint import CheckpointError  # noqa: F401 - re-exported (koopman_tools.loading.CheckpointError)
 
 
@@ -118,7 +119,6 @@ class LoadedModel:
     def policy(self, deterministic: bool = True, seed: int = 0):
         """kippo.evaluate.Policy: the saved policy as a callable on raw observations (unclipped
         action; `policy.clip(a)` applies the action box)."""
-        from kippo.evaluate import Policy
         return Policy(self.ckpt, self.device, stochastic=not deterministic, seed=seed)
 
     def act(self, raw_obs: np.ndarray, generator: Optional[torch.Generator] = None) -> np.ndarray:

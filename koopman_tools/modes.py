@@ -30,7 +30,7 @@ def eig_with_left(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Eigenvalues, right eigenvectors V (columns) and left eigenvectors W (columns, w_i^H M =
     lambda_i w_i^H) scaled so that w_i^H v_i = 1 (the biorthogonal pair a modal expansion
     z = sum_i v_i (w_i^H z) needs)."""
-    import scipy.linalg
+    import scipy.linalg  # heavy (~1 s): kept off koopman_tools' import, which `kippo view`'s first frame waits for
 
     lam, W, V = scipy.linalg.eig(np.asarray(M, dtype=np.float64), left=True, right=True)
     d = np.einsum("ij,ij->j", W.conj(), V)  # w_i^H v_i

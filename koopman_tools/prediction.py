@@ -19,7 +19,8 @@ import numpy as np
 
 from kippo.metrics import cte_curve, step_errors
 from koopman_tools.loading import LoadedModel
-from koopman_tools.predictors import DEFAULT_BASELINES, LEARNED, PREDICTORS, fit_predictors
+from koopman_tools.figures import plain
+from koopman_tools.predictors import DEFAULT_BASELINES, LEARNED, PREDICTORS, fit_predictors, learned_predictors
 from koopman_tools.trajectories import Trajectories
 from koopman_tools.windows import Windows, make_windows, split_episodes
 
@@ -58,6 +59,13 @@ class PredictionReport:
     notes: list = field(default_factory=list)
     window_errors: dict = field(default_factory=dict, repr=False)  # name -> [N, H] (not in to_dict)
     windows: Optional[Windows] = field(default=None, repr=False)  # the test windows scored
+    learned: tuple = ()  # the scored names whose predictor is the checkpoint's own model (Predictor.is_learned)
+    latent_name: Optional[str] = None  # whose latent_step_error it is (the predictor with latents)
+
+    @property
+    def baselines(self) -> list[str]:
+        """The scored names that are baselines (not Predictor.is_learned), in scoring order."""
+        return [n for n in self.step_error if n not in self.learned]
 
     @property
     def floor_cte(self) -> np.ndarray:
@@ -97,7 +105,7 @@ class PredictionReport:
         if self.latent_step_error is not None:
             row = {"e(1)": float(self.latent_step_error[0]), f"e({H})": float(self.latent_step_error[-1])}
             row.update({f"CTE({h})": float(self.latent_cte[h - 1]) for h in hs})
-            out[f"{LEARNED} (latent space)"] = row
+            out[f"{self.latent_name} (latent space)"] = row
         return out
 
     def to_dict(self) -> dict:
@@ -109,7 +117,7 @@ class PredictionReport:
 
 
 def default_predictors(model: LoadedModel) -> tuple[str, ...]:
-    return ((LEARNED,) if model.has_latent_model else ()) + DEFAULT_BASELINES
+    return learned_predictors(model) + DEFAULT_BASELINES
 
 
 def evaluate_predictions(model: LoadedModel, traj: Trajectories, h_max: int = 20, train_frac: float = 0.7,
@@ -127,23 +135,21 @@ def evaluate_predictions(model: LoadedModel, traj: Trajectories, h_max: int = 20
     notes = []
     if train == test:
         notes.append("only one episode: the baselines are scored on the episode they were fitted on")
-    if LEARNED in names and not model.has_latent_model:
-        names.remove(LEARNED)
+    if any(PREDICTORS[n].is_learned for n in names) and not model.has_latent_model:
+        names = [n for n in names if not PREDICTORS[n].is_learned]
         notes.append("no latent model (PPO-baseline checkpoint): only the baselines are scored")
     w = make_windows(traj, h_max).of_episodes(test)
     fitted = dict(fitted or {})
     fitted.update(fit_predictors([n for n in names if n not in fitted], model, traj, train, seed))
     step_err, per_window, fits = {}, {}, {}
-    e_y = None
+    e_y = latent_name = None
     for name in names:
         p = fitted[name]
-        if name == LEARNED:
-            y_hat, x_hat = p.predict_both(w.states[:, 0], w.actions)
+        y_hat, x_hat = p.predict_with_latents(w.states[:, 0], w.actions)
+        if p.has_latents:  # the error in its own latent space too, against encode(x_k)
             N, H1, d = w.states.shape
-            y_true = model.encode(w.states[:, 1:].reshape(N * (H1 - 1), d)).reshape(N, H1 - 1, -1)
-            e_y = step_errors(y_hat, y_true, w.mask)
-        else:
-            x_hat = p.predict(w.states[:, 0], w.actions)
+            y_true = p.encode(w.states[:, 1:].reshape(N * (H1 - 1), d)).reshape(N, H1 - 1, -1)
+            e_y, latent_name = step_errors(y_hat, y_true, w.mask), name
         step_err[name] = step_errors(x_hat, w.states[:, 1:], w.mask)
         per_window[name] = window_errors(x_hat, w)
         fits[name] = p.describe()
@@ -159,7 +165,8 @@ def evaluate_predictions(model: LoadedModel, traj: Trajectories, h_max: int = 20
         horizons=np.arange(1, h_max + 1), step_error=step_err, cte={k: cte_curve(v) for k, v in step_err.items()},
         latent_step_error=e_y, latent_cte=None if e_y is None else cte_curve(e_y), n_windows=n_windows,
         floor=float32_floor(w.states[:, 1:], w.mask), train_episodes=train, test_episodes=test, fits=fits,
-        notes=notes, window_errors=per_window, windows=w), fitted
+        notes=notes, window_errors=per_window, windows=w, learned=tuple(n for n in names if fitted[n].is_learned),
+        latent_name=latent_name), fitted
 
 
 STYLES = {  # one distinct (colour, line style, marker) per predictor; unknown names cycle the rest
@@ -186,7 +193,7 @@ def plot_errors(report: PredictionReport, path: str, title: str = "") -> str:
 
 def errors_figure(report: PredictionReport, title: str = ""):
     """The matplotlib Figure plot_errors saves."""
-    from matplotlib.figure import Figure  # object API: never switches a notebook's pyplot backend
+    from matplotlib.figure import Figure  # lazy heavy dep (only plots need it); object API: no pyplot backend switch
 
     fig = Figure(figsize=(11, 4.2))
     axes = fig.subplots(1, 2)
@@ -210,7 +217,6 @@ def errors_figure(report: PredictionReport, title: str = ""):
             ax.set_yscale("log")
         ax.grid(alpha=0.3)
     axes[1].legend(fontsize=7)
-    from koopman_tools.figures import plain
     fig.suptitle(plain(title) + f"  (normalised observations; {len(report.test_episodes)} test episodes)", fontsize=9)
     fig.tight_layout()
     return fig

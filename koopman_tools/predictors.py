@@ -10,15 +10,23 @@ training episodes (rows are samples, so no pair straddles an episode end) and ro
 loop: z_0 = lift(x_0), z_k = A z_{k-1} + B u_{k-1} + c, x_hat_k = C z_k, exactly as the learned
 model is (y_k = K y_{k-1} + B phi_u(u_{k-1}), x_hat_k = phi_x^-1(y_k)).
 
-Adding a predictor: one class with `name`, `fit`, `predict` and `describe`, one PREDICTORS entry.
+Every predictor answers the whole protocol (Predictor), so no caller asks which one it holds:
+`is_learned` (the checkpoint's own model, or a baseline fitted here: how tables and verdicts
+group them), `has_latents` (whether predict_with_latents returns a latent rollout),
+`eigenvalues` (of its linear map, None where it has none), `encode` and `start` (what the
+viewer draws at k = 0). BasePredictor answers them for a baseline.
+
+Adding a predictor: one class (a BasePredictor with `name`, `label`, `fit`, `predict` and
+`describe`), one PREDICTORS entry.
 pykoopman (20-35 s to import: lightning, pydmd) is imported only by the observable-based EDMDc
 fits, when they run; DMDc is the affine least squares of koopman_tools.regression.
 """
 
 from __future__ import annotations
 
+import sys
 import warnings
-from typing import Optional, Protocol, Sequence
+from typing import Optional, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
@@ -31,13 +39,29 @@ from koopman_tools.windows import make_windows, split_validation
 LEARNED = "learned"
 
 
+@runtime_checkable
 class Predictor(Protocol):
     name: str
     label: str  # for legends and tables
+    is_learned: bool  # the checkpoint's own latent model (needs one), not a baseline fitted on the rollout
+    has_latents: bool  # predict_with_latents returns latents (else None)
 
     def fit(self, traj: Trajectories, episodes: Sequence[int]) -> "Predictor": ...
 
     def predict(self, x0: np.ndarray, actions: np.ndarray) -> np.ndarray: ...
+
+    def predict_with_latents(self, x0: np.ndarray, actions: np.ndarray) -> tuple[Optional[np.ndarray], np.ndarray]:
+        """(latents y_hat [N, H, L] or None, states x_hat [N, H, d])."""
+
+    def encode(self, x: np.ndarray) -> Optional[np.ndarray]:
+        """The latents of states x [N, d] ([N, L]), None without latents."""
+
+    def start(self, x0: np.ndarray) -> np.ndarray:
+        """x_hat_0 [N, d]: the state the rollout starts from as the predictor sees it."""
+
+    @property
+    def eigenvalues(self) -> Optional[np.ndarray]:
+        """Eigenvalues of its linear map, None where it has none (or is not fitted yet)."""
 
     def describe(self) -> dict: ...
 
@@ -49,10 +73,37 @@ def _check(x0: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return x0, actions
 
 
-class LearnedModel:
+class BasePredictor:
+    """The protocol's answers for a baseline on the state itself: fitted here, no latents, no
+    linear map, and its rollout starts at x_0. Subclasses define name, label, fit, predict and
+    describe, and override what they have (e.g. eigenvalues)."""
+
+    name = label = ""
+    is_learned = False
+    has_latents = False
+
+    def predict(self, x0: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def predict_with_latents(self, x0: np.ndarray, actions: np.ndarray) -> tuple[Optional[np.ndarray], np.ndarray]:
+        return None, self.predict(x0, actions)
+
+    def encode(self, x: np.ndarray) -> Optional[np.ndarray]:
+        return None
+
+    def start(self, x0: np.ndarray) -> np.ndarray:
+        return np.asarray(x0, dtype=np.float64)
+
+    @property
+    def eigenvalues(self) -> Optional[np.ndarray]:
+        return None
+
+
+class LearnedModel(BasePredictor):
     """The checkpoint's own latent model; `fit` checks there is one (it was trained already)."""
 
     name, label = LEARNED, "learned K, B"
+    is_learned = has_latents = True
 
     def __init__(self, model: Optional[LoadedModel] = None, seed: int = 0):
         if model is None:
@@ -63,13 +114,20 @@ class LearnedModel:
     def fit(self, traj: Trajectories, episodes: Sequence[int]) -> "LearnedModel":
         return self
 
-    def predict_both(self, x0: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def predict_with_latents(self, x0: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(latents y_hat [N, H, L], decoded states x_hat [N, H, d])."""
         x0, actions = _check(x0, actions)
         return self.model.predict(x0, actions)
 
     def predict(self, x0: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        return self.predict_both(x0, actions)[1]
+        return self.predict_with_latents(x0, actions)[1]
+
+    def encode(self, x: np.ndarray) -> np.ndarray:
+        return self.model.encode(x)
+
+    def start(self, x0: np.ndarray) -> np.ndarray:
+        """decode(encode(x_0)): the model's own picture of the start."""
+        return self.model.decode(self.model.encode(x0))
 
     @property
     def eigenvalues(self) -> np.ndarray:
@@ -79,7 +137,7 @@ class LearnedModel:
         return {"kind": "latent model of the checkpoint", "latent_dim": self.model.latent_dim, "notes": []}
 
 
-class Persistence:
+class Persistence(BasePredictor):
     """x_hat_k = x_0: the error any useful model must beat."""
 
     name, label = "persistence", "persistence"
@@ -98,7 +156,7 @@ class Persistence:
         return {"kind": "x_hat_k = x_0", "notes": []}
 
 
-class AffineLinear:
+class AffineLinear(BasePredictor):
     """z' = A z + B u + c on lifted coordinates z = lift(x), x_hat = C z. Subclasses define the
     lift; `validate` = choose the ridge penalty on a validation split of the training episodes
     (the fit then uses all of them)."""
@@ -179,9 +237,10 @@ class AffineLinear:
         return self.affine.c
 
     @property
-    def eigenvalues(self) -> np.ndarray:
-        """Eigenvalues of A (the constant term c shifts the fixed point, not the spectrum)."""
-        return np.linalg.eigvals(self.A)
+    def eigenvalues(self) -> Optional[np.ndarray]:
+        """Eigenvalues of A (the constant term c shifts the fixed point, not the spectrum); None
+        before the fit."""
+        return None if self.affine is None else np.linalg.eigvals(self.A)
 
     def describe(self) -> dict:
         d = {"kind": self.label, "lifted_dim": int(self.A.shape[0]), **self.affine.summary(),
@@ -205,13 +264,12 @@ _IMPORT_NOTES: list[str] = []
 
 def _pykoopman():
     """Import pykoopman (the first time: 20-35 s) with its warnings recorded, not shown."""
-    import sys
     if "pykoopman" not in sys.modules:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            import pykoopman  # noqa: F401
+            import pykoopman  # noqa: F401 - optional heavy dep (20-35 s): only the EDMDc fits need it
         _IMPORT_NOTES.extend(sorted({f"pykoopman import: {w.category.__name__}: {str(w.message)[:200]}" for w in caught}))
-    import pykoopman
+    import pykoopman  # already imported above: this only binds the name
     return pykoopman
 
 
@@ -281,7 +339,7 @@ def _polynomial(pk, degree: int):
     the attribute after fit and transforms with scikit-learn's own PolynomialFeatures.transform
     (same column order: x_i, then the products), keeping pykoopman's measurement matrix. No bias
     column: the regression's intercept is the constant observable."""
-    from sklearn.preprocessing import PolynomialFeatures
+    from sklearn.preprocessing import PolynomialFeatures  # heavy (~1 s at koopman_tools' import): pykoopman's path only
 
     class Polynomial(pk.observables.Polynomial):
         def fit(self, x, y=None):
@@ -308,10 +366,17 @@ class EDMDcPoly2(_Observables):
 PREDICTORS = {cls.name: cls for cls in (LearnedModel, Persistence, DMDc, EDMDcRBF, EDMDcPoly2)}
 """name -> predictor class; each is built as cls(model=..., seed=...)."""
 
-BASELINES = tuple(n for n in PREDICTORS if n != LEARNED)
+LEARNED_PREDICTORS = tuple(n for n, c in PREDICTORS.items() if c.is_learned)
+"""the checkpoint's own model(s): scored wherever the checkpoint has a latent model."""
+BASELINES = tuple(n for n, c in PREDICTORS.items() if not c.is_learned)
 NEEDS_PYKOOPMAN = tuple(n for n, c in PREDICTORS.items() if issubclass(c, _Observables))
 DEFAULT_BASELINES = tuple(n for n in BASELINES if n not in NEEDS_PYKOOPMAN)
 """persistence and DMDc: what `kippo inspect` fits unless told otherwise (no pykoopman import)."""
+
+
+def learned_predictors(model: LoadedModel) -> tuple[str, ...]:
+    """The learned predictors this checkpoint has: LEARNED_PREDICTORS, none for a PPO one."""
+    return LEARNED_PREDICTORS if model.has_latent_model else ()
 
 
 def make_predictor(name: str, model: Optional[LoadedModel] = None, seed: int = 0) -> Predictor:

@@ -9,6 +9,7 @@ from typing import Optional, Union
 
 import numpy as np
 
+from koopman_tools.figures import plain
 from koopman_tools.loading import LoadedModel
 
 UNIT_CIRCLE_TOL = 1e-9
@@ -87,9 +88,7 @@ def plot_spectrum(spec: Spectrum, path: str, title: str = "eigenvalues of K",
     own marker; `others_supported` ({label: bool [m]}) draws their unsupported ones hollow.
     When the supported modes and the overlays sit in a small region (typically near λ = 1), a
     second panel zooms onto it."""
-    from matplotlib.figure import Figure  # object API: never switches a notebook's pyplot backend
-
-    from koopman_tools.figures import plain
+    from matplotlib.figure import Figure  # lazy heavy dep (only plots need it); object API: no pyplot backend switch
 
     lam = spec.eigenvalues
     sup = np.ones(len(lam), dtype=bool) if supported is None else np.asarray(supported, dtype=bool)
@@ -145,5 +144,5 @@ def plot_spectrum(spec: Spectrum, path: str, title: str = "eigenvalues of K",
 
 
 def _rectangle(x: float, y: float, size: float):
-    from matplotlib.patches import Rectangle
+    from matplotlib.patches import Rectangle  # lazy heavy dep: only plots need matplotlib
     return Rectangle((x, y), size, size, fill=False, ec="0.3", lw=0.8, ls="--")

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import numpy as np
+import torch
+from rich.progress import Progress
 
 from koopman_tools.loading import LoadedModel
 
@@ -102,8 +104,6 @@ def run_lockstep(model: LoadedModel, act: Callable[[np.ndarray], np.ndarray], ep
     the env is MuJoCo)."""
     if episodes < 1:
         raise ValueError(f"episodes={episodes}: run at least one episode")
-    from rich.progress import Progress
-
     envs = [model.make_env() for _ in range(episodes)]
     mj = [_mujoco_data(e) if record_state else None for e in envs]
     obs = [e.reset(seed=seed + i)[0] for i, e in enumerate(envs)]
@@ -147,8 +147,6 @@ def collect(model: LoadedModel, episodes: int = 10, seed: int = 0, deterministic
     truncated)."""
     if episodes < 1:
         raise ValueError(f"episodes={episodes}: collect at least one episode")
-    import torch
-
     gen = None if deterministic else torch.Generator().manual_seed(seed)
     recs = run_lockstep(model, lambda o: model.act(o, gen), episodes, seed, max_steps, record_state=True,
                         progress=progress)

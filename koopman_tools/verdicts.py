@@ -16,7 +16,6 @@ from typing import Optional
 import numpy as np
 
 from koopman_tools.prediction import FLOOR_TIE
-from koopman_tools.predictors import LEARNED
 
 FIG_SPECTRUM = "spectrum.png"
 TAB_MODES = "table: modes of K"
@@ -143,30 +142,31 @@ def prediction_verdicts(pred) -> list[Verdict]:
                            f"windows to float32 resolution (CTE({H}) ≤ {FLOOR_TIE:g} × {floor:.3g}, the floor of the observations' "
                            "float32 spacing): their differences are round-off and are not ranked.",
                            [TAB_PREDICTION, FIG_ERRORS], {"at_floor": at_floor, "floor_cte": floor}))
-    baselines = [n for n in pred.step_error if n != LEARNED]
-    if LEARNED in pred.step_error and baselines:
+    baselines = pred.baselines
+    learned = pred.learned[0] if pred.learned else None  # the checkpoint's own model
+    if learned is not None and baselines:
         best_b = next((g for g in pred.ranking(baselines)), [])
-        pos = next(k for k, g in enumerate(groups) if LEARNED in g)
+        pos = next(k for k, g in enumerate(groups) if learned in g)
         b_pos = next((k for k, g in enumerate(groups) if set(g) & set(best_b)), None)
         bnames = ", ".join(best_b)
-        if not np.isfinite(cte[LEARNED]):
+        if not np.isfinite(cte[learned]):
             text = f"The learned model's CTE({H}) is not finite: its open-loop prediction overflows."
         elif b_pos is not None and pos < b_pos:
-            text = (f"The learned model predicts best at H = {H}: CTE({H}) {cte[LEARNED]:.4g} against the best "
+            text = (f"The learned model predicts best at H = {H}: CTE({H}) {cte[learned]:.4g} against the best "
                     f"baseline's ({bnames}) {min(cte[b] for b in best_b):.4g}.")
         elif b_pos is not None and pos == b_pos:
             text = f"The learned model ties with {bnames} at H = {H} (all at float32 resolution)."
         else:
             text = (f"A baseline predicts better than the learned model at H = {H}: {bnames} reach{'es' if len(best_b) == 1 else ''} "
-                    f"CTE({H}) {min(cte[b] for b in best_b):.4g} against the learned model's {cte[LEARNED]:.4g}.")
+                    f"CTE({H}) {min(cte[b] for b in best_b):.4g} against the learned model's {cte[learned]:.4g}.")
         out.append(Verdict("prediction", text, [TAB_PREDICTION, FIG_ERRORS],
                            {"cte": cte, "ranking": groups, "H": H}))
-        if "persistence" in cte and np.isfinite(cte[LEARNED]) and cte[LEARNED] > cte["persistence"] \
+        if "persistence" in cte and np.isfinite(cte[learned]) and cte[learned] > cte["persistence"] \
                 and not pred.at_floor("persistence"):
             out.append(Verdict("prediction", f"The learned model does not beat persistence at H = {H} "
-                               f"(CTE({H}) {cte[LEARNED]:.4g} vs {cte['persistence']:.4g}): holding x_0 still predicts "
+                               f"(CTE({H}) {cte[learned]:.4g} vs {cte['persistence']:.4g}): holding x_0 still predicts "
                                "these windows better.", [TAB_PREDICTION, FIG_ERRORS],
-                               {"learned": cte[LEARNED], "persistence": cte["persistence"]}))
+                               {"learned": cte[learned], "persistence": cte["persistence"]}))
     return out
 
 

@@ -618,3 +618,89 @@ def test_ranking_ties_models_at_the_float32_floor_by_hand():
     assert rep.ranking() == [["poly", "rbf"], ["dmdc"], ["persistence"], ["diverged"]]
     np.testing.assert_allclose(rep.ranked_cte("poly"), rep.floor_cte)  # clipped at the floor
     assert rep.at_floor("rbf") and not rep.at_floor("dmdc")
+
+
+# ---- the predictor protocol ----------------------------------------------------------------------
+
+def test_every_registered_predictor_answers_the_protocol(affine_ckpts):
+    """Learned model and baselines alike: what a caller needs is declared or answered by every
+    predictor (is_learned, has_latents, predict_with_latents, encode, start, eigenvalues), with
+    the numbers of the model behind it, so no caller branches on a name or on hasattr."""
+    from koopman_tools.predictors import AffineLinear
+
+    m = kt.load(affine_ckpts["stable"])
+    traj = kt.collect(m, episodes=3, seed=1, deterministic=False, progress=False)
+    x0, acts = traj.obs[:4].astype(np.float64), np.stack([traj.actions[i:i + 5] for i in range(4)])
+    assert kt.LEARNED_PREDICTORS == (kt.LEARNED,) and kt.learned_predictors(m) == (kt.LEARNED,)
+    assert set(kt.BASELINES) == set(kt.PREDICTORS) - {kt.LEARNED}
+    assert kt.make_predictor("dmdc").eigenvalues is None  # answered before the fit too
+    for name, cls in kt.PREDICTORS.items():
+        p = kt.make_predictor(name, m).fit(traj, [0, 1])
+        assert isinstance(p, kt.Predictor) and p.is_learned == (name == kt.LEARNED) == p.has_latents, name
+        y_hat, x_hat = p.predict_with_latents(x0, acts)
+        assert x_hat.shape == (4, 5, 3) and np.array_equal(x_hat, p.predict(x0, acts)), name
+        ev = p.eigenvalues
+        if p.has_latents:  # the checkpoint's own model: y_k = K y_{k-1} + B phi_u(u), x_hat = phi_x^-1(y)
+            y_ref, x_ref = m.predict(x0, acts)
+            assert np.array_equal(y_hat, y_ref) and np.array_equal(x_hat, x_ref)
+            np.testing.assert_array_equal(p.encode(x0), m.encode(x0))
+            np.testing.assert_array_equal(p.start(x0), m.decode(m.encode(x0)))
+            np.testing.assert_allclose(np.sort_complex(ev), np.sort_complex(np.linalg.eigvals(m.K)))
+        else:
+            assert y_hat is None and p.encode(x0) is None and np.array_equal(p.start(x0), x0), name
+            if isinstance(p, AffineLinear):
+                np.testing.assert_allclose(np.sort_complex(ev), np.sort_complex(np.linalg.eigvals(p.A)))
+            else:
+                assert name == "persistence" and ev is None
+
+
+def test_prediction_report_through_the_protocol_equals_the_numbers_by_hand(affine_ckpts):
+    """evaluate_predictions scores every predictor through the protocol: e(k) equal, to the last
+    bit, to the rollouts written out here (the learned model's own predict and encode, x_0 held,
+    and the affine recursion z' = A z + B u + c); the learned/baseline grouping comes from the
+    predictors' declared is_learned."""
+    from kippo.metrics import step_errors
+    from koopman_tools.verdicts import prediction_verdicts
+
+    m = kt.load(affine_ckpts["stable"])
+    traj = kt.collect(m, episodes=4, seed=2, deterministic=False, progress=False)
+    rep, fitted = kt.evaluate_predictions(m, traj, h_max=6, predictors=("learned", "persistence", "dmdc"))
+    w = rep.windows
+    x0, target = w.states[:, 0], w.states[:, 1:]
+    y_hat, x_learned = m.predict(x0, w.actions)
+    N, H1, d = w.states.shape
+    y_true = m.encode(target.reshape(N * (H1 - 1), d)).reshape(N, H1 - 1, -1)
+    d_ = fitted["dmdc"]
+    z, x_dmdc = np.asarray(x0, np.float64), []
+    for k in range(w.actions.shape[1]):
+        z = z @ d_.A.T + np.asarray(w.actions[:, k], np.float64) @ d_.B.T + d_.c
+        x_dmdc.append(z)
+    by_hand = {"learned": x_learned, "persistence": np.repeat(x0[:, None], H1 - 1, axis=1), "dmdc": np.stack(x_dmdc, 1)}
+    np.testing.assert_array_equal(rep.step_error["learned"], step_errors(x_learned, target, w.mask))
+    np.testing.assert_array_equal(rep.step_error["persistence"], step_errors(by_hand["persistence"], target, w.mask))
+    np.testing.assert_allclose(rep.step_error["dmdc"], step_errors(by_hand["dmdc"], target, w.mask), rtol=1e-9)
+    np.testing.assert_array_equal(rep.latent_step_error, step_errors(y_hat, y_true, w.mask))
+    assert rep.learned == ("learned",) and rep.baselines == ["persistence", "dmdc"] and rep.latent_name == "learned"
+    assert "learned (latent space)" in rep.table()
+    verdict = prediction_verdicts(rep)[-1].text  # the exact learned model and DMDc: both at float32 resolution
+    assert verdict == "The learned model ties with dmdc at H = 6 (all at float32 resolution).", verdict
+    # baselines alone: nothing is grouped as learned, and no sentence compares a learned model
+    only, _ = kt.evaluate_predictions(m, traj, h_max=6, predictors=("persistence", "dmdc"), fitted=fitted)
+    assert only.learned == () and only.latent_step_error is None and only.baselines == ["persistence", "dmdc"]
+    np.testing.assert_array_equal(only.step_error["dmdc"], rep.step_error["dmdc"])
+    assert not any("learned model" in v.text for v in prediction_verdicts(only))
+
+
+def test_inspect_groups_spectra_by_the_protocol(affine_ckpts, tmp_path):
+    """summary.json's baseline spectra: every fitted predictor that is not the learned model and
+    has eigenvalues (DMDc: those of its A; persistence has none), the same numbers as the fit."""
+    res, s, html = _inspect(affine_ckpts["stable"], tmp_path, "spectra")
+    assert set(s["baseline_spectra"]) == {"dmdc"}
+    m = kt.load(affine_ckpts["stable"])
+    traj = kt.Trajectories.load(res.files["trajectories"])
+    d = kt.make_predictor("dmdc").fit(traj, s["prediction"]["train_episodes"])
+    ev = np.array([complex(*z) for z in s["baseline_spectra"]["dmdc"]["eigenvalues"]])
+    np.testing.assert_allclose(np.sort_complex(ev), np.sort_complex(d.eigenvalues), atol=1e-12)
+    assert s["baseline_spectra"]["dmdc"]["spectral_radius"] == pytest.approx(float(np.abs(d.eigenvalues).max()))
+    assert "learned" not in s["headline"]["best_baseline"]  # ranked among the baselines only
+    assert m.has_latent_model and "learned (latent space)" in s["prediction"]["table"]

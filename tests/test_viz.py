@@ -688,3 +688,85 @@ def test_reload_swaps_the_rollouts_in_place(runs, which):
         assert not v.errors, v.errors[0]
     finally:
         v.stop()
+
+
+# ---- the viewer from parts: the scene picked by kind, the panels (prediction first) ----------------
+
+def test_the_scene_kind_is_picked_by_the_env():
+    """One place picks the scene: MuJoCo bodies for a MuJoCo env with recorded qpos (not without:
+    a saved rollout may lack it), Box2D frames for a Box2D env, none for anything else."""
+    from kippo.envs import make_raw_env
+    from viz.scenes import Box2DFrames, NoScene, scene_class
+    from viz.scenes.mujoco import MujocoBodies
+
+    for env_id, has_qpos, expected in (("InvertedPendulum-v4", True, MujocoBodies), ("InvertedPendulum-v4", False, NoScene),
+                                       ("LunarLanderContinuous-v3", True, Box2DFrames),
+                                       ("kippo/LinearSystem-v0", True, NoScene)):
+        env = make_raw_env(env_id)
+        try:
+            assert scene_class(env, has_qpos) is expected, (env_id, has_qpos)
+        finally:
+            env.close()
+    assert [c.kind for c in (MujocoBodies, Box2DFrames, NoScene)] == ["mujoco", "frames", "none"]
+
+
+@pytest.mark.slow
+def test_an_env_without_a_scene_and_one_more_panel(tmp_path, monkeypatch):
+    """kippo/LinearSystem-v0 (neither MuJoCo nor Box2D): the viewer is its parts, the scene of
+    kind none first, then PANELS in order; a panel added to PANELS (here one that records what it
+    is told) is built, rendered with each frame's prediction, reloaded and stopped like the rest.
+    The prediction is the learned predictor's; a baseline through the same protocol has no
+    latents and starts at x_0."""
+    import koopman_tools
+    import viz.app
+    from viz import data as vdata
+    from viz.panels import PANELS, Panel, PredictionPanel
+    from viz.scenes import NoScene
+
+    class Recorder(Panel):
+        title = "Recorder"
+
+        def __init__(self, viewer):
+            super().__init__(viewer)
+            self.calls = []
+
+        def render(self, episode, frame, prediction):
+            self.calls.append(("render", episode, frame, prediction))
+
+        def reload(self):
+            self.calls.append(("reload",))
+
+        def stop(self):
+            self.calls.append(("stop",))
+
+    monkeypatch.setattr(viz.app, "PANELS", PANELS + (Recorder,))
+    run = _train(tmp_path / "lin", "kippo/LinearSystem-v0")
+    v = _viewer(run, episodes=1, baselines=False, horizon=4)
+    try:
+        rec = v.panel("Recorder")
+        assert v.kind == "none" and isinstance(v.scene, NoScene) and v.robot is None and v.frames is None
+        assert v.ghost is None and v.parts == [v.scene, *v.panels] and v.panels[0] is v.prediction
+        assert isinstance(v.prediction, PredictionPanel) and v.latent_view is not None and v.has_latent
+        _wait_frame(v, 0, 0)
+        v.timeline.set_frame(2)
+        _wait_frame(v, 0, 2)
+        with v._render_lock:
+            _, e, t, pred = rec.calls[-1]
+            shown = np.asarray(v.pred_chart.handle.data[2])
+        expected = vdata.predict_from(v.predictor, v.model, v.episodes[0], 2, 4)
+        assert (e, t) == (0, 2) and pred.latents is not None
+        np.testing.assert_array_equal(pred.pred_raw, expected.pred_raw)
+        assert v.pred_chart.selected == 0  # the chart: obs[0] predicted from this frame
+        np.testing.assert_allclose(shown, pred.pred_raw[:, 0], rtol=1e-6)
+        np.testing.assert_allclose(v.latent_view.marker.position, v.latent_view.to_scene(v.episodes[0].latents)[2],
+                                   atol=1e-6)
+        dmdc = koopman_tools.make_predictor("dmdc").fit(v.traj, [0])
+        base = vdata.predict_from(dmdc, v.model, v.episodes[0], 2, 4)
+        assert base.latents is None and np.array_equal(base.pred_norm[0], v.episodes[0].states[2])
+        v.reload(koopman_tools.load(run), koopman_tools.collect(koopman_tools.load(run), episodes=2, seed=5,
+                                                                progress=False))
+        assert ("reload",) in rec.calls and len(v.episodes) == 2
+        assert not v.errors, v.errors[0]
+    finally:
+        v.stop()
+    assert rec.calls[-1] == ("stop",)

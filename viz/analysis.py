@@ -10,6 +10,11 @@ from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
+from PIL import Image
+
+from koopman_tools.modes import latent_modes, linear_modes
+from koopman_tools.prediction import evaluate_predictions
+from koopman_tools.spectrum import plot_spectrum, spectrum
 
 PREDICTORS = ("learned", "persistence", "dmdc")
 """Always shown (no pykoopman import); baseline=True adds EDMDc (RBF)."""
@@ -28,12 +33,6 @@ def compute(model, traj, h_max: int, baseline: bool = True) -> Analysis:
     """The numbers `kippo inspect` reports for these trajectories: predictors fitted on the first
     episodes and scored on the rest, the mode evidence of K and of the affine DMDc on those held-out
     episodes, and the spectrum plot with supported modes filled and unsupported ones hollow."""
-    from PIL import Image
-
-    from koopman_tools.modes import latent_modes, linear_modes
-    from koopman_tools.prediction import evaluate_predictions
-    from koopman_tools.spectrum import plot_spectrum, spectrum
-
     report, fitted = evaluate_predictions(model, traj, h_max=h_max,
                                           predictors=PREDICTORS + (("edmdc_rbf",) if baseline else ()))
     spec = spectrum(model)

@@ -16,6 +16,8 @@ source) and with Python's usual cache, warmed by one run first.
 
 from __future__ import annotations
 
+import argparse
+import io
 import os
 import platform
 import re
@@ -28,6 +30,14 @@ import tempfile
 import time
 from typing import Optional
 
+import numpy as np
+from PIL import Image
+
+import koopman_tools
+from kippo.bench import write_section
+from kippo.config import TrainConfig
+from kippo.trainer import train
+
 CHROMIUM = os.environ.get("KIPPO_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
                  "--disable-dev-shm-usage", "--disable-gpu-sandbox"]
@@ -39,10 +49,6 @@ STAGE_LINE = re.compile(r"ready in ([\d.]+) s \((.*)\)")
 def canvas_variance(png: bytes) -> float:
     """Pixel variance of the part of the page only the 3D canvas covers (left of the control
     panel, below the software-rendering notice): ~0 until the scene is drawn."""
-    import io
-
-    import numpy as np
-    from PIL import Image
     img = np.asarray(Image.open(io.BytesIO(png)).convert("L"), dtype=np.float64)
     h, w = img.shape
     return float(img[int(0.22 * h):, : int(0.68 * w)].var())
@@ -55,9 +61,6 @@ def _free_port() -> int:
 
 
 def _checkpoint(tmp: str) -> str:
-    from kippo.config import TrainConfig
-    from kippo.trainer import train
-
     cfg = TrainConfig(env_id="InvertedPendulum-v4", algo="kippo", total_timesteps=4 * 2048,
                       run_dir=os.path.join(tmp, "ip"), progress=False, track_tensorboard=False)
     return train(cfg)[0].checkpoint
@@ -121,7 +124,7 @@ def _browser():
         print(f"viz.bench: no Chromium at {CHROMIUM}: server-side stages only", file=sys.stderr)
         return None, None
     try:
-        from playwright.sync_api import sync_playwright
+        from playwright.sync_api import sync_playwright  # optional (dev group): without it, server-side stages only
     except ImportError:
         print("viz.bench: playwright missing: server-side stages only", file=sys.stderr)
         return None, None
@@ -133,10 +136,6 @@ ROWS = ("interpreter and CLI", "imports", "load", "rollout", "scene", "first fra
 
 
 def main(argv: list[str]) -> int:
-    import argparse
-
-    from kippo.bench import write_section
-
     ap = argparse.ArgumentParser(prog="python -m viz.bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("checkpoint", nargs="?")
     ap.add_argument("--episodes", type=int, default=3)
@@ -158,7 +157,6 @@ def main(argv: list[str]) -> int:
                 runs = [time_view(ckpt, args.episodes, env, browser) for _ in range(args.repeats)]
                 columns.append((cond, {k: statistics.median(r[k] for r in runs) for k in runs[0]}))
                 print(cond, runs, flush=True)
-        import koopman_tools
         m = koopman_tools.load(ckpt)
         first = "first frame in the browser" if browser is not None else "url"
         parts = ["## kippo view start-up", "",

@@ -13,6 +13,8 @@ from typing import Annotated, Optional
 
 import tyro
 
+from kippo.config import ConfigError, check_seed
+
 
 @dataclass
 class ViewConfig:
@@ -52,6 +54,8 @@ class ViewConfig:
 def build_viewer(cfg: ViewConfig):
     """Validate the input, load and roll out, then start the server (in that order: bad input
     fails before any port is opened). Returns a started viz.app.Viewer."""
+    # deferred, as every viz import here: torch, viser and koopman_tools (seconds) wait until a view runs,
+    # so `kippo view --help` answers at once and view() times them as its "imports" stage
     from viz import data as vdata
     from viz.net import free_port
 
@@ -63,12 +67,11 @@ def build_viewer(cfg: ViewConfig):
         raise vdata.ViewError("--follow rolls out each newer checkpoint; it cannot show saved --trajectories")
     if cfg.follow and not cfg.poll > 0:
         raise vdata.ViewError(f"--poll {cfg.poll}: must be > 0 seconds")
-    from kippo.config import check_seed
     check_seed(cfg.seed)
     port = free_port(cfg.host, cfg.port)  # ViewError when the host is not this machine's or no port is free
     path = cfg.checkpoint
     if cfg.follow and os.path.isdir(path) and os.path.exists(os.path.join(path, "config.json")):
-        from viz.follow import wait_for_checkpoint
+        from viz.follow import wait_for_checkpoint  # deferred (see above)
         path = wait_for_checkpoint(path, cfg.poll)  # a run started moments ago
     stages = {}
     t = time.monotonic()
@@ -78,7 +81,7 @@ def build_viewer(cfg: ViewConfig):
     traj = (vdata.get_trajectories(model, cfg.episodes, cfg.seed, cfg.trajectories) if cfg.trajectories is not None
             else rollout(model))
     stages["rollout"], t = time.monotonic() - t, time.monotonic()
-    from viz.app import Viewer
+    from viz.app import Viewer  # deferred (see above)
     viewer = Viewer(model, traj, host=cfg.host, port=port, horizon=cfg.horizon, center_agent=cfg.center_agent,
                     baseline=cfg.baselines, env_map=cfg.env_map)
     stages["scene"], t = time.monotonic() - t, time.monotonic()
@@ -86,7 +89,7 @@ def build_viewer(cfg: ViewConfig):
     stages["first frame"] = time.monotonic() - t
     viewer.stage_times = stages
     if cfg.follow:
-        from viz.follow import CheckpointFollower
+        from viz.follow import CheckpointFollower  # deferred (see above)
         follower = CheckpointFollower(viewer, path, rollout, interval=cfg.poll,
                                       allow_env_module=cfg.allow_env_module).start()
         viewer.on_stop.append(follower.stop)
@@ -97,8 +100,8 @@ def build_viewer(cfg: ViewConfig):
 def view(argv: list[str]) -> int:
     t0 = time.monotonic()
     cfg = tyro.cli(ViewConfig, args=argv, prog="kippo view")
+    # deferred like build_viewer's: kippo.checkpoint and kippo.envs import torch and gymnasium, viz.data koopman_tools
     from kippo.checkpoint import CheckpointError
-    from kippo.config import ConfigError
     from kippo.envs import EnvError
     from viz.data import ViewError
     from viz.net import exposure_warning, listen_urls

@@ -13,6 +13,12 @@ from typing import Optional
 
 import numpy as np
 
+from kippo.config import first_line
+from koopman_tools import trajectories as kt_traj
+from koopman_tools.loading import load
+from koopman_tools.predictors import LEARNED
+from koopman_tools.predictors import make_predictor as kt_make
+
 
 class ViewError(ValueError):
     """Input the viewer cannot show (missing file, mismatched trajectories, ...)."""
@@ -21,14 +27,11 @@ class ViewError(ValueError):
 def load_model(path: str, allow_env_module=()):
     """koopman_tools' LoadedModel; raises kippo.checkpoint.CheckpointError for bad paths, bad
     checkpoints and env ids naming a module not in `allow_env_module`."""
-    from koopman_tools.loading import load
     return load(path, allow_env_module=allow_env_module)
 
 
 def get_trajectories(model, episodes: int, seed: int, trajectories_file: Optional[str] = None,
                      deterministic: bool = True):
-    from koopman_tools import trajectories as kt_traj
-
     if trajectories_file is not None:
         if not os.path.isfile(trajectories_file):
             raise ViewError(f"--trajectories {trajectories_file!r}: no such file (save one with "
@@ -36,7 +39,6 @@ def get_trajectories(model, episodes: int, seed: int, trajectories_file: Optiona
         try:
             traj = kt_traj.Trajectories.load(trajectories_file)
         except Exception as e:  # zip/npz errors, missing arrays
-            from kippo.config import first_line
             raise ViewError(f"--trajectories {trajectories_file!r} is not a saved Trajectories file "
                             f"({type(e).__name__}: {first_line(e, 150)}); save one with "
                             "koopman_tools.trajectories.collect(...).save(path), or leave the option out") from None
@@ -118,10 +120,9 @@ class Prediction:
         return np.abs(self.pred_norm[1:] - self.true_norm[1:]).mean(-1)
 
 
-def make_predictor(model, name: str = "learned"):
+def make_predictor(model, name: str = LEARNED):
     """koopman_tools' predictor by name (the registry `kippo inspect` scores); the learned one
     needs no fit, baselines are fitted by the caller (koopman_tools.fit_predictors)."""
-    from koopman_tools.predictors import make_predictor as kt_make
     return kt_make(name, model)
 
 
@@ -135,17 +136,9 @@ def predict_from(predictor, model, ep: Episode, t: int, horizon: int) -> Optiona
     if H < 1:
         return None
     x0 = ep.states[t:t + 1]
-    acts = ep.actions[None, t:t + H]
-    latents = None
-    if hasattr(predictor, "predict_both"):  # the learned model: its latents too, and the decoded start
-        y_hat, x_hat = predictor.predict_both(x0, acts)
-        y0 = model.encode(x0)
-        start = model.decode(y0)
-        latents = np.concatenate([y0, y_hat[0]])
-    else:
-        x_hat = predictor.predict(x0, acts)  # [1, H, d]
-        start = x0
-    pred_norm = np.concatenate([start, x_hat[0]])
+    y_hat, x_hat = predictor.predict_with_latents(x0, ep.actions[None, t:t + H])  # [1, H, L] or None, [1, H, d]
+    latents = np.concatenate([predictor.encode(x0), y_hat[0]]) if predictor.has_latents else None
+    pred_norm = np.concatenate([predictor.start(x0), x_hat[0]])
     true_norm = ep.states[t:t + H + 1]
     return Prediction(t=t, steps=np.arange(t, t + H + 1), pred_raw=model.denormalize(pred_norm),
                       true_raw=ep.states_raw[t:t + H + 1], pred_norm=pred_norm, true_norm=true_norm, latents=latents)
@@ -153,5 +146,4 @@ def predict_from(predictor, model, ep: Episode, t: int, horizon: int) -> Optiona
 
 def latent_pca(latents: np.ndarray, n: int = 3):
     """koopman_tools' PCA of the latents (has .coords and .project(y))."""
-    from koopman_tools.trajectories import latent_pca as kt_pca
-    return kt_pca(latents, n=n)
+    return kt_traj.latent_pca(latents, n=n)

@@ -14,6 +14,9 @@ import time
 import traceback
 from typing import Callable, Optional
 
+from kippo.checkpoint import CheckpointError, checkpoint_path, resolve_path
+from viz import data as vdata
+
 
 def file_stamp(path: str) -> Optional[tuple[int, int, int]]:
     """(mtime_ns, size, inode) of the file, None while it does not exist."""
@@ -26,7 +29,6 @@ def file_stamp(path: str) -> Optional[tuple[int, int, int]]:
 
 def wait_for_checkpoint(run_dir: str, interval: float = 1.0, say: Callable[[str], None] = print) -> str:
     """The run's checkpoint path once it exists (a run started moments ago has none yet)."""
-    from kippo.checkpoint import checkpoint_path
     path = checkpoint_path(run_dir)
     if not os.path.exists(path):
         say(f"kippo view: waiting for the first checkpoint of {run_dir} (Ctrl+C to stop)")
@@ -40,7 +42,6 @@ class CheckpointFollower:
     rollout(model) -> Trajectories is what `kippo view` ran for the first checkpoint."""
 
     def __init__(self, viewer, path: str, rollout: Callable, interval: float = 1.0, allow_env_module=()):
-        from kippo.checkpoint import resolve_path
         self.viewer, self.rollout, self.interval = viewer, rollout, float(interval)
         self.allow_env_module = tuple(allow_env_module)  # the user's opt-in holds for the newer checkpoints too
         self.path = resolve_path(path)
@@ -76,9 +77,6 @@ class CheckpointFollower:
 
     def check(self) -> bool:
         """One poll: True when a newer checkpoint was swapped in."""
-        from kippo.checkpoint import CheckpointError
-        from viz import data as vdata
-
         stamp = file_stamp(self.path)
         if stamp is None or stamp == self._stamp:
             return False

@@ -192,6 +192,24 @@ def obs_to_qpos_qvel(obs: np.ndarray, skip: int, root_qpos: np.ndarray, nq: int)
     return qpos, obs[npos:]
 
 
+def normalise_quats(model: mujoco.MjModel, qpos: np.ndarray) -> np.ndarray:
+    """qpos with the quaternions of free and ball joints scaled to unit length (a predicted qpos
+    has them slightly off; a zero one becomes the identity)."""
+    q = np.array(qpos, dtype=np.float64)
+    for j in range(model.njnt):
+        t = int(model.jnt_type[j])
+        a = int(model.jnt_qposadr[j])
+        if t == mujoco.mjtJoint.mjJNT_FREE:
+            sl = slice(a + 3, a + 7)
+        elif t == mujoco.mjtJoint.mjJNT_BALL:
+            sl = slice(a, a + 4)
+        else:
+            continue
+        n = np.linalg.norm(q[sl])
+        q[sl] = q[sl] / n if n > 1e-9 else np.array([1.0, 0, 0, 0])
+    return q
+
+
 def joint_obs_names(model: mujoco.MjModel, obs_dim: int, skip: Optional[int]) -> list[str]:
     """Readable names of the observation dimensions ("qpos rootz", "qvel thigh_joint", ...)."""
     if skip is None:

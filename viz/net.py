@@ -8,6 +8,7 @@ from __future__ import annotations
 import errno
 import ipaddress
 import socket
+import struct
 
 from viz.data import ViewError
 
@@ -43,8 +44,7 @@ def free_port(host: str, port: int) -> int:
 
 def interface_addresses() -> list[str]:
     """This machine's IPv4 addresses (every interface, loopback first), from the kernel."""
-    import fcntl
-    import struct
+    import fcntl  # POSIX-only: imported here so that viz.net (and `kippo view`) still imports where it is missing
 
     out = []
     try:

@@ -25,7 +25,7 @@ CTE_COLOR, EWMA_COLOR, CHECKPOINT = "#1f77b4", "#ff7f0e", "#111111"
 def track(eigenvalues: np.ndarray) -> np.ndarray:
     """[N, L] eigenvalues -> the same, each row permuted so that column j is one eigenvalue's path
     (row n + 1 matched to row n by scipy's linear_sum_assignment on |lambda - mu|)."""
-    from scipy.optimize import linear_sum_assignment
+    from scipy.optimize import linear_sum_assignment  # heavy (~1 s): off the viewer's start, first used at a draw
 
     ev = np.array(eigenvalues, dtype=np.complex128, copy=True)
     for n in range(1, len(ev)):
@@ -53,7 +53,7 @@ def drawn_records(n: int, latent_dim: int, selected: Optional[int] = None) -> tu
 
 def eigenvalue_figure(history, selected: int, title: str = "eigenvalues of K over training"):
     """(plotly Figure, Drawn). selected: index of the highlighted record."""
-    import plotly.graph_objects as go
+    import plotly.graph_objects as go  # optional heavy dep: only a page that shows the training panel needs it
 
     N, L = history.eigenvalues.shape
     keep, stride = drawn_records(N, L, selected)
@@ -89,7 +89,7 @@ def eigenvalue_figure(history, selected: int, title: str = "eigenvalues of K ove
 def curves_figure(history, selected: int, checkpoint_iteration: Optional[int]):
     """CTE (left axis) and EWMA (right axis) against the iteration; a line at the selected
     iteration, diamonds at the checkpoint on screen."""
-    import plotly.graph_objects as go
+    import plotly.graph_objects as go  # optional heavy dep: only a page that shows the training panel needs it
 
     it = history.iteration.astype(np.int32)  # plotly.js has no 64-bit integer arrays
     fig = go.Figure()

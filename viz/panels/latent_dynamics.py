@@ -8,6 +8,7 @@ from __future__ import annotations
 import threading
 import traceback
 
+from viz import analysis
 from viz.panels.base import Panel
 from viz.panels.charts import add_error_chart
 
@@ -59,7 +60,6 @@ class LatentDynamicsPanel(Panel):
             self._compute(model, traj)
 
     def _compute(self, model, traj) -> None:
-        from viz import analysis
         v = self.viewer
         try:
             res = analysis.compute(model, traj, max(v.horizon, 10), baseline=v.baseline)

@@ -21,6 +21,9 @@ from typing import Optional
 
 import numpy as np
 
+from kippo import latent_history
+from kippo.checkpoint import run_dir_of
+from viz import training_plots as tp
 from viz.panels.base import Panel
 
 
@@ -91,9 +94,6 @@ class TrainingPanel(Panel):
     def _load(self) -> None:
         """The history up to the checkpoint on screen; the slider stays where the user left it, or
         at the end if it was there."""
-        from kippo import latent_history
-        from kippo.checkpoint import run_dir_of
-
         model = self.viewer.model
         ck_it = int(model.ckpt["iteration"])
         run_dir = run_dir_of(model.path)
@@ -140,8 +140,6 @@ class TrainingPanel(Panel):
                 self.viewer.errors.append(traceback.format_exc())
 
     def _draw(self) -> None:
-        from viz import training_plots as tp
-
         with self._lock:
             h, sel, ck = self.history, self.selected, self.checkpoint_iteration
             problem = self.problem

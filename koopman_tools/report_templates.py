@@ -1,0 +1,267 @@
+"""report.html from an `inspect` summary: the page, one function per section, and the helpers
+they share. Everything that comes from a checkpoint, its config or the analysis (names, paths,
+free text, numbers) goes through fmt, which formats numbers and escapes all else, so no input
+can inject HTML; the markup itself is fixed text here.
+
+    write_html(path, summary, files)   # files: kind -> path of the PNGs to inline
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import math
+import os
+from typing import Optional
+
+import numpy as np
+
+from koopman_tools.prediction import FLOOR_TIE
+from koopman_tools.verdicts import (FIG_CONTROL, FIG_ERRORS, FIG_SPECTRUM, TAB_CONTROL, TAB_DMDC_MODES, TAB_MODES,
+                                    TAB_PREDICTION)
+
+CSS = ("body{font-family:system-ui,sans-serif;max-width:1150px;margin:2em auto;color:#222}"
+       "table{border-collapse:collapse;margin:1em 0;font-size:0.9em}td,th{border:1px solid #ccc;padding:3px 8px;"
+       "text-align:right}th{background:#f3f3f3}.warn{color:#a40}.meta{color:#666;font-size:0.9em}img{max-width:100%}"
+       "tr.unsupported td{color:#999;font-style:italic}.cite{color:#666;font-size:0.85em}")
+PAGE = ("<!doctype html><html><head><meta charset='utf-8'><title>kippo inspect</title><style>{css}</style>"
+        "</head><body>{body}</body></html>")
+
+ANCHORS = {FIG_SPECTRUM: "spectrum", TAB_MODES: "modes", TAB_DMDC_MODES: "dmdc-modes", FIG_ERRORS: "prediction",
+           TAB_PREDICTION: "prediction-table", TAB_CONTROL: "control", FIG_CONTROL: "control-figure"}
+
+
+def fmt(v) -> str:
+    """Any value -> HTML-safe text: numbers formatted, everything else escaped (values come from a
+    checkpoint or config and may hold anything)."""
+    if v is None:
+        return "–"
+    if isinstance(v, (bool, np.bool_)):
+        return str(bool(v))
+    if isinstance(v, (float, np.floating)):
+        return "NaN" if math.isnan(v) else ("inf" if math.isinf(v) else f"{v:.4g}")
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, dict):
+        return ", ".join(f"{fmt(a)}: {fmt(b)}" for a, b in v.items())
+    if isinstance(v, (list, tuple)):
+        return ", ".join(fmt(x) for x in v)
+    return html.escape(str(v))
+
+
+def _img(path: Optional[str], alt: str) -> str:
+    if not path or not os.path.exists(path):
+        return ""
+    with open(path, "rb") as fh:
+        data = base64.b64encode(fh.read()).decode()
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
+
+
+def _table(rows: dict, first: str = "", row_class=None, cell=None) -> str:
+    """rows: {row name: {column: value}}; every name and value escaped by fmt."""
+    if not rows:
+        return ""
+    cols = list(dict.fromkeys(c for r in rows.values() for c in r))
+    cell = cell or (lambda k, c, v: fmt(v))
+    head = "".join(f"<th>{fmt(c)}</th>" for c in [first] + cols)
+    body = "".join(f"<tr{' class=' + row_class(k) if row_class and row_class(k) else ''}><th>{fmt(k)}</th>"
+                   + "".join(f"<td>{cell(k, c, r.get(c))}</td>" for c in cols) + "</tr>" for k, r in rows.items())
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def _cite(names) -> str:
+    return " <span class=cite>[" + "; ".join(f'<a href="#{ANCHORS.get(n, "")}">{fmt(n)}</a>' for n in names) + "]</span>"
+
+
+def _complex(v) -> complex:
+    """An eigenvalue as the summary holds it: complex, or [re, im] once through JSON."""
+    return complex(*v) if isinstance(v, (list, tuple)) else complex(v)
+
+
+def _mode_rows(m: dict, top: int = 10) -> tuple[dict, dict]:
+    """Rows of the modes table: the `top` most excited modes, then every unstable mode not
+    among them (so no unstable mode is hidden); plus their row classes."""
+    n = len(m["magnitude"])
+    idx = list(range(min(top, n))) + [i for i in range(top, n) if m["unstable"][i]]
+    rows, cls = {}, {}
+    for i in idx:
+        lam = _complex(m["eigenvalues"][i])
+        why = ("supported" if m["supported"][i] else
+               ("not excited" if m["excitation"][i] < m["min_excitation"] else "NOT SUPPORTED: residual too large"))
+        if m["unstable"][i]:
+            why += "; instability supported" if m["unstable_supported"][i] else "; instability not supported"
+        rows[f"mode {i + 1}"] = {"Re λ": lam.real, "Im λ": lam.imag, "|λ|": m["magnitude"][i],
+                                 "f (Hz)": m["frequency_hz"][i], "ζ": m["damping_ratio"][i],
+                                 "excitation": m["excitation"][i], "residual ρ": m["residual"][i], "evidence": why}
+        cls[f"mode {i + 1}"] = "ok" if m["supported"][i] else "unsupported"
+    return rows, cls
+
+
+# ---- the sections, in page order ------------------------------------------------------------------
+
+def _overview(s: dict) -> list[str]:
+    """Title, checkpoint line, verdicts, headline and the trained policy's rollout."""
+    ck, ro, h, st = s["checkpoint"], s["rollout"], s["headline"], s["settings"]
+    return [f"<h1>kippo inspect: {fmt(ck['env_id'])} / {fmt(ck['algo'])}</h1>",
+            f"<p class=meta>{fmt(ck['path'])} · step {fmt(ck['global_step'])} · created {fmt(ck['created'])} · "
+            f"dt {fmt(ck['dt'])} s · obs {fmt(ck['obs_dim'])} · act {fmt(ck['act_dim'])} · "
+            f"latent {fmt(ck['latent_dim'])}</p>",
+            "<h2>Verdicts</h2><ul>"
+            + "".join(f"<li>{fmt(v['text'])}{_cite(v['cites'])}</li>" for v in s.get("verdicts", []))
+            + "</ul>",
+            "<h2>Headline</h2>", _table({k: {"value": v} for k, v in h.items()}, "figure"),
+            "<h2>Trained policy</h2>",
+            f"<p>{fmt(ro['episodes'])} episodes ({'deterministic' if st['deterministic'] else 'sampled'}, "
+            f"seeds {fmt(st['seed'])}…): return {fmt(ro['return_mean'])} ± {fmt(ro['return_std'])}, "
+            f"{fmt(ro['transitions'])} transitions, clipped actions {fmt(100 * ro['clipped_action_fraction'])}%.</p>"]
+
+
+def _spectrum(s: dict, files: dict) -> list[str]:
+    """K's spectrum, the evidence for each of its modes and the latent PCA."""
+    sp, pr = s["spectrum"], s["prediction"]
+    parts = ["<h2 id=spectrum>Spectrum of K and evidence for each mode</h2>"]
+    if "no_latent_model" in sp:
+        return parts + [f"<p class=warn>No latent model: {fmt(sp['no_latent_model'])}</p>"]
+    m = s["modes"]
+    parts.append(f"<p>Spectral radius {fmt(sp['spectral_radius'])}; {fmt(sp['n_outside_unit_circle'])} of "
+                 f"{fmt(len(sp['magnitude']))} eigenvalues outside the unit circle. Each mode's eigenfunction "
+                 "ψᵢ(x) = wᵢᴴ φx(x) (wᵢ a left eigenvector of K) is evaluated on the "
+                 f"{fmt(m['n_transitions'])} transitions of episodes {fmt(s['mode_evidence_episodes'])} "
+                 + ("(the held-out test episodes): " if list(s["mode_evidence_episodes"]) == list(pr["test_episodes"])
+                    else "(every episode: the test episodes were too short): ")
+                 + "<b>excitation</b> is the share of the latent motion the mode carries, <b>residual ρ</b> = "
+                 "‖ψᵢ(x<sub>t+1</sub>) − λᵢ ψᵢ(x<sub>t</sub>) − wᵢᴴ B φu(u<sub>t</sub>)‖ / ‖ψᵢ(x<sub>t</sub>)‖ "
+                 "(ResDMD's residual, Colbrook &amp; Townsend 2023). A mode is supported when its excitation is ≥ "
+                 f"{fmt(m['min_excitation'])} and ρ ≤ {fmt(m['residual_tol'])}; an unstable mode's instability is "
+                 "supported only when |λ| − ρ &gt; 1. In the plot, supported modes are filled, unsupported ones "
+                 "hollow; the affine DMDc's eigenvalues are squares.</p>")
+    parts.append(_img(files.get("spectrum_png"), "spectrum"))
+    rows, cls = _mode_rows(m)
+    parts.append("<h3 id=modes>Modes of K, ranked by excitation</h3>")
+    parts.append(_table(rows, "mode", row_class=lambda k: cls.get(k)))
+    parts.append(_img(files.get("pca_png"), "latent PCA"))
+    return parts
+
+
+def _dmdc_modes(s: dict) -> list[str]:
+    """The affine DMDc's modes, each matched to the nearest mode of K when there is a K."""
+    dm, mm = s["dmdc_modes"], s.get("mode_match")
+    parts = ["<h3 id=dmdc-modes>Affine DMDc modes" + (" vs K" if "modes" in s else "") + "</h3>",
+             "<p>DMDc fitted on the training episodes as x′ = A x + B u + c (normalised observations); the "
+             "same evidence on the same held-out transitions, with forcing B u + c."
+             + (" For each DMDc mode, the nearest eigenvalue of K and whether the two agree within their "
+                "residuals (|λ − μ| ≤ ρ_K + ρ_DMDc + 0.001)." if "modes" in s else "") + "</p>"]
+    drows = {}
+    for j in range(len(dm["magnitude"])):
+        mu = _complex(dm["eigenvalues"][j])
+        row = {"Re μ": mu.real, "Im μ": mu.imag, "|μ|": dm["magnitude"][j], "excitation": dm["excitation"][j],
+               "residual ρ": dm["residual"][j], "supported": bool(dm["supported"][j])}
+        if mm:
+            i = int(mm["nearest"][j])
+            row.update({"nearest K mode": f"mode {i + 1}", "|λ − μ|": mm["distance"][j], "tolerance": mm["tolerance"][j],
+                        "match": bool(mm["match"][j]), "K mode supported": bool(s["modes"]["supported"][i])})
+        drows[f"DMDc mode {j + 1}"] = row
+    parts.append(_table(drows, "mode", row_class=lambda k: None if drows[k]["supported"] else "unsupported"))
+    return parts
+
+
+def _prediction(s: dict, files: dict) -> list[str]:
+    """Multi-step prediction: the errors figure, the table (with the float32 floor marked), the
+    learned model in its latent space and the affine fits' conditioning."""
+    pr = s["prediction"]
+    floor = pr["float32_floor"]
+    parts = ["<h2 id=prediction>Multi-step prediction</h2>",
+             f"<p>Baselines fitted on episodes {fmt(pr['train_episodes'])} (EDMDc's ridge chosen on a validation "
+             f"split of them), everything scored on the windows of episodes {fmt(pr['test_episodes'])} (normalised "
+             "observations, applied actions; windows never cross an episode end). e(k) = mean |x̂_k − x_k|; CTE(H) "
+             "from kippo.metrics (thesis Eq. 4.2). The float32 floor row is the error of a prediction one float32 "
+             f"spacing off at every true value: numbers within {FLOOR_TIE:g}× of it are round-off and are marked "
+             "'at floor'; rankings clip at it and tie the models there.</p>",
+             "".join(f"<p class=warn>{fmt(n)}</p>" for n in pr["notes"]),
+             _img(files.get("errors_png"), "prediction errors")]
+    H = len(pr["horizons"])
+
+    def pcell(k, c, v):
+        txt = fmt(v)
+        if k == "float32 floor" or not isinstance(v, float) or not c.startswith(("e(", "CTE(")):
+            return txt
+        hh = int(c[c.index("(") + 1:-1])
+        f_ = floor[hh - 1] if c.startswith("e(") else pr["float32_floor_cte"][hh - 1]
+        return txt + " (at floor)" if f_ is not None and math.isfinite(v) and v <= FLOOR_TIE * f_ else txt
+    table = {k: v for k, v in pr["table"].items() if not k.endswith("(latent space)")}
+    parts.append("<div id=prediction-table></div>" + _table(table, "model", cell=pcell))
+    lat = {k: v for k, v in pr["table"].items() if k.endswith("(latent space)")}
+    if lat:
+        parts.append("<p>The learned model in its own latent space (against φx(x_k)):</p>" + _table(lat, "model"))
+    fits = {n: {"lifted dim": d.get("lifted_dim"), "rank": d.get("rank"), "of": d.get("n_regressors"),
+                "condition number": d.get("condition_number"), "relative ridge": d.get("relative_ridge"),
+                "samples": d.get("n_samples")} for n, d in pr["fits"].items() if "rank" in d}
+    if fits:
+        parts.append("<p>Each affine fit's regressor matrix [z, u] (centred): numerical rank, condition number and "
+                     "the ridge penalty (relative to its mean squared singular value; chosen on validation episodes "
+                     "for EDMDc, none for DMDc).</p>" + _table(fits, "fit"))
+    parts.append(f"<p class=meta>{fmt(H)} horizons; test windows valid at k = 1: {fmt(pr['n_windows'][0])}.</p>")
+    return parts
+
+
+def _control(s: dict, files: dict) -> list[str]:
+    """The latent LQR, dlqr on (K, B), the reference LQR on the DMDc fit and their closed loops."""
+    co = s["control"]
+    parts = ["<h2 id=control>Latent LQR</h2>"]
+    rows = {}
+    if "no_latent_model" in co:
+        parts.append(f"<p class=warn>No latent model: {fmt(co['no_latent_model'])}</p>")
+    elif "not_stabilisable" in co:
+        parts.append(f"<p class=warn>Not stabilisable: {fmt(co['not_stabilisable'])}</p>")
+    else:
+        lq = co["lqr"]
+        what = ("LQR on (K, B·∂φu/∂u at u = 0) over the action" if co["design"] == "action" else
+                "LQR on (K, B) over φu(u), action by least squares through ∂φu/∂u")
+        parts.append(f"<p>{what}, regulating y to φx(x*) with x* the zero raw state; Q diagonal "
+                     f"{fmt(float(np.mean(lq['Q_diag'])))}, R diagonal {fmt(float(np.mean(lq['R_diag'])))} (means); "
+                     f"controllability rank {fmt(lq['controllability_rank'])} of {fmt(lq['n'])}, stabilisable "
+                     f"{fmt(lq['stabilisable'])}; closed-loop spectral radius {fmt(lq['closed_loop_spectral_radius'])} "
+                     f"(open loop {fmt(lq['open_loop_spectral_radius'])}).</p>")
+        rows["latent LQR"] = co
+    kb = co.get("lqr_K_B", {})
+    if "closed_loop_spectral_radius" in kb:
+        parts.append(f"<p>dlqr on (K, B) itself: controllability rank {fmt(kb['controllability_rank'])} of "
+                     f"{fmt(kb['n'])}, closed-loop spectral radius {fmt(kb['closed_loop_spectral_radius'])}, "
+                     f"|G| {fmt(kb['gain_norm'])}.</p>")
+    elif "not_stabilisable" in kb:
+        parts.append(f"<p class=warn>dlqr on (K, B): {fmt(kb['not_stabilisable'])}</p>")
+    cb = s.get("control_baseline")
+    if cb:
+        parts.append(f"<p>Reference: the same regulation with an LQR on the {fmt(cb['baseline'])} fit "
+                     "(the affine linear model of the normalised observation, fitted on the training episodes)"
+                     + (f" — not stabilisable: {fmt(cb['not_stabilisable'])}" if "not_stabilisable" in cb else "")
+                     + ".</p>")
+        if "controller_return" in cb:
+            rows[f"LQR on {cb['baseline']}"] = cb
+    if rows:
+        any_rep = next(iter(rows.values()))
+        table = {k: {"return mean": r["controller_return"]["mean"], "return std": r["controller_return"]["std"],
+                     "length mean": r["controller_length"]["mean"]} for k, r in rows.items()}
+        table["trained policy"] = {"return mean": any_rep["policy_return"]["mean"],
+                                   "return std": any_rep["policy_return"]["std"],
+                                   "length mean": any_rep["policy_length"]["mean"]}
+        parts.append(_table(table, f"{fmt(any_rep['episodes'])} episodes, seeds {fmt(any_rep['seed'])}…"))
+        parts.append("<div id=control-figure></div>" + _img(files.get("control_png"), "control"))
+    return parts
+
+
+def _timings(s: dict) -> list[str]:
+    return ["<h2>Timings</h2>", _table({k: {"seconds": v} for k, v in s["timings_s"].items()}, "stage"),
+            "<p class=meta>Every number is in summary.json; the rollout is in trajectories.npz.</p>"]
+
+
+def render_html(s: dict, files: dict) -> str:
+    """The whole page for summary `s` (koopman_tools.report.inspect's), PNGs of `files` inlined."""
+    parts = (_overview(s) + _spectrum(s, files) + _dmdc_modes(s) + _prediction(s, files) + _control(s, files)
+             + _timings(s))
+    return PAGE.format(css=CSS, body="".join(parts))
+
+
+def write_html(path: str, s: dict, files: dict) -> None:
+    with open(path, "w") as fh:
+        fh.write(render_html(s, files))
