@@ -136,11 +136,17 @@ def test_no_import_cycle():
     assert not cycles, "import cycles: " + "; ".join(" <-> ".join(c) for c in cycles)
 
 
+# the one module that imports first-party code late, each line with its reason: `kippo view`'s entry
+# answers --help and argument errors before torch and viser load, and times those imports as the
+# "imports" stage it prints (the cycle test above still sees these imports)
+LATE_FIRST_PARTY = {"viz.cli"}
+
+
 def test_no_first_party_import_inside_a_function():
     """An import inside a function is where a cycle hides: first-party imports live at the top."""
     hidden = [f"{path.relative_to(ROOT)}:{line}: {src.strip()}"
               for mod, path in MODULES.items() for line, targets, in_fn, src in _imports(path)
-              if in_fn and any(_first_party(t) for t in targets)]
+              if in_fn and any(_first_party(t) for t in targets) and not (mod in LATE_FIRST_PARTY and "#" in src)]
     assert not hidden, "first-party imports inside functions:\n" + "\n".join(hidden)
 
 
