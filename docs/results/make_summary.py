@@ -151,6 +151,36 @@ def stats_table() -> str:
     return "\n".join(rows)
 
 
+def ewma_table() -> str:
+    """Which EWMA reading can the thesis' numbers be matched with? Per method, on the seeds whose
+    episodes.csv gave both readings (`final_ewma` ours, `final_ewma_eq41` thesis Eq. 4.1 as printed):
+    mean ± std of each, the thesis' Table 4.3 row, and the share of the 4-seed subsets of our seeds
+    whose std is at most the thesis' (the thesis reports 4 seeds). A reading whose subsets never get
+    as tight as the thesis' is not the one its table was computed with (at our spread)."""
+    from itertools import combinations
+
+    th = thesis()
+    rows = ["| environment | method | seeds | ours (0.05 on the new return) | Eq. 4.1 as printed (0.05 on the past) | "
+            "thesis Table 4.3 | 4-seed subsets with std ≤ the thesis': ours / as printed |",
+            "|---|---|---|---:|---:|---:|---:|"]
+    for env in ENVS:
+        for algo, method in (("ppo", "PPO"), ("kippo", "KIPPO")):
+            runs = all_seeds(env).get(algo, {})
+            seeds = sorted(s for s, r in runs.items() if r.get("final_ewma_eq41") not in (None, "", "nan"))
+            if len(seeds) < 4:
+                continue
+            a = np.array([float(runs[s]["final_ewma"]) for s in seeds])
+            b = np.array([float(runs[s]["final_ewma_eq41"]) for s in seeds])
+            tr = th[(THESIS_ID.get(env, env), method)]
+            tm, ts = float(tr["final_ewma_mean"]), float(tr["final_ewma_std"])
+            share = [np.mean([np.std(c) <= ts for c in combinations(x, 4)]) for x in (a, b)]
+            n = len(list(combinations(seeds, 4)))
+            rows.append(f"| {env} | {method} | {seeds_text(seeds)} ({len(seeds)}) | {a.mean():.1f} ± {a.std():.1f} | "
+                        f"{b.mean():.1f} ± {b.std():.1f} | {tm:.1f} ± {ts:.1f} | "
+                        f"{share[0]:.2f} / {share[1]:.2f} (of {n}) |")
+    return "\n".join(rows)
+
+
 if __name__ == "__main__":
     from kippo.bench import write_section
 
@@ -161,3 +191,6 @@ if __name__ == "__main__":
     stats = stats_table()
     write_section(os.path.join(HERE, "README.md"), "stats", stats)
     print(stats)
+    ewma = ewma_table()
+    write_section(os.path.join(HERE, "README.md"), "ewma", ewma)
+    print(ewma)
