@@ -84,7 +84,7 @@ def train(cfg: TrainConfig, callback: Optional[Callback] = None) -> list[TrialRe
         ckpts = _check_run_dirs(cfg, run_dirs, resume)
         workers = n_workers(cfg)
         if workers > 1:
-            from kippo.workers import train_on_workers
+            from kippo.executors.train_workers import train_on_workers
             return train_on_workers(cfg, run_dirs, resume, workers, callback)
         return train_group(cfg, run_dirs, ckpts, callback)
 

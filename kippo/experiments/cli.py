@@ -4,6 +4,10 @@ ablate.ablate, grid.grid, sweep.sweep, analysis.analyze)."""
 
 from __future__ import annotations
 
+import sys
+
+from kippo.executors.jobs import JobsFailed
+
 
 def _compare(argv: list[str]) -> int:
     from kippo.experiments.compare import main
@@ -31,9 +35,6 @@ def _analyze(argv: list[str]) -> int:
 
 
 def _interruptible(main, argv: list[str]) -> int:
-    import sys
-
-    from kippo.experiments.parallel import JobsFailed
     try:
         return main(argv)
     except KeyboardInterrupt:

@@ -33,7 +33,10 @@ class ExperimentOptions:
     """output directory (tables, figures, and the runs under runs/); re-run to continue"""
     jobs: int = 1
     """worker processes (one core each): every method's seeds are split among them, so N jobs
-    train N groups at once; results do not depend on it"""
+    train N groups at once; results do not depend on it (with --address: N Ray tasks per method)"""
+    address: Optional[str] = None
+    """address of an existing Ray cluster: run the jobs there as Ray tasks (its nodes need this
+    kippo installed and --out on a shared filesystem, at the same path)"""
     progress: bool = True
     """show progress (rich)"""
     overrides: Annotated[dict, tyro.conf.Suppress] = field(default_factory=dict)
@@ -103,7 +106,7 @@ def run_plan(title: str, batches: list[Batch], opts: ExperimentOptions, read_onl
         results = [read_batch(cfg, base_dir, label, at_step) for cfg, base_dir, label in work]
     else:
         with Reporter(title, len(work), opts.progress) as rep:
-            results = rep.run_all(work, opts.jobs)
+            results = rep.run_all(work, opts.jobs, opts.address)
     first: dict[str, BatchResult] = {}
     for b, r in zip(batches, results):
         first.setdefault(b.env_id, r)

@@ -1,15 +1,19 @@
 """Progress of an experiment's batches (rich): one bar over the batches, one over the current
-batch's iterations (or one per job with --jobs). Runs them sequentially (runner.run_batch) or on
-worker processes (parallel.run_parallel): imports flow runner <- parallel <- reporter."""
+batch's iterations (or one per job with --jobs). Runs them sequentially (runner.run_batch), on
+worker processes (executors.local) or as Ray tasks (executors.ray_cluster): imports flow
+runner <- executors <- reporter."""
 
 from __future__ import annotations
 
 import time
 import warnings
+from typing import Optional
 
 from rich.markup import escape
 
 from kippo.config import TrainConfig
+from kippo.executors.local import run_parallel
+from kippo.executors.ray_cluster import run_on_ray
 from kippo.experiments.runner import BatchResult, batch_state, planned_iterations, rows_progress, run_batch
 
 
@@ -77,11 +81,15 @@ class Reporter:
         self.batch_done(res, time.time() - t0)
         return res
 
-    def run_all(self, batches: list[tuple[TrainConfig, str, str]], jobs: int = 1) -> list[BatchResult]:
-        """(cfg, base_dir, label) batches in order, on `jobs` processes (kippo.experiments.parallel)."""
+    def run_all(self, batches: list[tuple[TrainConfig, str, str]], jobs: int = 1,
+                address: Optional[str] = None) -> list[BatchResult]:
+        """(cfg, base_dir, label) batches in order: here, on `jobs` processes (kippo.executors.local),
+        or with `address` as Ray tasks on that cluster, each batch's seeds split over `jobs` tasks
+        (kippo.executors.ray_cluster)."""
+        if address is not None:
+            return run_on_ray(self, batches, jobs, address)
         if jobs <= 1:
             return [self.run(cfg, base_dir, label) for cfg, base_dir, label in batches]
-        from kippo.experiments.parallel import run_parallel  # parallel imports nothing of this module
         return run_parallel(self, batches, jobs)
 
     def batch_done(self, res: BatchResult, seconds: float) -> None:
