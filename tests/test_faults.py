@@ -96,9 +96,9 @@ def tensors(ck: dict, prefix: str = "") -> dict:
     return out
 
 
-def assert_same_run(run: Path, ref: Path) -> None:
+def assert_same_run(run: Path, ref: Path, allow_env_module=()) -> None:
     assert rows(run) == rows(ref), "metrics differ from the uninterrupted run"
-    a, b = tensors(ckpt_mod.load(str(run))), tensors(ckpt_mod.load(str(ref)))
+    a, b = (tensors(ckpt_mod.load(str(d), allow_env_module=allow_env_module)) for d in (run, ref))
     assert a.keys() == b.keys()
     for k in a:
         if torch.is_tensor(a[k]):
