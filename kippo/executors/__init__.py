@@ -7,5 +7,6 @@
 - `ray_cluster`    those jobs as Ray tasks on an existing cluster (`--address`)
 
 Imports flow one way: kippo.trainer and kippo.experiments.runner <- executors <- the callers
-(kippo.trainer.train's worker call site, kippo.experiments.reporter).
+(kippo.experiments.reporter; kippo.trainer.train's one call site imports train_workers inside the
+function, until that dispatch moves above both).
 """
