@@ -150,15 +150,19 @@ class Supervisor:
                 p.start()
                 child.close()  # the worker holds the only other end: its exit is this end's end of file
                 self.procs[j], self.conns[j] = p, conn
-        except BaseException:
-            self.__exit__(KeyboardInterrupt, None, None)
+        except BaseException:  # the workers started so far stop
+            self.stop_all()
+            self._close(patience=5)
             raise
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None:  # an error here, or a second Ctrl-C: the workers save and stop
             self.stop_all()
-        patience = 5 if exc_type is KeyboardInterrupt else 60
+        self._close(patience=5 if exc_type is KeyboardInterrupt else 60)
+
+    def _close(self, patience: float) -> None:
+        """Join every worker (terminated after `patience` seconds) and close the pipes."""
         for p in self.procs.values():
             p.join(timeout=patience)
             if p.is_alive():
