@@ -25,8 +25,10 @@ KIPPO_LAYERS = [
     ("kippo.algo",),  # the algorithm: networks, losses, terms, optimiser, inference, rollout, state, metrics
     ("kippo.run", "kippo.zoo"),  # the run's plumbing (files, locks, logs, progress); the zoo's lookup
     ("kippo.checkpoint",),  # the format, its paths, io, validation, snapshot/restore, models
-    ("kippo.training", "kippo.workers", "kippo.evaluate", "kippo.zoo.publish"),  # the loop and what runs it
-    ("kippo.experiments",),  # compare, ablate, grid, sweep, analyze
+    ("kippo.executors",),  # worker processes (supervisor, train_workers); the loop is passed in
+    ("kippo.training", "kippo.evaluate", "kippo.zoo.publish"),  # the loop, train(), eval, the zoo's authoring
+    # compare, ablate, grid, sweep, analyze; their jobs and the jobs' backends (local, Ray)
+    ("kippo.experiments", "kippo.executors.jobs", "kippo.executors.local", "kippo.executors.ray_cluster"),
     ("kippo.bench", "kippo.bench_one", "kippo.experiments.bench", "kippo.cli"),  # the commands
 ]
 

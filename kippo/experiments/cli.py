@@ -7,7 +7,7 @@ from __future__ import annotations
 import sys
 
 from kippo.experiments import ablate, analysis, compare, grid, sweep
-from kippo.experiments.parallel import JobsFailed
+from kippo.executors.jobs import JobsFailed
 
 
 def _interruptible(main):

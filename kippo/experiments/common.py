@@ -7,15 +7,18 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
+import warnings
 from dataclasses import dataclass, field
 from typing import Annotated, Optional, TypeVar
 
 import tyro
 
 from kippo.config import TrainConfig
+from kippo.envs import check_env_id
 from kippo.experiments.reporter import Reporter
 from kippo.experiments.runner import (CONTROLLED, BatchResult, ExperimentError, check_overrides, overrides_from_argv,
                                       read_batch)
+from kippo.run import locking
 
 PASS_THROUGH = ("Any other `kippo train` option (e.g. --num-steps 64 --hidden-size 32) is passed "
                 "to every run.")
@@ -33,7 +36,10 @@ class ExperimentOptions:
     """output directory (tables, figures, and the runs under runs/); re-run to continue"""
     jobs: int = 1
     """worker processes (one core each): every method's seeds are split among them, so N jobs
-    train N groups at once; results do not depend on it"""
+    train N groups at once; results do not depend on it (with --address: N Ray tasks per method)"""
+    address: Optional[str] = None
+    """address of an existing Ray cluster: run the jobs there as Ray tasks (its nodes need this
+    kippo installed and --out on a shared filesystem, at the same path)"""
     progress: bool = True
     """show progress (rich)"""
     overrides: Annotated[dict, tyro.conf.Suppress] = field(default_factory=dict)
@@ -58,9 +64,6 @@ def validate_options(opts: ExperimentOptions, command: str, controlled=CONTROLLE
 
 def probe_envs(env_ids) -> None:
     """Make each env once (clear EnvError for unknown ids or discrete actions), quietly."""
-    import warnings
-
-    from kippo.envs import check_env_id
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         for env_id in dict.fromkeys(env_ids):
@@ -72,8 +75,6 @@ def experiment_lock(opts, read_only: bool = False):
     whole command (kippo.run.locking; a second command on it gets a one-line error naming the
     holder). --report-only takes no lock: it only reads the runs (it is meant for runs still
     going) and writes its tables atomically."""
-    from kippo.run import locking
-
     if read_only:
         return contextlib.nullcontext()
     return locking.hold(opts.out, "experiment directory")
@@ -103,7 +104,7 @@ def run_plan(title: str, batches: list[Batch], opts: ExperimentOptions, read_onl
         results = [read_batch(cfg, base_dir, label, at_step) for cfg, base_dir, label in work]
     else:
         with Reporter(title, len(work), opts.progress) as rep:
-            results = rep.run_all(work, opts.jobs)
+            results = rep.run_all(work, opts.jobs, opts.address)
     first: dict[str, BatchResult] = {}
     for b, r in zip(batches, results):
         first.setdefault(b.env_id, r)

@@ -12,10 +12,18 @@ from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import numpy as np
+import pandas as pd
+import tyro
 
 from kippo import checkpoint as ckpt_mod
-from kippo.errors import ConfigError
+from kippo.algo.metrics import ewma_readings
 from kippo.config import TrainConfig
+from kippo.envs import env_module
+from kippo.errors import ConfigError
+from kippo.run import locking
+from kippo.run.locking import clear_directory
+from kippo.run.logs import read_metrics
+from kippo.training import train
 
 # Standard deviation over seeds: numpy's population std (ddof=0). The thesis does not say which;
 # with 4 seeds the sample std (ddof=1) would be 1.155 times larger.
@@ -62,7 +70,6 @@ def overrides_from_argv(rest: list[str], command: str) -> dict:
     that differ from TrainConfig's defaults."""
     if not rest:
         return {}
-    import tyro
     parsed = tyro.cli(TrainConfig, args=rest, prog=f"kippo {command} (options passed to kippo train)")
     default = TrainConfig()
     return {f.name: getattr(parsed, f.name) for f in dataclasses.fields(TrainConfig)
@@ -122,8 +129,6 @@ class BatchResult:
 
     def curves(self):
         """Long DataFrame: seed, global_step, ewma_return (from each run's metrics.csv)."""
-        import pandas as pd
-        from kippo.run.logs import read_metrics
         frames = []
         for r in self.runs:
             m = read_metrics(r.run_dir)[["global_step", "ewma_return"]].copy()
@@ -146,7 +151,6 @@ def mean_std(values) -> tuple[float, float]:
 def typed_modules(cfg: TrainConfig) -> tuple[str, ...]:
     """The module an experiment's own env id names (`mod:Env-v0`, typed by the user): its runs'
     checkpoints may import it; a module named by a checkpoint alone stays refused."""
-    from kippo.envs import env_module
     mod = env_module(cfg.env_id)
     return (mod,) if mod else ()
 
@@ -201,9 +205,6 @@ def run_batch(cfg: TrainConfig, base_dir: str, label: str = "",
     """Train the seeds of `cfg` into base_dir/s<seed>, continuing what a previous call left:
     finished seeds are skipped, seeds with a checkpoint resume from it, the rest train batched.
     A Ctrl-C in training saves the checkpoints and is raised again (KeyboardInterrupt)."""
-    from kippo.run import locking
-    from kippo.training import train
-
     # every seed directory is held from the first look into it to the end of its training, so no
     # other process writes, clears or reads half of it meanwhile (the trainer re-enters the lock)
     with locking.hold([seed_dir(base_dir, s) for s in cfg.trial_seeds], "run directory"):
@@ -211,8 +212,6 @@ def run_batch(cfg: TrainConfig, base_dir: str, label: str = "",
 
 
 def _run_batch_held(cfg: TrainConfig, base_dir: str, label: str, callback, train) -> BatchResult:
-    from kippo.run.locking import clear_directory
-
     n_iter = planned_iterations(cfg)
     state = batch_state(cfg, base_dir)
     status = {s: ("skipped" if it == n_iter else "resumed" if it > 0 else "trained") for s, it in state.items()}
@@ -245,7 +244,6 @@ def _run_batch_held(cfg: TrainConfig, base_dir: str, label: str, callback, train
 
 def _read_run(run_dir: str, seed: int, status: str, at_step: Optional[int] = None) -> SeedRun:
     """A run's final numbers: its last metrics row, or the last one at or before `at_step`."""
-    from kippo.run.logs import read_metrics
     m = read_metrics(run_dir)
     if at_step is not None:
         m = m[m.global_step <= at_step]
@@ -260,9 +258,6 @@ def _read_run(run_dir: str, seed: int, status: str, at_step: Optional[int] = Non
 def _eq41(run_dir: str, at_step: int) -> float:
     """The final EWMA under Eq. 4.1 as printed, from the episodes up to at_step (NaN without
     episodes.csv: runs written before it existed)."""
-    import pandas as pd
-
-    from kippo.algo.metrics import ewma_readings
     path = os.path.join(run_dir, "episodes.csv")
     if not os.path.exists(path):
         return float("nan")

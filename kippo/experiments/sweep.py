@@ -28,22 +28,29 @@ written by the workers, results.csv by the driver).
 from __future__ import annotations
 
 import csv
-import dataclasses
 import io
 import json
 import logging
 import os
+import re
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Annotated, Optional
 
+import pandas as pd
 import tyro
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from kippo.algorithms import KoopmanAlgoName, baseline_of
-from kippo.run.atomic import write_json
-from kippo.experiments.runner import (CONTROLLED, ExperimentError, check_overrides, make_config,
-                                      overrides_from_argv)
+from kippo.experiments.common import probe_envs
+from kippo.experiments.runner import (CONTROLLED, ExperimentError, check_overrides, make_config, overrides_from_argv,
+                                      run_batch)
 from kippo.experiments.space import load_space, sample, trial_id
+from kippo.run import locking
+from kippo.run.atomic import write_json
 
 SIX_ENVS = ("InvertedPendulum-v4", "Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "LunarLanderContinuous-v3",
             "BipedalWalker-v3")
@@ -139,7 +146,6 @@ def _cell(v):
 
 def read_results(sweep_dir: str):
     """results.csv as a DataFrame, the last row per (trial, env) (an empty one if none)."""
-    import pandas as pd
     path = results_path(sweep_dir)
     if not os.path.exists(path) or os.path.getsize(path) == 0:
         return pd.DataFrame()
@@ -161,8 +167,6 @@ def _write_json(path: str, obj) -> None:
 
 def check_inputs(cfg: SweepConfig) -> dict:
     """The checks that need no sweep directory (run before it is created or locked); the space."""
-    from kippo.experiments.common import probe_envs
-
     if cfg.num_samples < 0:
         raise ExperimentError(f"--num-samples {cfg.num_samples}: must be >= 0")
     if not cfg.envs:
@@ -228,8 +232,6 @@ def _jsonable(d: dict) -> dict:
 def run_trial_env(spec: dict, trial: dict, env_id: str) -> tuple[dict, bool]:
     """Train (or continue, or skip) one trial on one env; the results row and whether anything
     trained. Any exception becomes a row with status "error"; KeyboardInterrupt propagates."""
-    from kippo.experiments.runner import run_batch
-
     row = {"trial_id": trial["trial_id"], "kind": trial["kind"], "algo": trial["algo"], "env": env_id,
            **{p: trial["params"].get(p, "") for p in spec["param_names"]},
            "seeds": " ".join(str(s) for s in spec["seeds"]), "steps": spec["steps"] or ""}
@@ -250,9 +252,7 @@ def run_trial_env(spec: dict, trial: dict, env_id: str) -> tuple[dict, bool]:
 
 def trainable(config: dict) -> None:
     """The Ray Tune function trainable: one report (one results row) per env."""
-    import warnings
-
-    from ray import tune
+    from ray import tune  # lazy: Ray (seconds to import) only when a sweep runs
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     spec, trial = config["spec"], config["trial"]
     for env_id in trial["envs"]:
@@ -265,8 +265,6 @@ def trainable(config: dict) -> None:
 def sweep(cfg: SweepConfig) -> dict:
     """Run (or continue) the sweep. Returns {"sweep_dir", "results", "trials", "todo", "rows",
     "trained"}: rows = rows written now, trained = those for which some training ran."""
-    from kippo.run import locking
-
     sweep_dir = os.path.abspath(cfg.out)
     check_inputs(cfg)
     with locking.hold(sweep_dir, "sweep directory"):  # one driver per sweep directory
@@ -289,7 +287,6 @@ def _sweep_held(cfg: SweepConfig, sweep_dir: str) -> dict:
     n_rows = sum(len(t["envs"]) for t in todo)
     summary = {"sweep_dir": sweep_dir, "results": results.path, "trials": len(trials), "todo": n_rows,
                "rows": 0, "trained": 0}
-    from rich.console import Console
     console = Console()
     if cfg.progress:
         n_trials = sum(t["kind"] == "trial" for t in trials)
@@ -318,8 +315,8 @@ def _run_tune(cfg: SweepConfig, spec: dict, todo: list[dict], sweep_dir: str, on
     if cfg.address is None:
         # local workers run this very interpreter: no `uv run` runtime env (it would package the cwd)
         os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
-    import ray
-    from ray import tune
+    import ray  # lazy: Ray (seconds to import) only when a sweep runs
+    from ray import tune  # lazy: Ray (seconds to import) only when a sweep runs
 
     started = False
     if not ray.is_initialized():
@@ -363,7 +360,7 @@ def _recorder_class():
     global _RECORDER
     if _RECORDER is not None:
         return _RECORDER
-    from ray import tune
+    from ray import tune  # lazy: Ray (seconds to import) only when a sweep runs
 
     class Recorder(tune.Callback):
         def __init__(self, spec: dict, on_row):
@@ -401,7 +398,6 @@ def _error_summary(trial) -> str:
     """One line from Tune's error.txt of a failed trial (its last failure): the exception, and the
     worker's exit detail when it died. Read locally: the callback can run before Tune syncs the
     file to its storage."""
-    import re
     text = ""
     for read in (lambda: open(trial.error_file).read(), lambda: str(trial.get_error() or "")):
         try:
@@ -426,7 +422,7 @@ def _trial_name(trial) -> str:
 
 def _link_session_logs(sweep_dir: str) -> None:
     try:
-        from ray._private.worker import _global_node
+        from ray._private.worker import _global_node  # lazy: Ray, as above
         link = os.path.join(sweep_dir, "ray_session")
         if os.path.islink(link):
             os.unlink(link)
@@ -446,7 +442,6 @@ class _Progress:
 
     def __enter__(self):
         if self.enabled:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
             self.p = Progress(TextColumn("[bold]kippo sweep"), BarColumn(), MofNCompleteColumn(),
                               TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=self.console)
             self.p.start()
@@ -456,7 +451,6 @@ class _Progress:
     def row(self, row: dict) -> None:
         if self.p is None:
             return
-        from rich.markup import escape
         ew = row.get("final_ewma_mean", "")
         what = f"EWMA {ew:.2f}" if isinstance(ew, float) else row.get("error", "")
         self.console.print(escape(f"{row['kind']} {row['trial_id']} {row['env']}: {row['status']} {what}"))

@@ -1,8 +1,12 @@
-"""What this process may use and uses: its cores, and its memory as a share of pages."""
+"""What a training's processes share: the cores this process may use, how seeds are split over
+processes, and each process's memory as a share of pages. The processes themselves are
+kippo.executors' (`kippo train --workers`, the experiments' `--jobs`)."""
 
 from __future__ import annotations
 
 import os
+
+import numpy as np
 
 
 def cores() -> int:
@@ -22,3 +26,9 @@ def memory_mb() -> float:
             return next(int(line.split()[1]) for line in f if line.startswith("Pss:")) / 1024
     except (OSError, StopIteration, ValueError):
         return float("nan")
+
+
+def split(items: list, n: int) -> list[list]:
+    """Contiguous groups, the first ones one longer when n does not divide len(items); none empty."""
+    idx = np.array_split(np.arange(len(items)), min(n, len(items)))
+    return [[items[i] for i in g] for g in idx if len(g)]

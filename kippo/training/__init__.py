@@ -1,7 +1,7 @@
 """Training: `train(cfg)` prepares and checks the run directories (kippo.training.resume), locks
 them (kippo.run.locking: one writer per run directory; forked workers inherit the lock), then
 trains the seeds batched in this process (kippo.training.loop.train_group) or splits them over
-worker processes (kippo.workers, one per core by default)."""
+worker processes (kippo.executors.train_workers, one per core by default)."""
 
 from __future__ import annotations
 
@@ -9,12 +9,12 @@ from typing import Optional
 
 from kippo.config import TrainConfig, check_device
 from kippo.envs import check_env_id
+from kippo.executors.train_workers import train_on_workers
 from kippo.run import locking
 from kippo.run.procs import cores
 from kippo.run.results import TrialResult
 from kippo.training.loop import Callback, train_group
 from kippo.training.resume import check_run_dirs, prepare
-from kippo.workers import train_on_workers
 
 
 def train(cfg: TrainConfig, callback: Optional[Callback] = None) -> list[TrialResult]:
