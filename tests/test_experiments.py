@@ -384,12 +384,12 @@ def test_when_one_job_fails_the_other_stops_at_once_and_keeps_its_checkpoint(tmp
 
 
 def test_a_crashing_trial_is_recorded_with_its_error(tmp_path, monkeypatch):
-    import kippo.experiments.runner as runner
+    import kippo.experiments.sweep as sweep_mod
 
     def boom(*a, **k):
         raise RuntimeError("simulated crash")
 
-    monkeypatch.setattr(runner, "run_batch", boom)
+    monkeypatch.setattr(sweep_mod, "run_batch", boom)  # the trial's training, as the sweep calls it
     spec = {"param_names": ["latent_dim"], "seeds": [1], "steps": 64, "overrides": dict(TINY),
             "sweep_dir": str(tmp_path)}
     row, _ = run_trial_env(spec, {"trial_id": "t1", "kind": "trial", "algo": "kippo", "params": {"latent_dim": 8}},
