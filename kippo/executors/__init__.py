@@ -6,7 +6,8 @@
 - `local`          those jobs on local processes (`kippo compare / ablate / grid --jobs N`)
 - `ray_cluster`    those jobs as Ray tasks on an existing cluster (`--address`)
 
-Imports flow one way: kippo.trainer and kippo.experiments.runner <- executors <- the callers
-(kippo.experiments.reporter; kippo.trainer.train's one call site imports train_workers inside the
-function, until that dispatch moves above both).
+Two layers (tests/test_layout.py): `supervisor` and `train_workers` sit below kippo.training, which
+calls train_workers and hands it the loop (kippo.training.loop.train_group), so neither imports the
+training; `jobs`, `local` and `ray_cluster` run kippo.experiments.runner's batches and sit beside
+the experiments, which call them (kippo.experiments.reporter).
 """
