@@ -10,6 +10,7 @@ import sys
 import warnings
 from dataclasses import dataclass
 from importlib.metadata import entry_points
+from typing import Optional
 
 import gymnasium  # noqa: F401 - its import puts a DeprecationWarning filter first: import it before ours
 import tyro
@@ -17,20 +18,21 @@ from rich.console import Console
 from rich.table import Table
 
 from kippo import zoo
-from kippo.zoo import publish
 from kippo.bench import main as bench_main
 from kippo.config import TrainConfig
 from kippo.errors import CheckpointError, ConfigError, DivergenceError, EnvError
 from kippo.evaluate import EvalConfig, evaluate
 from kippo.experiments.cli import COMMANDS
+from kippo.onnx_export import export_onnx
 from kippo.training import train
+from kippo.zoo import publish
 
 USAGE = """usage: kippo <command> [options]
 
 commands:
   train     train PPO / RPO / KIPPO (one seed, or several batched with --seeds)
   eval      evaluate a checkpoint with its frozen observation statistics
-  export    a run's checkpoint without its resume-only state (small; read by eval/inspect/view)
+  export    a run's checkpoint without its resume-only state (--out), or its policy as ONNX (--onnx)
   zoo       list the trained agents that ship with kippo (zoo:ENV[/ALGO] names them)
   inspect   audit a checkpoint's latent dynamics (report.html, summary.json)
   view      watch rollouts and latent dynamics in the browser (viser)
@@ -88,22 +90,40 @@ def _eval(argv: list[str]) -> int:
 
 @dataclass
 class ExportConfig:
-    """Write a run's checkpoint as an export: the weights, statistics and config that eval,
-    inspect, view and koopman_tools.load read, without the optimiser and RNG state (so it cannot
-    be resumed)."""
+    """Export a run's agent: `--out FILE.pt`, the checkpoint without its optimiser and RNG state
+    (eval, inspect, view and koopman_tools.load read it; it cannot be resumed), and/or `--onnx
+    FILE.onnx`, the deterministic policy as one ONNX graph (frozen normalisation, state encoder,
+    actor mean, action box) for onnxruntime, without kippo."""
 
     run: tyro.conf.Positional[str]
-    """run directory or checkpoint file"""
-    out: str
+    """run directory, checkpoint file, export or zoo:ENV[/ALGO] name"""
+    out: Optional[str] = None
     """the export's path (.pt)"""
+    onnx: Optional[str] = None
+    """the ONNX policy's path (.onnx)"""
+    allow_env_module: tuple[str, ...] = ()
+    """Python modules the checkpoint's env id may import (`mod:Env-v0` imports `mod`, i.e. runs
+    its code; refused unless named here)"""
 
 
 def _export(argv: list[str]) -> int:
     cfg = tyro.cli(ExportConfig, args=argv, prog="kippo export")
-    if os.path.isdir(cfg.out):
-        raise ConfigError(f"--out {cfg.out!r} is a directory; give a file name, e.g. {os.path.join(cfg.out, 'agent.pt')}")
-    publish.export_run(cfg.run, cfg.out)
-    print(f"wrote {os.path.abspath(cfg.out)} ({os.path.getsize(cfg.out) / 1024:.0f} kB)")
+    if cfg.out is None and cfg.onnx is None:
+        raise ConfigError("nothing to write: give --out FILE.pt (a checkpoint export) and/or --onnx FILE.onnx "
+                          "(the policy as an ONNX graph)")
+    for flag, path, example in (("--out", cfg.out, "agent.pt"), ("--onnx", cfg.onnx, "policy.onnx")):
+        if path is not None and os.path.isdir(path):
+            raise ConfigError(f"{flag} {path!r} is a directory; give a file name, e.g. {os.path.join(path, example)}")
+    if cfg.out is not None:
+        publish.export_run(cfg.run, cfg.out, allow_env_module=cfg.allow_env_module)
+        print(f"wrote {os.path.abspath(cfg.out)} ({os.path.getsize(cfg.out) / 1024:.0f} kB)")
+    if cfg.onnx is not None:
+        m = export_onnx(cfg.run, cfg.onnx, allow_env_module=cfg.allow_env_module)
+        meta = {p.key: p.value for p in m.metadata_props}
+        print(f"wrote {os.path.abspath(cfg.onnx)} ({os.path.getsize(cfg.onnx) / 1024:.0f} kB): {meta['env_id']} "
+              f"{meta['algo']} policy, obs [N, {m.graph.input[0].type.tensor_type.shape.dim[1].dim_value}] -> action "
+              f"[N, {m.graph.output[0].type.tensor_type.shape.dim[1].dim_value}] (onnxruntime: input 'obs', output "
+              "'action')")
     return 0
 
 

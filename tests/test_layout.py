@@ -26,7 +26,8 @@ KIPPO_LAYERS = [
     ("kippo.run", "kippo.zoo"),  # the run's plumbing (files, locks, logs, progress); the zoo's lookup
     ("kippo.checkpoint",),  # the format, its paths, io, validation, snapshot/restore, models
     ("kippo.executors",),  # worker processes (supervisor, train_workers); the loop is passed in
-    ("kippo.training", "kippo.evaluate", "kippo.zoo.publish"),  # the loop, train(), eval, the zoo's authoring
+    # the loop, train(), eval, the zoo's authoring, the policy outside kippo (load_policy, ONNX)
+    ("kippo.training", "kippo.evaluate", "kippo.zoo.publish", "kippo.policy", "kippo.onnx_export"),
     # compare, ablate, grid, sweep, analyze; their jobs and the jobs' backends (local, Ray)
     ("kippo.experiments", "kippo.executors.jobs", "kippo.executors.local", "kippo.executors.ray_cluster"),
     ("kippo.bench", "kippo.bench_one", "kippo.experiments.bench", "kippo.cli"),  # the commands
@@ -138,10 +139,12 @@ def test_no_import_cycle():
     assert not cycles, "import cycles: " + "; ".join(" <-> ".join(c) for c in cycles)
 
 
-# the one module that imports first-party code late, each line with its reason: `kippo view`'s entry
-# answers --help and argument errors before torch and viser load, and times those imports as the
-# "imports" stage it prints (the cycle test above still sees these imports)
-LATE_FIRST_PARTY = {"viz.cli"}
+# the modules that import first-party code late, each line with its reason (the cycle test above
+# still sees these imports): `kippo view`'s entry answers --help and argument errors before torch
+# and viser load, and times those imports as the "imports" stage it prints; the package `kippo`
+# resolves its API (kippo.train, kippo.load_policy) on first use (PEP 562), so that importing any
+# kippo module does not import the trainer
+LATE_FIRST_PARTY = {"viz.cli", "kippo"}
 
 
 def test_no_first_party_import_inside_a_function():

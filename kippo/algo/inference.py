@@ -23,8 +23,9 @@ import torch
 from kippo.algo.networks import BMLP, LOG_SQRT_2PI, ActorCritic, KoopmanModel
 
 
-def _layers(mlp: BMLP) -> list[tuple[np.ndarray, np.ndarray, bool]]:
-    """(W^T [S, in, out] or the head's row [S, 1, in], b [S, 1, out], is_head_of_one) per layer."""
+def mlp_weights(mlp: BMLP) -> list[tuple[np.ndarray, np.ndarray, bool]]:
+    """(W^T [S, in, out] or the head's row [S, 1, in], b [S, 1, out], is_head_of_one) per layer:
+    the weights as mlp_forward reads them (also kippo.policy's, once, at load)."""
     out = []
     for layer in mlp.layers:
         w = layer.weight.detach().cpu().numpy()  # [S, out, in]
@@ -44,7 +45,7 @@ def _tanh(x: np.ndarray) -> np.ndarray:
     return np.stack([np.tanh(row) for row in x])
 
 
-def _forward(layers, x: np.ndarray) -> np.ndarray:
+def mlp_forward(layers, x: np.ndarray) -> np.ndarray:
     """x [S, N, in] -> [S, N, out]: tanh between layers, the last layer linear."""
     last = len(layers) - 1
     for i, (w, b, head) in enumerate(layers):
@@ -63,9 +64,9 @@ class NumpyPolicy:
 
     def refresh(self) -> None:
         """Copy the current weights (call once per iteration, after the update)."""
-        self.encoder = _layers(self.km.encoder) if self.km is not None else None
-        self.actor = _layers(self.ac.actor_mean)
-        self.critic = _layers(self.ac.critic)
+        self.encoder = mlp_weights(self.km.encoder) if self.km is not None else None
+        self.actor = mlp_weights(self.ac.actor_mean)
+        self.critic = mlp_weights(self.ac.critic)
         logstd = self.ac.actor_logstd.detach().cpu().numpy()[:, 0]  # [S, A]
         self.logstd = logstd
         # exp per trial: a SIMD loop and its scalar tail round differently, and which elements
@@ -76,19 +77,19 @@ class NumpyPolicy:
     def features(self, obs: np.ndarray) -> np.ndarray:
         """[S, d] normalised observations -> the policy's input [S, 1, in] (phi_x(x) for KIPPO)."""
         x = obs[:, None, :]
-        return _forward(self.encoder, x) if self.encoder is not None else x
+        return mlp_forward(self.encoder, x) if self.encoder is not None else x
 
     def value(self, obs: np.ndarray) -> np.ndarray:  # [S, d] -> [S]
-        return _forward(self.critic, self.features(obs))[:, 0, 0]
+        return mlp_forward(self.critic, self.features(obs))[:, 0, 0]
 
     def step(self, obs: np.ndarray, noise: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """obs [S, d], noise [S, A] standard normal -> action [S, A], log-prob [S], value [S]."""
         y = self.features(obs)
-        mean = _forward(self.actor, y)[:, 0]
+        mean = mlp_forward(self.actor, y)[:, 0]
         action = mean + self.std * noise
         # Normal(mean, std).log_prob(action).sum(-1), as ActorCritic.log_prob computes it
         logprob = (-((action - mean) ** 2) / (2 * self.var) - self.logstd - np.float32(LOG_SQRT_2PI)).sum(-1)
-        value = _forward(self.critic, y)[:, 0, 0]
+        value = mlp_forward(self.critic, y)[:, 0, 0]
         return action, logprob, value
 
 

@@ -59,7 +59,9 @@ names and run directories), io (save/load), validate (the completeness check), s
 from __future__ import annotations
 
 import datetime as _dt
+import os
 import platform
+import subprocess
 from importlib.metadata import PackageNotFoundError, version
 
 import gymnasium
@@ -82,6 +84,15 @@ def versions() -> dict:
         kippo_version = ""
     return {"torch": str(torch.__version__), "numpy": np.__version__, "gymnasium": gymnasium.__version__,
             "python": platform.python_version(), "mujoco": str(mujoco.__version__), "kippo": kippo_version}
+
+
+def git_commit() -> str:
+    """The short commit of kippo's source tree, or "" outside a git checkout (an installed wheel)."""
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=os.path.dirname(os.path.abspath(__file__)), timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
 
 
 def now() -> str:

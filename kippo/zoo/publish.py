@@ -4,27 +4,19 @@ it with frozen statistics, and rewrite index.json. Looking agents up is kippo.zo
 from __future__ import annotations
 
 import os
-import subprocess
 from typing import Optional
 
 from kippo import checkpoint as ckpt_mod
+from kippo.checkpoint.format import git_commit
 from kippo.evaluate import evaluate
 from kippo.run.atomic import write_json
 from kippo.zoo import HERE, INDEX, file_name, index
 
 
-def git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE,
-                              timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return ""
-
-
-def export_run(run: str, out: str, commit: Optional[str] = None) -> dict:
+def export_run(run: str, out: str, commit: Optional[str] = None, allow_env_module: tuple[str, ...] = ()) -> dict:
     """Write run's checkpoint (a run directory or .pt) as an export to `out`; returns the export."""
     path = ckpt_mod.resolve_path(run)
-    exp = ckpt_mod.export(ckpt_mod.load(path), source=os.path.abspath(path),
+    exp = ckpt_mod.export(ckpt_mod.load(path, allow_env_module=allow_env_module), source=os.path.abspath(path),
                           commit=git_commit() if commit is None else commit)
     ckpt_mod.save(exp, out)
     return exp
