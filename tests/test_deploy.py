@@ -15,6 +15,7 @@ import pytest
 
 import kippo
 from kippo import checkpoint as ckpt_mod
+from kippo import bench_policy
 from kippo.cli import main as cli_main
 from kippo.errors import CheckpointError, ConfigError
 from kippo.evaluate import Policy, evaluate
@@ -205,3 +206,18 @@ def test_kippo_train_takes_options_by_name_and_returns_the_runs(tmp_path):
     assert policy.predict(np.zeros(4))[0].shape == (1,)
     with pytest.raises(ConfigError, match="did you mean 'env_id'"):
         kippo.train(env="Hopper-v4")
+
+
+@pytest.mark.slow
+def test_the_policy_benchmark_measures_every_policy_and_writes_its_section(tmp_path):
+    """A benchmark, not a timed test: it runs, and what it writes holds a number per cell."""
+    out = tmp_path / "bench.md"
+    out.write_text("# b\n")
+    body = bench_policy.run(bench_policy.PolicyBenchConfig(agents=["zoo:InvertedPendulum-v4/ppo"], seconds=0.02,
+                                                           repeats=1, out=str(out)))
+    rows = [r for r in body.splitlines() if r.startswith("| zoo:")]
+    assert len(rows) == 2  # batch 1 and 1,000
+    assert "<!-- kippo.bench_policy: begin -->" in out.read_text()
+    for r in rows:
+        cells = [c.strip() for c in r.strip("|").split("|")]
+        assert float(cells[4].split()[0].replace(",", "")) > 0 and cells[7].endswith("x")
