@@ -29,16 +29,15 @@ trains one (about a minute on 2 CPU cores with the default budget)."""),
     ("code", """import os
 RUN_DIR = os.environ.get("KIPPO_NB_RUN_DIR", "runs/notebook_quickstart")
 TOTAL_TIMESTEPS = int(os.environ.get("KIPPO_NB_STEPS", "20480"))  # 10 iterations of 2048 steps"""),
-    ("code", """from kippo.config import TrainConfig
-from kippo.training import train
+    ("code", """import kippo
 from kippo import checkpoint
 
 if not os.path.exists(checkpoint.checkpoint_path(RUN_DIR)):
     small = TOTAL_TIMESTEPS < 2048  # the test suite runs this notebook on a tiny budget
-    cfg = TrainConfig(env_id="InvertedPendulum-v4", algo="kippo", total_timesteps=TOTAL_TIMESTEPS,
-                      run_dir=RUN_DIR, progress=False,
-                      **(dict(num_steps=64, num_minibatches=4, update_epochs=2) if small else {}))
-    results = train(cfg)
+    # kippo.train takes the options of `kippo train --help` by name and returns one result per seed
+    results = kippo.train(env_id="InvertedPendulum-v4", algo="kippo", total_timesteps=TOTAL_TIMESTEPS,
+                          run_dir=RUN_DIR, progress=False,
+                          **(dict(num_steps=64, num_minibatches=4, update_epochs=2) if small else {}))
     print(f"trained: final EWMA {results[0].final_ewma:.1f}, CTE {results[0].cte:.4f}")
 print("checkpoint:", checkpoint.checkpoint_path(RUN_DIR))"""),
     ("md", """## Evaluate
@@ -49,6 +48,22 @@ inputs). Deterministic: the mean action."""),
     ("code", """from kippo.evaluate import evaluate
 returns = evaluate(RUN_DIR, episodes=3, seed=0)
 print(f"evaluation return: mean {returns.mean():.1f}, std {returns.std():.1f}")"""),
+    ("md", """## The policy in your own loop
+
+`kippo.load_policy` (a run directory, a checkpoint, or a `zoo:` name) gives the policy as
+Stable-Baselines3 users know it: `action, _ = policy.predict(obs)` for one raw observation or a
+batch, with the statistics frozen. `kippo export RUN --onnx policy.onnx` writes the same policy for
+onnxruntime (README, "Using an agent outside kippo")."""),
+    ("code", """import gymnasium as gym
+policy = kippo.load_policy(RUN_DIR)
+env = gym.make(policy.env_id)
+obs, _ = env.reset(seed=0)
+total, done = 0.0, False
+while not done:
+    action, _ = policy.predict(obs, deterministic=True)
+    obs, reward, terminated, truncated, _ = env.step(action)
+    total, done = total + reward, terminated or truncated
+print(f"{policy}: return {total:.1f} (evaluate's first episode: {returns[0]:.1f})")"""),
     ("md", """## Metrics
 
 `metrics.csv` has one row per iteration. The EWMA weights each new episodic return by 0.05; the
