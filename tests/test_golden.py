@@ -6,7 +6,6 @@ must move a number regenerates golden.json in its own commit, saying why."""
 from __future__ import annotations
 
 import importlib.util
-import json
 import os
 
 import pytest
@@ -15,20 +14,22 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 spec = importlib.util.spec_from_file_location("golden", os.path.join(HERE, "golden", "golden.py"))
 golden = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(golden)
-SAVED = json.load(open(golden.GOLDEN))
+SAVED = golden.load()  # one entry per platform
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(golden.RUNS))
 def test_golden_run_reproduces_bit_for_bit(tmp_path, name):
     here = golden.platform()
-    if here != SAVED["platform"]:
+    entry = next((e for e in SAVED if e["platform"] == here), None)
+    if entry is None:
         # bit-exactness holds per library versions and CPU instruction set only; elsewhere the
         # comparison would test the platform, not the code
-        pytest.skip(f"golden.json was made on {SAVED['platform']}, this is {here}: regenerate it here "
-                    "with `uv run python tests/golden/golden.py` at a commit known to be right")
+        pytest.skip(f"golden.json has no entry for this platform {here} (it has "
+                    f"{[e['platform'] for e in SAVED]}): add one with `uv run python tests/golden/golden.py` "
+                    "run at a commit known to be right")
     got = golden.run(name, str(tmp_path))
-    want = SAVED["runs"][name]
+    want = entry["runs"][name]
     assert sorted(got) == sorted(want)
     for seed in want:
         assert got[seed]["metrics"] == want[seed]["metrics"], f"{name} seed {seed}: metrics.csv changed"
@@ -43,3 +44,9 @@ def test_weights_hash_sees_one_changed_bit():
     before = golden.weights_hash(ckpt)
     ckpt["model"]["actor_critic"]["w"][1] = torch.finfo(torch.float32).tiny  # the smallest normal float
     assert golden.weights_hash(ckpt) != before
+
+
+def test_golden_json_covers_both_instruction_sets_machines_here_have():
+    """The machines here are AVX-512 (Intel) or AVX2 (AMD): an entry for each, or the golden runs
+    would skip on one of them."""
+    assert {e["platform"]["cpu_capability"] for e in SAVED} >= {"AVX2", "AVX512"}

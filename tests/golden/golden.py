@@ -5,8 +5,10 @@ the same runs and compares.
 What is compared: every non-timing column of metrics.csv (exactly, as the CSV's text), the
 episodes, and a SHA-256 over the final checkpoint's weights and observation statistics. Float
 results are bit-exact only for the same library versions on the same CPU instruction set (MKL
-and the vectorised kernels round differently with AVX2 and AVX-512), so golden.json records
-both, and the test is exact where they match (see tests/test_golden.py for the fallback)."""
+and the vectorised kernels round differently with AVX2 and AVX-512), so golden.json holds one
+entry per platform (`platforms`: its versions and instruction set, and its runs), each made at a
+commit known to be right; the test compares against the entry of the platform it runs on, and
+`main()` adds or replaces this platform's entry, keeping the others."""
 
 from __future__ import annotations
 
@@ -95,11 +97,20 @@ def main() -> None:
     warnings.simplefilter("ignore", DeprecationWarning)
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as root:
-        golden = {"platform": platform(), "runs": {name: run(name, root) for name in RUNS}}
+        entry = {"platform": platform(), "runs": {name: run(name, root) for name in RUNS}}
+    saved = load() if os.path.exists(GOLDEN) else []
+    golden = {"platforms": [e for e in saved if e["platform"] != entry["platform"]] + [entry]}
     with open(GOLDEN, "w") as f:
         json.dump(golden, f, indent=1, sort_keys=True)
         f.write("\n")
-    print(f"wrote {GOLDEN}", file=sys.stderr)
+    print(f"wrote {GOLDEN} ({len(golden['platforms'])} platforms)", file=sys.stderr)
+
+
+def load() -> list[dict]:
+    """golden.json's entries, one per platform (a file of the first layout is one entry)."""
+    with open(GOLDEN) as f:
+        d = json.load(f)
+    return d["platforms"] if "platforms" in d else [d]
 
 
 if __name__ == "__main__":
