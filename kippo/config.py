@@ -82,6 +82,18 @@ class TrainConfig:
     allow_env_module: tuple[str, ...] = ()
     """with --resume: Python modules a checkpoint's env id may import (an id `mod:Env-v0` imports
     `mod`, i.e. runs its code; refused unless named here). Never saved in a checkpoint"""
+    track: bool = False
+    """log to Weights & Biases, as CleanRL's --track: one W&B run per seed with the run's config, the
+    TensorBoard scalars, the episodes and the final summary (wandb is imported only then; without a
+    `wandb login`, set WANDB_MODE=offline and `wandb sync` later). Never saved in a checkpoint"""
+    wandb_project_name: str = "kippo"
+    """with --track: the W&B project"""
+    wandb_entity: Optional[str] = None
+    """with --track: the W&B entity (team or user; default: the login's)"""
+    wandb_tags: tuple[str, ...] = ()
+    """with --track: tags of every W&B run"""
+    wandb_group: Optional[str] = None
+    """with --track: the W&B group of the runs (compare / ablate / grid / sweep set it to the experiment)"""
 
     # PPO: CleanRL ppo_continuous_action.py's defaults (thesis Table 4.2)
     learning_rate: float = 3e-4
@@ -205,6 +217,9 @@ CHOICES: dict[str, tuple[str, ...]] = {
     if typing.get_origin(hint) is Literal}
 # the thesis-reading switches (docs/results/README.md), our default first
 SWITCHES = {name: CHOICES[name] for name in ("km_actions", "grad_clip", "terminal_target")}
+# where a run's numbers are logged to, not what makes them: one command's choice, never saved in a
+# checkpoint or compared on resume (a resumed run logs to W&B only when its command says --track)
+TRACKING = ("track", "wandb_project_name", "wandb_entity", "wandb_tags", "wandb_group")
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -269,3 +284,5 @@ def validate(cfg: TrainConfig) -> None:
                 "one Adam step count, so one cannot stop alone); train each seed with --seed, without --seeds")
     if cfg.device not in ("cpu",) and not cfg.device.startswith("cuda"):
         bad("device", cfg.device, "use cpu or cuda[:N]")
+    if not isinstance(cfg.wandb_project_name, str) or not cfg.wandb_project_name.strip():
+        bad("wandb_project_name", cfg.wandb_project_name, "give a W&B project name")

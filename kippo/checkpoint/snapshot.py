@@ -10,6 +10,7 @@ import torch
 from kippo.algo.networks import slice_state, stack_states
 from kippo.algo.state import TrainState
 from kippo.checkpoint.format import FORMAT, FORMAT_VERSION, now, to_tensor_tree, versions
+from kippo.config import TRACKING
 
 # ---- TrainState <-> checkpoints: one pair, the same keys both ways ---------------------------
 
@@ -18,6 +19,8 @@ def snapshot_config(state: TrainState, s: int) -> dict:
     d = dataclasses.replace(state.cfg, seed=state.seeds[s], seeds=None, run_dir=state.run_dirs[s], resume=None,
                             workers=None).to_dict()
     d.pop("allow_env_module", None)  # the user's opt-in of one command: never part of a run
+    for name in TRACKING:  # where the numbers are logged to (W&B): one command's choice, not the run's
+        d.pop(name, None)
     return d
 
 

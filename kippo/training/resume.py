@@ -13,7 +13,7 @@ import time
 from typing import Optional
 
 from kippo import checkpoint as ckpt_mod
-from kippo.config import TrainConfig
+from kippo.config import TRACKING, TrainConfig
 from kippo.errors import ConfigError
 
 
@@ -113,5 +113,6 @@ def prepare(cfg: TrainConfig) -> tuple[TrainConfig, list[str], Optional[list[str
         TrainConfig.from_dict(fields), seed=seeds[0], seeds=seeds if len(seeds) > 1 else None,
         total_timesteps=cfg.total_timesteps if cfg.total_timesteps is not None else saved[0]["total_timesteps"],
         device=cfg.device, progress=cfg.progress, torch_threads=cfg.torch_threads, workers=cfg.workers,
-        resume=list(cfg.resume), allow_env_module=tuple(cfg.allow_env_module)).resolve()
+        resume=list(cfg.resume), allow_env_module=tuple(cfg.allow_env_module),
+        **{k: getattr(cfg, k) for k in TRACKING}).resolve()  # this command's --track (W&B), not the run's
     return new, run_dirs, paths
