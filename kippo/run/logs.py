@@ -1,5 +1,6 @@
 """The run's logs: metrics.csv (one row per iteration, METRIC_FIELDS), episodes.csv (one row per
-episode) and TensorBoard (CleanRL's tags plus koopman/*), written at iteration boundaries."""
+episode), TensorBoard (CleanRL's tags plus koopman/*) and, with --track, the same scalars to
+Weights & Biases (kippo.run.tracking), written at iteration boundaries."""
 
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ import pandas as pd
 
 from kippo.algo.terms import TERMS
 from kippo.run.atomic import atomic_open
+from kippo.run.results import TrialResult
+from kippo.run.tracking import EPISODE_TAGS, WandbRun
 
 METRIC_FIELDS = [
     "iteration", "global_step", "time_s", "sps", "rollout_s", "update_s", "learning_rate", "episodes", "episodic_return",
@@ -31,12 +34,25 @@ TB_TAGS = {
 }
 
 
+def tagged(row: dict) -> dict:
+    """A metrics row's scalars by TensorBoard tag (TB_TAGS), without the missing and NaN ones
+    (PPO has no koopman/*; an iteration without episodes no return): what TensorBoard and W&B
+    both log at the row's global_step."""
+    out = {}
+    for k, tag in TB_TAGS.items():
+        v = row.get(k)
+        if v is not None and not (isinstance(v, float) and math.isnan(v)):
+            out[tag] = v
+    return out
+
+
 class RunWriter:
     """Appends one row per iteration to metrics.csv, one per episode to episodes.csv, and the same
-    to TensorBoard. Rows are written at iteration boundaries only, so after a resume the files
-    line up with the checkpoint (rows past it are dropped first)."""
+    to TensorBoard and (`wandb`, with --track) to the trial's W&B run. Rows are written at
+    iteration boundaries only, so after a resume the files line up with the checkpoint (rows past
+    it are dropped first)."""
 
-    def __init__(self, run_dir: str, tensorboard: bool, resume_iteration: int = 0):
+    def __init__(self, run_dir: str, tensorboard: bool, resume_iteration: int = 0, wandb: Optional[WandbRun] = None):
         self.run_dir = run_dir
         self.metrics_path = os.path.join(run_dir, "metrics.csv")
         self.episodes_path = os.path.join(run_dir, "episodes.csv")
@@ -53,6 +69,7 @@ class RunWriter:
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter  # lazy: ~1 s to import; --no-track-tensorboard skips it
             self.tb = SummaryWriter(os.path.join(run_dir, "tb"), purge_step=None)
+        self.wandb = wandb
 
     @staticmethod
     def _open(path: str, fields: list[str], fresh: bool = False) -> None:
@@ -67,19 +84,25 @@ class RunWriter:
                 w.writerow([row["iteration"], step, f"{ret:.6g}", length])
         with open(self.metrics_path, "a", newline="") as f:
             csv.writer(f).writerow([_fmt(row.get(k)) for k in METRIC_FIELDS])
+        scalars, step = tagged(row), row["global_step"]
         if self.tb is not None:
-            step = row["global_step"]
             for s, ret, length in episodes:
-                self.tb.add_scalar("charts/episodic_return", ret, s)
-                self.tb.add_scalar("charts/episodic_length", length, s)
-            for k, tag in TB_TAGS.items():
-                v = row.get(k)
-                if v is not None and not (isinstance(v, float) and math.isnan(v)):
-                    self.tb.add_scalar(tag, v, step)
+                self.tb.add_scalar(EPISODE_TAGS[0], ret, s)
+                self.tb.add_scalar(EPISODE_TAGS[1], length, s)
+            for tag, v in scalars.items():
+                self.tb.add_scalar(tag, v, step)
+        if self.wandb is not None:
+            self.wandb.log(scalars, episodes, step)
 
-    def close(self) -> None:
+    def close(self, result: Optional[TrialResult] = None) -> None:
+        """End the logs; `result`: the trial's final numbers for its W&B summary (None: an error
+        ended the training, and its W&B run ends as failed)."""
         if self.tb is not None:
             self.tb.close()
+            self.tb = None
+        if self.wandb is not None:
+            self.wandb.finish(result)
+            self.wandb = None
 
 
 def _fmt(v) -> str:

@@ -10,7 +10,7 @@ from typing import Optional
 from kippo.config import TrainConfig, check_device
 from kippo.envs import check_env_id
 from kippo.executors.train_workers import train_on_workers
-from kippo.run import locking
+from kippo.run import locking, tracking
 from kippo.run.procs import cores
 from kippo.run.results import TrialResult
 from kippo.training.loop import Callback, train_group
@@ -27,6 +27,7 @@ def train(cfg: TrainConfig, callback: Optional[Callback] = None) -> list[TrialRe
     cfg, run_dirs, resume = prepare(cfg)
     check_env_id(cfg.env_id).close()  # a clear error for unknown ids / discrete actions, before work
     check_device(cfg.device)
+    tracking.check(cfg.track)  # --track: wandb installed, and a key or offline mode (no login prompt mid-run)
     with locking.hold(run_dirs, "run directory"):
         ckpts = check_run_dirs(cfg, run_dirs, resume)
         workers = n_workers(cfg)

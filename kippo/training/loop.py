@@ -34,6 +34,7 @@ from kippo.algo.terms import TERMS
 from kippo.config import TrainConfig
 from kippo.envs import check_env_id, control_dt
 from kippo.errors import CheckpointError, DivergenceError, first_line
+from kippo.run import tracking
 from kippo.run.atomic import write_json
 from kippo.run.latent_history import HistoryWriter
 from kippo.run.logs import RunWriter
@@ -62,10 +63,13 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
             raise CheckpointError(
                 f"{run_dirs[0]!r}: its checkpoint does not fit a {cfg.env_id} training ({type(e).__name__}: "
                 f"{first_line(e, 150)}); it was edited or made with another env version: retrain") from None
-    for s, d in enumerate(run_dirs):
+    configs = [ckpt_mod.snapshot_config(state, s) for s in range(state.S)]
+    for d, c in zip(run_dirs, configs):
         os.makedirs(os.path.join(d, "checkpoints"), exist_ok=True)
-        write_json(os.path.join(d, "config.json"), ckpt_mod.snapshot_config(state, s))
-    writers = [RunWriter(d, cfg.track_tensorboard, resume_iteration=state.iteration) for d in run_dirs]
+        write_json(os.path.join(d, "config.json"), c)
+    writers = [RunWriter(d, cfg.track_tensorboard, resume_iteration=state.iteration,
+                         wandb=tracking.start(cfg, d, c, resumed=state.iteration > 0) if cfg.track else None)
+               for d, c in zip(run_dirs, configs)]
     latent = [HistoryWriter(d, resume_iteration=state.iteration) for d in run_dirs]  # latent_history.npz
     storage = RolloutStorage(state.S, cfg.num_steps, state.envs.obs_dim, state.envs.act_dim)
     policy = NumpyPolicy(state.ac, state.km)
@@ -73,7 +77,7 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
     snapshots = [ckpt_mod.snapshot(state, s) for s in range(state.S)] if state.iteration > 0 else None
     snap_cte = list(state.last_cte)  # the CTE of the iteration the snapshots hold (the summary's)
     progress = Progress(cfg, state.S, state.iteration) if cfg.progress else None
-    interrupted, completed = False, 0
+    interrupted, completed, ended = False, 0, False
     try:
         while state.iteration < cfg.num_iterations:
             t0 = time.time()
@@ -103,8 +107,9 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
                 progress.update(state.global_step, rows)
             if callback is not None:
                 callback(state.iteration, rows)
+        ended = True
     except KeyboardInterrupt:
-        interrupted = True
+        interrupted = ended = True
         if snapshots is not None:
             save_checkpoints(state, snapshots, latent)  # the last completed iteration: resumes exactly
     except DivergenceError as e:
@@ -116,10 +121,14 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
     finally:
         if progress is not None:
             progress.close()
-        for w in writers:
-            w.close()
+        if not ended:  # an error: the logs end without a summary (a W&B run as failed)
+            for w in writers:
+                w.close()
         state.envs.close()
-    return results(state, snapshots, history, completed, interrupted, snap_cte)
+    out = results(state, snapshots, history, completed, interrupted, snap_cte)
+    for w, r in zip(writers, out):
+        w.close(r)  # W&B: the run's final summary
+    return out
 
 
 def anneal_lr(state: TrainState) -> float:
