@@ -12,7 +12,7 @@ from kippo.algorithms import BaselineAlgoName, KoopmanAlgoName, baseline_of
 from kippo.config import TrainConfig
 from kippo.experiments.common import (PASS_THROUGH, Batch, ExperimentOptions, experiment_lock, parse, run_plan,
                                       validate_options)
-from kippo.experiments.runner import make_config
+from kippo.experiments.runner import make_config, with_tracking_group
 from kippo.experiments.tables import ewma_cte_markdown, summary_row, write_outputs
 
 # (label, losses included) in the order of Table 4.7
@@ -43,13 +43,14 @@ def plan(cfg: AblateConfig) -> list[Batch]:
     """One batch per table row, the baseline first per env (setting: the row's label)."""
     base_algo = cfg.baseline or baseline_of(cfg.algo)
     on = {k: cfg.overrides.get(k, getattr(TrainConfig, k)) for k in LOSSES}
+    overrides = with_tracking_group(cfg.overrides, "ablate", cfg.out)
     out = []
     for env_id in cfg.env:
-        out.append(Batch(env_id, base_algo, make_config(env_id, base_algo, cfg.seeds, cfg.steps, cfg.overrides),
+        out.append(Batch(env_id, base_algo, make_config(env_id, base_algo, cfg.seeds, cfg.steps, overrides),
                          "baseline"))
         for label, included in SUBSETS:
             weights = {k: (on[k] if k in included else 0.0) for k in LOSSES}
-            tc = make_config(env_id, cfg.algo, cfg.seeds, cfg.steps, cfg.overrides, **weights)
+            tc = make_config(env_id, cfg.algo, cfg.seeds, cfg.steps, overrides, **weights)
             out.append(Batch(env_id, f"{cfg.algo}_{label}", tc, " + ".join(LOSS_NAMES[k] for k in included)))
     return out
 

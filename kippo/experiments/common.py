@@ -18,7 +18,7 @@ from kippo.envs import check_env_id
 from kippo.experiments.reporter import Reporter
 from kippo.experiments.runner import (CONTROLLED, BatchResult, ExperimentError, check_overrides, overrides_from_argv,
                                       read_batch)
-from kippo.run import locking
+from kippo.run import locking, tracking
 
 PASS_THROUGH = ("Any other `kippo train` option (e.g. --num-steps 64 --hidden-size 32) is passed "
                 "to every run.")
@@ -59,6 +59,7 @@ def validate_options(opts: ExperimentOptions, command: str, controlled=CONTROLLE
     if opts.steps is not None and opts.steps < 1:
         raise ExperimentError(f"--steps {opts.steps}: must be a positive number of steps")
     check_overrides(opts.overrides, command, controlled, hint)
+    tracking.check(bool(opts.overrides.get("track")))
     probe_envs(opts.env)
 
 

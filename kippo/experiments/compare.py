@@ -11,7 +11,7 @@ from kippo.algorithms import AlgoName, label
 from kippo.experiments.common import (PASS_THROUGH, Batch, ExperimentOptions, experiment_lock, parse, run_plan,
                                       validate_options)
 from kippo.experiments.plots import training_curves
-from kippo.experiments.runner import ExperimentError, make_config
+from kippo.experiments.runner import ExperimentError, make_config, with_tracking_group
 from kippo.experiments.tables import compare_markdown, summary_row, write_outputs
 
 
@@ -40,7 +40,8 @@ def compare(cfg: CompareConfig) -> dict:
         raise ExperimentError(f"--algos {list(cfg.algos)}: methods must be distinct")
     validate_options(cfg, "compare")
     with experiment_lock(cfg, read_only=cfg.report_only):
-        plan = [Batch(env_id, algo, make_config(env_id, algo, cfg.seeds, cfg.steps, cfg.overrides))
+        overrides = with_tracking_group(cfg.overrides, "compare", cfg.out)
+        plan = [Batch(env_id, algo, make_config(env_id, algo, cfg.seeds, cfg.steps, overrides))
                 for env_id in cfg.env for algo in cfg.algos]
         done = run_plan("kippo compare", plan, cfg, read_only=cfg.report_only, at_step=cfg.at_step)
         results = [r for _, r, _ in done]

@@ -17,7 +17,7 @@ import tyro
 
 from kippo import checkpoint as ckpt_mod
 from kippo.algo.metrics import ewma_readings
-from kippo.config import TrainConfig
+from kippo.config import TRACKING, TrainConfig
 from kippo.envs import env_module
 from kippo.errors import ConfigError
 from kippo.run import locking
@@ -37,7 +37,7 @@ CONTROLLED = frozenset({"env_id", "algo", "seed", "seeds", "run_dir", "resume", 
 _NOT_IDENTITY = frozenset({"seed", "seeds", "run_dir", "resume", "progress", "device", "torch_threads", "workers",
                            "allow_env_module",
                            "track_tensorboard", "checkpoint_every", "runs_root", "total_timesteps",
-                           "num_iterations"})
+                           "num_iterations", *TRACKING})
 
 
 class ExperimentError(ConfigError):
@@ -74,6 +74,14 @@ def overrides_from_argv(rest: list[str], command: str) -> dict:
     default = TrainConfig()
     return {f.name: getattr(parsed, f.name) for f in dataclasses.fields(TrainConfig)
             if getattr(parsed, f.name) != getattr(default, f.name)}
+
+
+def with_tracking_group(overrides: dict, command: str, out: str) -> dict:
+    """The overrides, with --track: the W&B group of every run is the experiment,
+    `<command>-<name of its --out folder>` (one W&B run per seed), unless --wandb-group names one."""
+    if not overrides.get("track") or overrides.get("wandb_group"):
+        return dict(overrides)
+    return {**overrides, "wandb_group": f"{command}-{os.path.basename(os.path.abspath(out))}"}
 
 
 def make_config(env_id: str, algo: str, seeds, steps: Optional[int], overrides: dict, **fixed) -> TrainConfig:
@@ -231,7 +239,7 @@ def _run_batch_held(cfg: TrainConfig, base_dir: str, label: str, callback, train
     for _, group in sorted(by_iteration.items()):  # one resume per iteration reached
         jobs.append(TrainConfig(resume=[seed_dir(base_dir, s) for s in group], total_timesteps=resolved_total,
                                 device=cfg.device, torch_threads=cfg.torch_threads, progress=False,
-                                allow_env_module=typed_modules(cfg)))
+                                allow_env_module=typed_modules(cfg), **{k: getattr(cfg, k) for k in TRACKING}))
     for job in jobs:
         results = train(job, callback=callback)
         if any(r.interrupted for r in results):

@@ -20,7 +20,7 @@ import typing
 import numpy as np
 import yaml
 
-from kippo.config import TrainConfig
+from kippo.config import TRACKING, TrainConfig
 from kippo.errors import first_line
 from kippo.experiments.runner import CONTROLLED, ExperimentError
 
@@ -37,7 +37,7 @@ THESIS_SPACE: dict = {
 ALIASES = {"w1": "w_rec", "w2": "w_pred_latent", "w3": "w_pred_state", "layers": "hidden_layers",
            "neurons": "hidden_size", "latent": "latent_dim", "latent_dimension": "latent_dim"}
 # TrainConfig fields that are not hyperparameters of a trial
-NOT_TUNABLE = CONTROLLED | {"device", "track_tensorboard", "checkpoint_every", "torch_threads"}
+NOT_TUNABLE = CONTROLLED | {"device", "track_tensorboard", "checkpoint_every", "torch_threads", *TRACKING}
 
 
 def known_names() -> list[str]:

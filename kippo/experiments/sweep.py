@@ -45,17 +45,19 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from kippo.algorithms import KoopmanAlgoName, baseline_of
+from kippo.config import TRACKING
 from kippo.experiments.common import probe_envs
 from kippo.experiments.runner import (CONTROLLED, ExperimentError, check_overrides, make_config, overrides_from_argv,
-                                      run_batch)
+                                      run_batch, with_tracking_group)
 from kippo.experiments.space import load_space, sample, trial_id
-from kippo.run import locking
+from kippo.run import locking, tracking
 from kippo.run.atomic import write_json
 
 SIX_ENVS = ("InvertedPendulum-v4", "Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "LunarLanderContinuous-v3",
             "BipedalWalker-v3")
 RESULT_METRICS = ["final_ewma_mean", "final_ewma_std", "cte_mean", "cte_std", "wall_s"]
-# identity of a sweep: a directory holds one sweep; these must match to continue it
+# identity of a sweep: a directory holds one sweep; these must match to continue it (not "tracking":
+# --track and the W&B options, which may change between the commands that continue a sweep)
 IDENTITY = ("algo", "baseline_algo", "seeds", "steps", "overrides", "space", "seed")
 
 
@@ -176,6 +178,7 @@ def check_inputs(cfg: SweepConfig) -> dict:
     space = load_space(cfg.space)
     check_overrides(cfg.overrides, "sweep", CONTROLLED | set(space),
                     {k: "a hyperparameter of the search space (set it there)" for k in space})
+    tracking.check(bool(cfg.overrides.get("track")))
     if not cfg.cpus_per_trial > 0 or (cfg.num_cpus is not None and cfg.num_cpus < 1):
         raise ExperimentError(f"--cpus-per-trial {cfg.cpus_per_trial} --num-cpus {cfg.num_cpus}: give positive "
                               "numbers")
@@ -187,8 +190,11 @@ def plan_trials(cfg: SweepConfig, sweep_dir: str) -> tuple[dict, list[dict]]:
     """Validate everything, write sweep.json / trials.json, return (spec, trials). No training."""
     space = check_inputs(cfg)
     baseline_algo = baseline_of(cfg.algo)
+    overrides = with_tracking_group(cfg.overrides, "sweep", sweep_dir)
     spec = {"algo": cfg.algo, "baseline_algo": baseline_algo, "seeds": [int(s) for s in cfg.seeds],
-            "steps": cfg.steps, "overrides": _jsonable(cfg.overrides), "space": space, "seed": cfg.seed,
+            "steps": cfg.steps, "space": space, "seed": cfg.seed,
+            "overrides": _jsonable({k: v for k, v in overrides.items() if k not in TRACKING}),
+            "tracking": _jsonable({k: v for k, v in overrides.items() if k in TRACKING}),
             "envs": list(dict.fromkeys(cfg.envs)), "sweep_dir": sweep_dir, "param_names": list(space)}
     stored = _read_json(os.path.join(sweep_dir, "sweep.json"))
     if stored is not None:
@@ -212,7 +218,7 @@ def plan_trials(cfg: SweepConfig, sweep_dir: str) -> tuple[dict, list[dict]]:
     for t in selected:  # every run's config is valid before any work starts
         for env_id in spec["envs"]:
             try:
-                make_config(env_id, t["algo"], spec["seeds"], spec["steps"], spec["overrides"], **t["params"])
+                make_config(env_id, t["algo"], spec["seeds"], spec["steps"], run_overrides(spec), **t["params"])
             except ExperimentError:
                 raise
             except ValueError as e:
@@ -221,6 +227,11 @@ def plan_trials(cfg: SweepConfig, sweep_dir: str) -> tuple[dict, list[dict]]:
     _write_json(os.path.join(sweep_dir, "sweep.json"), spec)
     _write_json(os.path.join(sweep_dir, "trials.json"), trials)
     return spec, selected
+
+
+def run_overrides(spec: dict) -> dict:
+    """The TrainConfig overrides of every run of the sweep: the sweep's, and this command's W&B options."""
+    return {**spec["overrides"], **spec.get("tracking", {})}
 
 
 def _jsonable(d: dict) -> dict:
@@ -238,7 +249,7 @@ def run_trial_env(spec: dict, trial: dict, env_id: str) -> tuple[dict, bool]:
     t0 = time.time()
     trained = True
     try:
-        tc = make_config(env_id, trial["algo"], spec["seeds"], spec["steps"], spec["overrides"], **trial["params"])
+        tc = make_config(env_id, trial["algo"], spec["seeds"], spec["steps"], run_overrides(spec), **trial["params"])
         res = run_batch(tc, os.path.join(spec["sweep_dir"], "runs", trial["trial_id"], env_id.replace("/", "_")))
         (m, s), (cm, cs) = res.ewma, res.cte
         row.update(status="ok", error="", final_ewma_mean=m, final_ewma_std=s, cte_mean=cm, cte_std=cs,
