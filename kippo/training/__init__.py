@@ -13,7 +13,7 @@ from kippo.config import TrainConfig, check_device
 from kippo.envs import check_env_id
 from kippo.errors import ConfigError
 from kippo.executors.train_workers import train_on_workers
-from kippo.run import locking
+from kippo.run import locking, tracking
 from kippo.run.procs import cores
 from kippo.run.results import TrialResult
 from kippo.training.loop import Callback, train_group
@@ -32,6 +32,7 @@ def train(cfg: Optional[TrainConfig] = None, callback: Optional[Callback] = None
     cfg, run_dirs, resume = prepare(_config(cfg, options))
     check_env_id(cfg.env_id).close()  # a clear error for unknown ids / discrete actions, before work
     check_device(cfg.device)
+    tracking.check(cfg.track)  # --track: wandb installed, and a key or offline mode (no login prompt mid-run)
     with locking.hold(run_dirs, "run directory"):
         ckpts = check_run_dirs(cfg, run_dirs, resume)
         workers = n_workers(cfg)
