@@ -1,5 +1,5 @@
-"""`kippo inspect CHECKPOINT [--out DIR] [--episodes N] [--h-max H] ...`: kippo.cli finds
-`inspect_main` through the `kippo.commands` entry point (COMMANDS lists it too). Thin: parse a
+"""`kippo inspect CHECKPOINT [--out DIR] [--episodes N] [--h-max H] [--robustness] [--against CKPT] ...`:
+kippo.cli finds `inspect_main` through the `kippo.commands` entry point (COMMANDS lists it too). Thin: parse a
 dataclass with tyro, call koopman_tools.report.inspect."""
 
 from __future__ import annotations
@@ -16,12 +16,14 @@ from kippo.errors import ConfigError
 from kippo.config import check_device, check_seed
 from koopman_tools.predictors import BASELINES
 from koopman_tools.report import inspect
+from koopman_tools.robustness import SIGMAS, check_sigmas
 
 
 @dataclass
 class InspectConfig:
     """Audit a checkpoint's latent dynamics: spectrum, multi-step prediction against DMDc/EDMDc
-    baselines, latent LQR; writes report.html, summary.json, PNGs and trajectories.npz."""
+    baselines, latent LQR, optionally robustness to noise; writes report.html, summary.json, PNGs
+    and trajectories.npz."""
 
     checkpoint: tyro.conf.Positional[str]
     """checkpoint file or run directory"""
@@ -54,6 +56,16 @@ class InspectConfig:
     torch_threads: int = 1
     """intra-op threads for torch (small networks: 1 is fastest)"""
     progress: bool = True
+    robustness: bool = False
+    """also audit the policy under observation and action noise (koopman_tools.robustness): the
+    deterministic return of --episodes episodes per noise size, and the latent model's CTE(--h-max)
+    when its encoder sees noisy observations"""
+    against: Optional[str] = None
+    """a second checkpoint of the same env (e.g. zoo:Hopper-v4/ppo) audited with the same seeds and
+    noise draws, side by side and compared (implies --robustness)"""
+    noise_sigmas: tuple[float, ...] = SIGMAS
+    """noise sizes: observation noise in normalised units, action noise in half-widths of the action
+    box (0 is always run)"""
     allow_env_module: tuple[str, ...] = ()
     """Python modules the checkpoint's env id may import (`mod:Env-v0` imports `mod`, i.e. runs
     its code; refused unless named here)"""
@@ -87,13 +99,15 @@ def inspect_main(argv: list[str]) -> int:
         raise ConfigError(f"--residual-tol {cfg.residual_tol}: must be > 0")
     if not (math.isfinite(cfg.q) and math.isfinite(cfg.r)) or cfg.q <= 0 or cfg.r <= 0:
         raise ConfigError(f"--q {cfg.q} --r {cfg.r}: LQR weights must be > 0")
+    sigmas = check_sigmas(cfg.noise_sigmas)  # bad sizes refused before any checkpoint loads
     torch.set_num_threads(cfg.torch_threads)
     out = cfg.out or default_out_dir(cfg.checkpoint)
     res = inspect(cfg.checkpoint, out, episodes=cfg.episodes, h_max=cfg.h_max, seed=cfg.seed,
                   deterministic=not cfg.stochastic, train_frac=cfg.train_frac, baselines=baselines,
                   residual_tol=cfg.residual_tol, control_episodes=cfg.control_episodes,
                   design=cfg.design, Q=cfg.q, R=cfg.r, device=cfg.device, progress=cfg.progress,
-                  allow_env_module=cfg.allow_env_module)
+                  allow_env_module=cfg.allow_env_module, robustness=cfg.robustness, against=cfg.against,
+                  noise_sigmas=sigmas)
     print(f"wrote {res.files['html']} and {res.files['summary']}")
     return 0
 

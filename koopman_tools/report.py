@@ -25,6 +25,7 @@ from koopman_tools.modes import RESIDUAL_TOL, latent_modes, linear_modes, match_
 from koopman_tools.prediction import evaluate_predictions, plot_errors
 from koopman_tools.predictors import BASELINES, DEFAULT_BASELINES, NEEDS_PYKOOPMAN, _pykoopman, learned_predictors
 from koopman_tools.report_templates import fmt, write_html
+from koopman_tools.robustness import SIGMAS, audit, check_pair, check_sigmas, compare, plot_robustness
 from koopman_tools.spectrum import plot_spectrum, spectrum
 from koopman_tools.trajectories import collect
 from koopman_tools.verdicts import control_verdicts, prediction_verdicts, stability_verdicts
@@ -81,22 +82,31 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
             deterministic: bool = True, train_frac: float = 0.7, baselines: Sequence[str] = DEFAULT_BASELINES,
             control_episodes: Optional[int] = None, design: Literal["action", "latent"] = "action",
             Q=None, R=None, device: str = "cpu", progress: bool = True, console=None,
-            residual_tol: float = RESIDUAL_TOL, allow_env_module=()) -> InspectResult:
+            residual_tol: float = RESIDUAL_TOL, allow_env_module=(), robustness: bool = False,
+            against: Optional[str] = None, noise_sigmas: Sequence[float] = SIGMAS) -> InspectResult:
     """Load -> roll out -> prediction errors (learned vs baselines, one predictor interface) ->
     spectrum and per-mode evidence (K and the affine DMDc) -> latent LQR -> verdicts -> report.
     A PPO checkpoint gets "no latent model" for the spectrum and LQR sections while the
     baselines still run. `baselines`: names of koopman_tools.predictors.BASELINES (default
     persistence and DMDc; the EDMDc ones import pykoopman). `control_episodes` defaults to
-    `episodes`."""
+    `episodes`. robustness=True adds the noise audit (koopman_tools.robustness: `episodes`
+    episodes per noise size in `noise_sigmas`, seeds from `seed`, CTE(h_max)); `against` (a second
+    checkpoint of the same env, e.g. its PPO counterpart; implies robustness) is audited with the
+    same seeds and noise draws and compared."""
     unknown = [b for b in baselines if b not in BASELINES]
     if unknown:
         raise ValueError(f"unknown baseline(s) {unknown}; choose from {', '.join(BASELINES)}")
+    robustness = robustness or against is not None
+    sigmas = check_sigmas(noise_sigmas) if robustness else ()
     console = console or Console(stderr=True)
     timer, files = _Timer(), {}
     f = lambda name: os.path.join(out_dir, name)  # noqa: E731
 
     with timer("load"):
         model = load(path, device, allow_env_module=allow_env_module)
+        other = None if against is None else load(against, device, allow_env_module=allow_env_module)
+    if other is not None:
+        check_pair(model, other)
     os.makedirs(out_dir, exist_ok=True)  # after the checkpoint passed: a refused one leaves nothing behind
     console.print(f"[bold]kippo inspect[/bold] {_esc_console(model.path)}: {_esc_console(model.name)}")
     summary: dict = {
@@ -109,7 +119,8 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
                        "config": model.config},
         "settings": {"episodes": episodes, "h_max": h_max, "seed": seed, "deterministic": deterministic,
                      "train_frac": train_frac, "baselines": list(baselines), "design": design,
-                     "control_episodes": episodes if control_episodes is None else control_episodes, "residual_tol": residual_tol},
+                     "control_episodes": episodes if control_episodes is None else control_episodes, "residual_tol": residual_tol,
+                     "robustness": robustness, "against": against, "noise_sigmas": list(sigmas)},
     }
 
     with timer("rollout"):
@@ -183,6 +194,10 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
             except NotStabilisableError as e:
                 summary["control_baseline"] = {"baseline": REFERENCE_CONTROL_BASELINE, "not_stabilisable": str(e)}
     verdicts += control_verdicts(summary["control"], summary.get("control_baseline"))
+    if robustness:
+        with timer("robustness"):
+            summary["robustness"] = _robustness(model, other, sigmas, episodes, seed, h_max, progress,
+                                                summary["rollout"]["returns"] if deterministic else None)
     summary["verdicts"] = [v.to_dict() for v in verdicts]
 
     with timer("plots"):
@@ -196,6 +211,9 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
             files["pca_png"] = plot_pca(traj, f("latent_pca.png"))
         if reps:
             files["control_png"] = plot_control(reps, model.normalize, f("control.png"))
+        if robustness:
+            files["robustness_png"] = plot_robustness(summary["robustness"]["agents"], f("robustness.png"),
+                                                      f"{model.env_id}: return and latent CTE under noise")
 
     summary["headline"] = _headline(summary, pred)
     with timer("report"):
@@ -209,6 +227,23 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
         json.dump(jsonable(summary), fh, indent=1)
     _print_headline(console, summary)
     return InspectResult(summary=summary, out_dir=out_dir, files=files, timings=dict(timer.t))
+
+
+def _robustness(model, other, sigmas, episodes: int, seed: int, h_max: int, progress: bool, rollout_returns) -> dict:
+    """The audit of the checkpoint (and of `other`, with the same seeds and noise, compared), and
+    how far the rollout above (one network call on a batch of episodes, which rounds differently)
+    is from the audit's sigma = 0 returns (eval's computation): float32 rounding alone."""
+    labels = [model.algo, other.algo if other is not None else None]
+    if labels[0] == labels[1]:
+        labels[1] += " (against)"
+    agents = [audit(model, sigmas, episodes, seed, h_max, label=labels[0], progress=progress)]
+    if other is not None:
+        agents.append(audit(other, sigmas, episodes, seed, h_max, label=labels[1], progress=progress))
+    clean = np.asarray(agents[0]["obs"][0]["returns"])
+    return {"sigmas": list(sigmas), "episodes": episodes, "seed": seed, "h_max": h_max, "agents": agents,
+            "comparison": compare(agents[0], agents[1], seed) if other is not None else None,
+            "rollout_minus_sigma0_abs_mean": None if rollout_returns is None else
+            float(np.mean(np.abs(np.asarray(rollout_returns) - clean)))}
 
 
 def _nearest(values: np.ndarray, v: complex) -> int:

@@ -250,6 +250,64 @@ def _control(s: dict, files: dict) -> list[str]:
     return parts
 
 
+def _interval(ci) -> Optional[str]:
+    return None if ci is None else f"[{fmt(ci[0])}, {fmt(ci[1])}]"
+
+
+def _robustness(s: dict, files: dict) -> list[str]:
+    """The noise audit: what was perturbed and how, return and CTE per agent, kind and sigma, and
+    the comparison of the two agents when there are two."""
+    rb = s.get("robustness")
+    if not rb:
+        return []
+    H, n = rb["h_max"], rb["episodes"]
+    parts = ["<h2 id=robustness>Robustness to observation and action noise</h2>",
+             f"<p>The deterministic policy (its mean action), {fmt(n)} episodes per noise size σ, episode i reset "
+             f"with seed {fmt(rb['seed'])} + i. <b>Observation noise</b>: the networks see x<sub>n</sub> + σ z, "
+             "z ~ N(0, I), with x<sub>n</sub> the observation after the frozen normalisation and its [−10, 10] "
+             "clip (normalised units: σ = 0.1 is a tenth of the training-time std), clipped to [−10, 10] again; "
+             "the env is untouched. <b>Action noise</b>: the env receives u + σ h z before its action clip, u the "
+             "policy's unclipped mean and h the action box's half-width per dimension (σ is a fraction of the "
+             "action range). Each episode has its own noise stream seeded with (seed, kind, episode), the same "
+             "draws at every σ and for every agent here (common random numbers). σ = 0 is kippo eval's "
+             f"computation. <b>CTE({fmt(H)})</b> (thesis Eq. 4.2) of the latent model on the windows of the "
+             "noise-free rollout, every episode, when φx encodes a noisy window start (noise of the same σ, "
+             "re-clipped) and the targets stay the clean x<sub>t+1..t+H</sub>: what noise on the encoder's "
+             "input does to the prediction (none for PPO). Intervals: 95 % bootstrap percentile intervals over "
+             "episodes. <b>Retained</b>: the mean over episodes of 1 + (R<sub>i</sub>(σ) − R<sub>i</sub>(0)) / "
+             "|mean R(0)|, each episode paired with its own noise-free run (the noise-free mean held fixed).</p>",
+             _img(files.get("robustness_png"), "robustness")]
+    rows = {}
+    for a in rb["agents"]:
+        for kind in ("obs", "action"):
+            for r in a[kind]:
+                rows[f"{a['label']} · {kind} · σ {fmt(r['sigma'])}"] = {
+                    "return mean": r["mean"], "95 % CI": _interval(r["ci"]), "std": r["std"],
+                    "mean length": float(np.mean(r["lengths"])), "retained": r["retained"],
+                    "retained 95 % CI": _interval(r["retained_ci"]), f"CTE({H})": r["cte"]}
+    parts.append("<div id=robustness-table></div>" + _table(rows, "agent · noise · σ"))
+    c = rb.get("comparison")
+    if c:
+        crow = {}
+        for kind in ("obs", "action"):
+            for r in c[kind]:
+                if r["sigma"] > 0:
+                    crow[f"{kind} · σ {fmt(r['sigma'])}"] = {
+                        f"retained {c['a']}": r["retained_a"], f"retained {c['b']}": r["retained_b"],
+                        "difference": r["difference"], "95 % CI": _interval(r["ci"]),
+                        "verdict": r["verdict"] or "no difference shown"}
+        parts.append(f"<p>{fmt(c['a'])} against {fmt(c['b'])}: the difference of the retained fractions, episode "
+                     "by episode (same reset seed, same noise draws); the verdict names the agent that degrades "
+                     "more gracefully where the interval excludes 0.</p>" + _table(crow, "noise · σ"))
+    d = rb.get("rollout_minus_sigma0_abs_mean")
+    if d is not None:
+        parts.append("<p class=meta>The rollout at the top batches its episodes into one network call, which rounds "
+                     "float32 differently from this audit's (eval's) per-episode arithmetic; the dynamics amplify "
+                     f"that ~1e-7 difference of the actions: the two noise-free returns differ by {fmt(d)} per "
+                     "episode on average, a floor for reading small-σ effects.</p>")
+    return parts
+
+
 def _timings(s: dict) -> list[str]:
     return ["<h2>Timings</h2>", _table({k: {"seconds": v} for k, v in s["timings_s"].items()}, "stage"),
             "<p class=meta>Every number is in summary.json; the rollout is in trajectories.npz.</p>"]
@@ -258,7 +316,7 @@ def _timings(s: dict) -> list[str]:
 def render_html(s: dict, files: dict) -> str:
     """The whole page for summary `s` (koopman_tools.report.inspect's), PNGs of `files` inlined."""
     parts = (_overview(s) + _spectrum(s, files) + _dmdc_modes(s) + _prediction(s, files) + _control(s, files)
-             + _timings(s))
+             + _robustness(s, files) + _timings(s))
     return PAGE.format(css=CSS, body="".join(parts))
 
 

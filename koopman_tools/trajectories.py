@@ -94,13 +94,16 @@ def _mujoco_data(env):
 _COLS = ("obs_raw", "next_obs_raw", "actions", "policy_actions", "rewards", "terminated", "truncated", "qpos", "qvel")
 
 
-def run_lockstep(model: LoadedModel, act: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int = 0,
-                 max_steps: Optional[int] = None, record_state: bool = False, progress: bool = False) -> list[dict]:
+def run_lockstep(model: LoadedModel, act: Callable[..., np.ndarray], episodes: int, seed: int = 0,
+                 max_steps: Optional[int] = None, record_state: bool = False, progress: bool = False,
+                 indexed: bool = False) -> list[dict]:
     """Run `episodes` episodes side by side, one env each (episode i resets with seed + i), so the
     policy or controller is called once per step on all running episodes: act(raw_obs [n, d]) ->
     actions [n, A] (clipped to the action box here before the env sees them). An episode that ends
     stops while the others go on; `max_steps` caps an episode (it is then marked truncated).
-    Returns one dict of per-step lists per episode (keys: _COLS; qpos/qvel when record_state and
+    indexed=True calls act(raw_obs [n, d], episodes [n]) with each row's episode index, for a
+    caller that keeps per-episode state (a noise stream of its own, so an episode's draws do not
+    depend on when the others end). Returns one dict of per-step lists per episode (keys: _COLS; qpos/qvel when record_state and
     the env is MuJoCo)."""
     if episodes < 1:
         raise ValueError(f"episodes={episodes}: run at least one episode")
@@ -113,7 +116,9 @@ def run_lockstep(model: LoadedModel, act: Callable[[np.ndarray], np.ndarray], ep
     with Progress(disable=not progress, transient=True) as bar:
         task = bar.add_task(f"rollout {model.env_id}", total=episodes)
         while active:
-            a_pol = np.asarray(act(np.stack([obs[i] for i in active])), dtype=np.float32).reshape(len(active), -1)
+            batch = np.stack([obs[i] for i in active])
+            a_pol = np.asarray(act(batch, list(active)) if indexed else act(batch), dtype=np.float32)
+            a_pol = a_pol.reshape(len(active), -1)
             a = model.clip_action(a_pol)
             still = []
             for j, i in enumerate(active):
@@ -150,6 +155,13 @@ def collect(model: LoadedModel, episodes: int = 10, seed: int = 0, deterministic
     gen = None if deterministic else torch.Generator().manual_seed(seed)
     recs = run_lockstep(model, lambda o: model.act(o, gen), episodes, seed, max_steps, record_state=True,
                         progress=progress)
+    return to_trajectories(model, recs, seed, deterministic)
+
+
+def to_trajectories(model: LoadedModel, recs: list[dict], seed: int = 0, deterministic: bool = True) -> Trajectories:
+    """run_lockstep's per-episode records -> one Trajectories (normalised with the frozen
+    statistics, latents for KIPPO), for any act that ran them (collect's policy, a noisy one)."""
+    episodes = len(recs)
     cat = lambda k, dtype=None: np.concatenate([np.asarray(r[k], dtype=dtype) for r in recs])  # noqa: E731
     obs_raw, next_raw = cat("obs_raw", np.float64), cat("next_obs_raw", np.float64)
     term, trunc = cat("terminated", bool), cat("truncated", bool)

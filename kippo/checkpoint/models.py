@@ -30,16 +30,20 @@ def make_env(ckpt: dict, path: str = "checkpoint", render_mode: Optional[str] = 
 
 # ---- building networks from a checkpoint (what koopman_tools uses) --------------------------
 
-def build_models(ckpt: dict, device: str = "cpu"):
-    """(ActorCritic, KoopmanModel | None) for one trial (S = 1), weights loaded, in eval mode."""
+def build_models(ckpt: dict, device: str = "cpu", trials: int = 1):
+    """(ActorCritic, KoopmanModel | None) for one trial (S = 1), weights loaded, in eval mode.
+    trials = n repeats that trial n times along S: n inputs [n, 1, d] then run in one batched call
+    that equals n separate S = 1 calls bit for bit (the networks compute each slice of S the same
+    whatever S is), e.g. n evaluation episodes stepped side by side."""
     spec, env = ckpt["spec"], ckpt["env"]
-    ac = ActorCritic(1, spec["policy_input_dim"], env["act_dim"])
-    ac.load_state_dict({k: v.unsqueeze(0) for k, v in ckpt["model"]["actor_critic"].items()})
+    rep = lambda sd: {k: v.unsqueeze(0).expand(trials, *v.shape) for k, v in sd.items()}  # noqa: E731
+    ac = ActorCritic(trials, spec["policy_input_dim"], env["act_dim"])
+    ac.load_state_dict(rep(ckpt["model"]["actor_critic"]))
     km = None
     if ckpt["model"].get("koopman") is not None:
-        km = KoopmanModel(1, env["obs_dim"], env["act_dim"], spec["latent_dim"], spec["latent_action_dim"],
+        km = KoopmanModel(trials, env["obs_dim"], env["act_dim"], spec["latent_dim"], spec["latent_action_dim"],
                           spec["hidden_layers"], spec["hidden_size"])
-        km.load_state_dict({k: v.unsqueeze(0) for k, v in ckpt["model"]["koopman"].items()})
+        km.load_state_dict(rep(ckpt["model"]["koopman"]))
         km.to(device).eval()
     return ac.to(device).eval(), km
 
