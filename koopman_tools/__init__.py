@@ -1,6 +1,7 @@
 """koopman_tools: audit the latent dynamics of kippo checkpoints (spectrum and per-mode evidence,
-multi-step prediction against affine DMDc/EDMDc baselines, latent LQR) with functions a notebook,
-the CLI (`kippo inspect`) and the viewer share. Imports flow viz -> koopman_tools -> kippo.
+multi-step prediction against affine DMDc/EDMDc baselines, latent LQR, robustness to observation and
+action noise in koopman_tools.robustness) with functions a notebook, the CLI (`kippo inspect`) and the
+viewer share. Imports flow viz -> koopman_tools -> kippo.
 pykoopman is imported only when an observable-based EDMDc predictor is fitted."""
 
 from koopman_tools.control import (BaselineLQRController, LatentLQRController, NotStabilisableError, controllability, lqr,

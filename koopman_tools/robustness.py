@@ -55,6 +55,7 @@ import torch
 
 from kippo import checkpoint as ckpt_mod
 from kippo.algo.metrics import cte, step_errors
+from kippo.config import check_seed
 from kippo.envs import OBS_CLIP
 from kippo.errors import ConfigError
 from kippo.experiments.stats import mean as stats_mean
@@ -121,7 +122,7 @@ class EpisodePolicy:
     copies of the checkpoint's trial (kippo.checkpoint.build_models(trials=n)), episode i its
     slice i, so one call per step computes what n calls of kippo.evaluate.Policy compute, bit for
     bit (a batch along N instead rounds differently, and the dynamics amplify a 1e-7 change of an
-    action into hundreds of return). x_norm [n, d] normalised observations -> actions [n, A]."""
+    action into tens to hundreds of return). x_norm [n, d] normalised observations -> actions [n, A]."""
 
     def __init__(self, model: LoadedModel, n: int):
         self.n = n
@@ -231,6 +232,7 @@ def audit(checkpoint: Union[str, LoadedModel], sigmas: Sequence[float] = SIGMAS,
         raise ConfigError(f"--episodes {episodes}: audit at least one episode")
     if h_max < 1:
         raise ConfigError(f"--h-max {h_max}: must be a positive integer")
+    check_seed(seed)
     sigmas = check_sigmas(sigmas)
     model = checkpoint if isinstance(checkpoint, LoadedModel) else load(checkpoint, allow_env_module=allow_env_module)
     t0 = time.perf_counter()

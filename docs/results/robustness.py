@@ -9,8 +9,9 @@ episode by episode (same reset seeds, same noise draws). Writes
                                    `robustness: begin/end` markers (the reading above them is
                                    written by hand and kept)
 
-Seed 12345 is the zoo index's evaluation seed, so each sigma = 0 row is `kippo zoo`'s eval
-return; the script checks that. Run (about 5-15 minutes on 2 cores):
+Seed 12345 is the zoo index's evaluation seed; the script checks that each sigma = 0 row is
+`kippo eval`'s return on this machine, and counts the episodes in which the index's (computed
+where the agents were exported) agree. Run (about 5-15 minutes on 2 cores):
 
     nice -n 5 uv run python docs/results/robustness.py
 """
@@ -28,6 +29,7 @@ import numpy as np
 import torch
 
 from kippo.bench import write_section
+from kippo.evaluate import evaluate
 from kippo.run.atomic import write_text
 from kippo.zoo import index
 from koopman_tools.report import jsonable
@@ -96,18 +98,30 @@ def sentences(results: dict, sigmas=(0.1, 0.3)) -> str:
     return "\n".join(out)
 
 
-def zoo_check(results: dict) -> list[str]:
-    """Where a sigma = 0 row differs from the zoo index's eval returns (same seed, 3 decimals)."""
-    bad = []
+def eval_check(results: dict) -> str:
+    """A sentence on whether every sigma = 0 row is `kippo eval` on this machine (exactly: same seeds),
+    and how many of its episodes the zoo index's eval returns (written where the agents were
+    exported) reproduce: where they do not, float rounding alone has moved a chaotic episode, the
+    floor against which small-sigma differences are read."""
+    bad, agree, total, moved = [], 0, 0, []
     for env, r in results.items():
         for a in r["audits"]:
-            entry = next(x for x in index() if x["env"] == env and x["algo"] == a["algo"])
-            ev = entry["eval"]
-            if ev["seed"] != a["seed"] or ev["episodes"] != a["episodes"]:
-                bad.append(f"{env}/{a['algo']}: the index evaluated other seeds")
-            elif not np.allclose(np.round(a["obs"][0]["returns"], 3), ev["returns"], atol=1.5e-3, rtol=0):
-                bad.append(f"{env}/{a['algo']}: sigma 0 {np.round(a['obs'][0]['returns'], 3)} vs index {ev['returns']}")
-    return bad
+            mine = np.asarray(a["obs"][0]["returns"])
+            if not np.array_equal(mine, evaluate(f"zoo:{env}/{a['algo']}", episodes=a["episodes"], seed=a["seed"])):
+                bad.append(f"{env}/{a['algo']}")
+            ev = next(x for x in index() if x["env"] == env and x["algo"] == a["algo"])["eval"]
+            if ev["seed"] == a["seed"] and ev["episodes"] == a["episodes"]:
+                d = np.abs(np.round(mine, 3) - np.asarray(ev["returns"]))
+                agree, total = agree + int((d < 1.5e-3).sum()), total + len(d)
+                moved += d[d >= 1.5e-3].tolist()
+    first = (f"Every σ = 0 row is `kippo eval`'s returns on this machine, exactly ({sum(len(r['audits']) for r in results.values())} "
+             "agents checked)." if not bad else f"σ = 0 differs from `kippo eval` for {', '.join(bad)}: a bug.")
+    if not total:
+        return first
+    return first + (f" The zoo index's eval returns (`kippo zoo`, same seeds, computed where the agents were exported) "
+                    f"agree in {agree} of {total} episodes; in the others float rounding alone moved the return by "
+                    f"{np.median(moved):.0f} (median; up to {np.max(moved):.0f}): differences of that size at small σ "
+                    "are no effect of the noise." if moved else " The zoo index's eval returns agree in every episode.")
 
 
 def _boxes(results: dict) -> str:
@@ -122,9 +136,7 @@ def _boxes(results: dict) -> str:
 def section(results: dict, wall: float, per_agent: dict) -> str:
     a0 = next(iter(results.values()))["audits"][0]
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE).stdout.strip()
-    bad = zoo_check(results)
-    check = ("Every σ = 0 row equals the zoo index's eval returns (`kippo zoo`, same seeds)." if not bad else
-             "σ = 0 differs from the zoo index's eval returns: " + "; ".join(bad))
+    check = eval_check(results)
     slowest = max(per_agent, key=per_agent.get)
     return "\n\n".join([
         f"Command: `{COMMAND}` (commit {commit}, {platform.processor() or platform.machine()}, "
