@@ -25,7 +25,10 @@ two calls give identical numbers and an episode's draws do not depend on when th
 The draws z are the same for every sigma and for every agent on the same env (common random
 numbers: a pair's comparison is not blurred by different noise). One network call per step
 serves all running episodes and computes what kippo.evaluate.Policy computes for each, bit for bit
-(EpisodePolicy), so the sigma = 0 row is `kippo eval`'s returns.
+(EpisodePolicy), so the sigma = 0 row is `kippo eval`'s returns. Each episode has a fresh env
+(kippo eval resets one env again and again, which for an env that does not reset cleanly, e.g.
+BipedalWalker-v3, makes an episode depend on those before it: there sigma = 0 equals
+`kippo eval` of each episode alone).
 
 The latent model's CTE(h_max) under observation noise (thesis Eq. 4.2, kippo.algo.metrics) is
 scored on the windows of the noise-free rollout: each window's start x_t gets the same kind of

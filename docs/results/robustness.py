@@ -10,8 +10,8 @@ episode by episode (same reset seeds, same noise draws). Writes
                                    written by hand and kept)
 
 Seed 12345 is the zoo index's evaluation seed; the script checks that each sigma = 0 row is
-`kippo eval`'s return on this machine, and counts the episodes in which the index's (computed
-where the agents were exported) agree. Run (about 5-15 minutes on 2 cores):
+`kippo eval`'s return on this machine (episode by episode) and counts the episodes in which the
+index's (computed where the agents were exported) agree. Run (about 5-15 minutes on 2 cores):
 
     nice -n 5 uv run python docs/results/robustness.py
 """
@@ -99,29 +99,43 @@ def sentences(results: dict, sigmas=(0.1, 0.3)) -> str:
 
 
 def eval_check(results: dict) -> str:
-    """A sentence on whether every sigma = 0 row is `kippo eval` on this machine (exactly: same seeds),
-    and how many of its episodes the zoo index's eval returns (written where the agents were
-    exported) reproduce: where they do not, float rounding alone has moved a chaotic episode, the
-    floor against which small-sigma differences are read."""
-    bad, agree, total, moved = [], 0, 0, []
+    """Sentences on whether every sigma = 0 row is `kippo eval` on this machine: exactly, episode by
+    episode (`kippo eval` of episode i alone, a fresh env), and for the agents where `kippo eval`'s
+    own N-episode run (one env reset N times) differs, say so: that env's reset is not clean. Then
+    how many episodes the zoo index's eval returns (computed where the agents were exported)
+    reproduce: where they do not, float rounding alone has moved a chaotic episode, the floor
+    against which small-sigma differences are read."""
+    alone_bad, reused_bad, agree, total, moved = [], [], 0, 0, []
     for env, r in results.items():
         for a in r["audits"]:
+            name, n, seed = f"zoo:{env}/{a['algo']}", a["episodes"], a["seed"]
             mine = np.asarray(a["obs"][0]["returns"])
-            if not np.array_equal(mine, evaluate(f"zoo:{env}/{a['algo']}", episodes=a["episodes"], seed=a["seed"])):
-                bad.append(f"{env}/{a['algo']}")
+            alone = np.array([evaluate(name, episodes=1, seed=seed + i)[0] for i in range(n)])
+            if not np.array_equal(mine, alone):
+                alone_bad.append(f"{env}/{a['algo']}")
+            reused = evaluate(name, episodes=n, seed=seed)
+            if not np.array_equal(alone, reused):
+                reused_bad.append(f"{env}/{a['algo']} (first at episode index {int(np.argmax(alone != reused))}, 0-based)")
             ev = next(x for x in index() if x["env"] == env and x["algo"] == a["algo"])["eval"]
-            if ev["seed"] == a["seed"] and ev["episodes"] == a["episodes"]:
-                d = np.abs(np.round(mine, 3) - np.asarray(ev["returns"]))
+            if ev["seed"] == seed and ev["episodes"] == n:
+                d = np.abs(np.round(reused, 3) - np.asarray(ev["returns"]))
                 agree, total = agree + int((d < 1.5e-3).sum()), total + len(d)
                 moved += d[d >= 1.5e-3].tolist()
-    first = (f"Every σ = 0 row is `kippo eval`'s returns on this machine, exactly ({sum(len(r['audits']) for r in results.values())} "
-             "agents checked)." if not bad else f"σ = 0 differs from `kippo eval` for {', '.join(bad)}: a bug.")
-    if not total:
-        return first
-    return first + (f" The zoo index's eval returns (`kippo zoo`, same seeds, computed where the agents were exported) "
-                    f"agree in {agree} of {total} episodes; in the others float rounding alone moved the return by "
-                    f"{np.median(moved):.0f} (median; up to {np.max(moved):.0f}): differences of that size at small σ "
-                    "are no effect of the noise." if moved else " The zoo index's eval returns agree in every episode.")
+    n_agents = sum(len(r["audits"]) for r in results.values())
+    out = [f"Every σ = 0 row is `kippo eval`'s returns on this machine, exactly, episode by episode (`kippo eval` "
+           f"of episode i alone; {n_agents} agents checked)." if not alone_bad else
+           f"σ = 0 differs from `kippo eval` of each episode alone for {', '.join(alone_bad)}: a bug."]
+    if reused_bad:
+        out.append(f"`kippo eval`'s own {n}-episode run, one env reset {n} times, differs from its episodes run alone "
+                   f"for {', '.join(reused_bad)}: that env does not reset cleanly, so there an eval episode depends on "
+                   "the episodes before it, not on its seed alone; the audit gives every episode a fresh env.")
+    if total:
+        out.append(f"The zoo index's eval returns (`kippo zoo`, same seeds, computed where the agents were exported) "
+                   f"agree with `kippo eval` here in {agree} of {total} episodes"
+                   + (f"; in the others float rounding alone moved the return by {np.median(moved):.0f} (median; up "
+                      f"to {np.max(moved):.0f}): differences of that size at small σ are no effect of the noise."
+                      if moved else "."))
+    return " ".join(out)
 
 
 def _boxes(results: dict) -> str:
