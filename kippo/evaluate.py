@@ -63,22 +63,25 @@ class Policy:
 
 def evaluate(checkpoint: str, episodes: int = 10, seed: int = 12345, stochastic: bool = False,
              device: str = "cpu", ckpt: Optional[dict] = None, allow_env_module=()) -> np.ndarray:
-    """Raw episodic returns of `episodes` episodes (episode i reset with seed + i)."""
+    """Raw episodic returns of `episodes` episodes (episode i: a fresh env reset with seed + i)."""
     if episodes < 1:
         raise ConfigError(f"--episodes {episodes}: evaluate at least one episode")
     check_seed(seed)
     check_device(device)
     ckpt = ckpt if ckpt is not None else ckpt_mod.load(checkpoint, allow_env_module=allow_env_module)
     policy = Policy(ckpt, device, stochastic, seed)
-    env = ckpt_mod.make_env(ckpt, checkpoint)
     returns = []
     for i in range(episodes):
+        # a fresh env per episode: a reused Box2D world keeps state that reset(seed) does not clear
+        # (its contact and broad-phase caches), so BipedalWalker's third episode of one env differs
+        # from the same seed's episode alone; this way episode i depends on seed + i only
+        env = ckpt_mod.make_env(ckpt, checkpoint)
         obs, _ = env.reset(seed=seed + i)
         total, done = 0.0, False
         while not done:
             obs, r, term, trunc, _ = env.step(policy.clip(policy(obs)))
             total += float(r)
             done = term or trunc
+        env.close()
         returns.append(total)
-    env.close()
     return np.asarray(returns)

@@ -221,3 +221,11 @@ def test_the_policy_benchmark_measures_every_policy_and_writes_its_section(tmp_p
     for r in rows:
         cells = [c.strip() for c in r.strip("|").split("|")]
         assert float(cells[4].split()[0].replace(",", "")) > 0 and cells[7].endswith("x")
+
+
+def test_kippo_evals_episode_depends_on_its_seed_only():
+    """A reused BipedalWalker env plays its third episode differently from the same seed alone
+    (Box2D keeps caches across reset); kippo eval gives each episode a fresh env."""
+    together = evaluate("zoo:BipedalWalker-v3/ppo", episodes=3, seed=12345)
+    alone = evaluate("zoo:BipedalWalker-v3/ppo", episodes=1, seed=12347)
+    assert together[2] == alone[0]
