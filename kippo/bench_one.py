@@ -20,9 +20,9 @@ import numpy as np  # noqa: E402
 
 from kippo.config import TrainConfig  # noqa: E402
 
-try:  # this layout (kippo/training/)
+try:  # this layout (kippo/training/, kippo/run/procs.py)
+    from kippo.run.procs import split
     from kippo.training import n_workers, train
-    from kippo.workers import split
 except ImportError:  # an older checkout (flat kippo/: kippo.trainer)
     from kippo.trainer import train
     try:
