@@ -9,7 +9,6 @@ import math
 import os
 from typing import Optional
 
-import pandas as pd
 
 from kippo.algo.terms import TERMS
 from kippo.run.atomic import atomic_open
@@ -139,4 +138,5 @@ def _truncate_csv(path: str, keep) -> None:
 
 def read_metrics(run_dir: str):
     """metrics.csv as a pandas DataFrame."""
+    import pandas as pd  # lazy: readers only; the trainer's processes (one per core) would each carry pandas' ~60 MB
     return pd.read_csv(os.path.join(run_dir, "metrics.csv"))
