@@ -42,6 +42,7 @@ def capped(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["zoo:Hopper-v4/kippo", LANDER_PPO])
 def test_sigma_zero_is_kippo_eval_bit_for_bit(name):
     """Hopper is chaotic (a 1e-7 change of one action moves a return by tens): only the same
@@ -52,6 +53,7 @@ def test_sigma_zero_is_kippo_eval_bit_for_bit(name):
     assert a["obs"][0]["mean"] == pytest.approx(want.mean()) and a["obs"][0]["retained"] == 1.0
 
 
+@pytest.mark.slow
 def test_the_audit_is_reproducible_and_its_seed_matters():
     kw = dict(sigmas=(0.0, 0.3), episodes=2, h_max=5, max_steps=40)
     a, b = rb.audit(LANDER, seed=3, **kw), rb.audit(LANDER, seed=3, **kw)
@@ -97,6 +99,7 @@ def test_perturbed_observations_stay_in_the_clip_range():
     assert rb.perturb_observation(x, 0.0, np.ones(3)) is x
 
 
+@pytest.mark.slow
 def test_cte_is_none_for_ppo_and_grows_with_encoder_noise_for_kippo():
     kw = dict(sigmas=(0.0, 1.0), episodes=2, seed=0, h_max=5, max_steps=60)
     ppo, kip = rb.audit(LANDER_PPO, **kw), rb.audit(LANDER, **kw)
