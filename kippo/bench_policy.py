@@ -61,10 +61,11 @@ def _rate(fn, batch: int, seconds: float) -> float:
     return n * batch / (time.perf_counter() - t0)
 
 
-def _observations(name: str, n: int = 1000) -> np.ndarray:
+def rollout_observations(name: str, n: int = 1000, seed: int = 7) -> np.ndarray:
+    """n raw observations the agent itself visits (resets included), as the env returns them."""
     policy = load_policy(name)
     env = gym.make(policy.env_id)
-    obs, _ = env.reset(seed=7)
+    obs, _ = env.reset(seed=seed)
     out = []
     for _ in range(n):
         out.append(obs)
@@ -85,7 +86,7 @@ def measure(name: str, seconds: float, repeats: int) -> dict:
         so = ort.SessionOptions()
         so.intra_op_num_threads = so.inter_op_num_threads = 1
         sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
-    obs = _observations(name)
+    obs = rollout_observations(name)
     obs32 = obs.astype(np.float32)
     numpy_policy = load_policy(name)
     torch_policy = Policy(ckpt_mod.load(name))

@@ -32,19 +32,7 @@ def _session(path: str) -> ort.InferenceSession:
     return ort.InferenceSession(path, providers=["CPUExecutionProvider"])
 
 
-def _rollout_observations(name: str, n: int = 1000, seed: int = 7) -> np.ndarray:
-    """n raw observations the agent itself visits (resets included), as the env returns them."""
-    policy = kippo.load_policy(name)
-    env = gym.make(policy.env_id)
-    obs, _ = env.reset(seed=seed)
-    out = []
-    for _ in range(n):
-        out.append(obs)
-        obs, _, term, trunc, _ = env.step(policy.predict(obs)[0])
-        if term or trunc:
-            obs, _ = env.reset()
-    env.close()
-    return np.asarray(out)
+_rollout_observations = bench_policy.rollout_observations  # the benchmark's: the agent's own rollout
 
 
 @pytest.mark.parametrize("name", AGENTS)
