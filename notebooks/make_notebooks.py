@@ -620,6 +620,15 @@ st = compare_methods(per_seed["KIPPO"], per_seed["PPO"], seed=0)
 ci = lambda k: f"[{st[k + '_ci'][0]:.2f}, {st[k + '_ci'][1]:.2f}]"
 print(f"IQM: KIPPO {st['iqm_a']:.2f} {ci('iqm_a')}, PPO {st['iqm_b']:.2f} {ci('iqm_b')}")
 print(f"P(KIPPO > PPO) = {st['p_a_gt_b']:.3f} {ci('p_a_gt_b')} over {st['n_runs_a']} + {st['n_runs_b']} seeds")"""),
+    ("md", """The performance profile (rliable's Fig. 5) shows the whole distribution of the seeds' final
+returns: the fraction of seeds above each threshold τ, with a stratified-bootstrap 95 % band. One
+curve above the other at every τ, with bands apart, is a win that no single summary can hide;
+`docs/results/profiles.png` draws the same figure for the six environments at 1M steps."""),
+    ("code", """from kippo.experiments.plots import performance_profiles
+
+profile_png = os.path.join(COMPARE_OUT, "profiles.png")
+performance_profiles([(ENV, per_seed)], profile_png)
+display(Image(profile_png))"""),
     ("md", """## Ablate the representation's losses
 
 `ablate` trains the baseline and the three loss subsets of Table 4.7. A loss is switched off by

@@ -151,9 +151,9 @@ def test_compare_and_ablate_notebook_runs(tmp_path):
     st = compare_methods(*(runs.loc[runs.algo == a, "final_ewma"].to_numpy() for a in ("kippo", "ppo")), seed=0)
     assert float(m.group(1)) == round(st["p_a_gt_b"], 3)
     assert np.allclose([float(m.group(2)), float(m.group(3))], np.round(st["p_a_gt_b_ci"], 2))
-    for f in ("compare.csv", "compare.md", "compare_runs.csv", "curves.png"):
+    for f in ("compare.csv", "compare.md", "compare_runs.csv", "curves.png", "profiles.png"):
         assert (cmp_out / f).exists(), f
     abl = pd.read_csv(abl_out / "ablate.csv")
     assert list(abl["setting"]) == ["baseline", "L_rec", "L_rec + L_pred-ls", "L_rec + L_pred-ls + L_pred-ss"]
     assert list(pd.read_csv(cmp_out / "compare.csv")["method"]) == ["PPO", "KIPPO"]
-    assert images(nb) == 3  # curves, per-seed dots, ablation bars
+    assert images(nb) == 4  # curves, per-seed dots, performance profile, ablation bars

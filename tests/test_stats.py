@@ -254,6 +254,26 @@ def test_compare_methods_row():
         assert lo <= r[k] <= hi, k
 
 
+def test_performance_profile_figure_draws_the_profiles_it_returns(tmp_path):
+    """The figure's curves are stats.performance_profile on taus spanning the pooled scores; a
+    method whose every run beats the other's ends up with a profile that is never below it."""
+    from kippo.experiments.plots import performance_profiles
+
+    a, b = np.array([1.0, 2.0, 3.0, 4.0]), np.array([3.5, 4.5, 5.0, 6.0])
+    path = tmp_path / "profiles.png"
+    out = performance_profiles([("one task", {"A": a, "B": b}), ("two tasks", {"A": X, "B": Y})], str(path),
+                               n_taus=11)
+    assert path.stat().st_size > 5000
+    taus = out["one task"]["taus"]
+    assert taus[0] < 1.0 and taus[-1] > 6.0 and len(taus) == 11
+    prof_a, ci_a = out["one task"]["A"]
+    np.testing.assert_array_equal(prof_a, st.performance_profile(a, taus))
+    assert prof_a[0] == 1.0 and prof_a[-1] == 0.0
+    assert np.all(out["one task"]["B"][0] >= prof_a)
+    assert np.all(ci_a[0] <= prof_a + 1e-12) and np.all(prof_a <= ci_a[1] + 1e-12)
+    np.testing.assert_array_equal(out["two tasks"]["A"][0], st.performance_profile(X, out["two tasks"]["taus"]))
+
+
 # ---- errors ------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("call, match", [

@@ -2,7 +2,7 @@
 and published_results.csv, into docs/results/README.md and the top-level README.md (between the
 `summary: begin/end` markers), and the statistics over every seed we have (seeds 1-4 of
 compare_runs.csv plus the fresh seeds of fresh_seeds/compare_runs.csv, where they landed) into
-docs/results/README.md (`stats: begin/end`). Run after an environment's runs land:
+docs/results/README.md (`stats: begin/end`), and their performance profiles into profiles.png. Run after an environment's runs land:
 
     uv run python docs/results/make_summary.py
 """
@@ -151,6 +151,35 @@ def stats_table() -> str:
     return "\n".join(rows)
 
 
+def profiles_figure(path: str = os.path.join(HERE, "profiles.png")) -> str:
+    """rliable's performance profiles of the final EWMA: one panel per environment (every seed each
+    method has), and the six together (the seeds all share, min-max normalised per env as the stats
+    table's last row), into profiles.png."""
+    from kippo.experiments.plots import performance_profiles
+    from kippo.experiments.stats import normalise, pooled_minmax
+
+    panels, shared, common = [], {}, None
+    for env in ENVS:
+        per = all_seeds(env)
+        if len(per.get("ppo", {})) < 2 or len(per.get("kippo", {})) < 2:
+            continue
+        runs = {a: {s: float(r["final_ewma"]) for s, r in per[a].items()} for a in ("ppo", "kippo")}
+        panels.append((env, {"PPO": np.array(list(runs["ppo"].values())),
+                             "KIPPO": np.array(list(runs["kippo"].values()))}))
+        shared[env] = runs
+        both = set(runs["ppo"]) & set(runs["kippo"])
+        common = both if common is None else common & both
+    if len(shared) == len(ENVS) and common and len(common) >= 2:
+        cs = sorted(common)
+        p = np.array([[shared[e]["ppo"][s] for e in ENVS] for s in cs])  # [runs, envs]
+        k = np.array([[shared[e]["kippo"][s] for e in ENVS] for s in cs])
+        low, high = pooled_minmax(p, k)
+        panels.append((f"all six, min-max normalised (seeds {seeds_text(cs)})",
+                       {"PPO": normalise(p, low, high), "KIPPO": normalise(k, low, high)}))
+    performance_profiles(panels, path)
+    return path
+
+
 def ewma_table() -> str:
     """Which EWMA reading can the thesis' numbers be matched with? Per method, on the seeds whose
     episodes.csv gave both readings (`final_ewma` ours, `final_ewma_eq41` thesis Eq. 4.1 as printed):
@@ -194,3 +223,4 @@ if __name__ == "__main__":
     ewma = ewma_table()
     write_section(os.path.join(HERE, "README.md"), "ewma", ewma)
     print(ewma)
+    print("wrote", profiles_figure())

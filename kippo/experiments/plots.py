@@ -1,4 +1,4 @@
-"""Figures: training curves (Figure 4.2), hyperparameter importance (Figure 4.3), box plots
+"""Figures: training curves (Figure 4.2), performance profiles (rliable), hyperparameter importance (Figure 4.3), box plots
 (Figures 4.4-4.10) and contour plots (Figures 4.11-4.23), with the colour scale of Table 4.9:
 
     standardised mean of final returns: blue > 0 (better than the baseline), white ~ 0, red < 0
@@ -88,6 +88,48 @@ def training_curves(curves: dict, path: str, title: str = "") -> str:
         fig.suptitle(title)
     fig.savefig(path, dpi=120)
     return path
+
+
+def performance_profiles(panels: list, path: str, n_taus: int = 101, seed: int = 0) -> dict:
+    """rliable's performance profiles (run-score distributions, Agarwal et al. 2021, Fig. 5): one
+    panel per (title, {method: scores}), scores [runs] or [runs, tasks] (normalise several tasks
+    first). Each curve is the fraction of runs with a final score > tau (step-free: read it as "a
+    random seed of this method beats tau with this probability"); the band is its stratified-bootstrap
+    95 % interval. Where two curves' bands separate, one method stochastically dominates; a mean
+    alone hides that. Taus span the pooled scores of the panel's methods.
+
+    Returns {title: {"taus": [k], method: (profile [k], interval [2, k])}} and writes the PNG."""
+    from kippo.experiments.stats import performance_profile
+
+    n = len(panels)
+    cols = min(n, 4)
+    rows = (n + cols - 1) // cols
+    fig = Figure(figsize=(3.6 * cols, 3.0 * rows), layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
+    out: dict = {}
+    for ax, (title, methods) in zip(axes, panels):
+        pooled = np.concatenate([np.ravel(np.asarray(v, dtype=float)) for v in methods.values()])
+        lo, hi = float(pooled.min()), float(pooled.max())
+        pad = 0.05 * (hi - lo or 1.0)
+        taus = np.linspace(lo - pad, hi + pad, n_taus)
+        out[title] = {"taus": taus}
+        for i, (name, scores) in enumerate(methods.items()):
+            prof, ci = performance_profile(scores, taus, ci=True, seed=seed)
+            out[title][name] = (prof, ci)
+            shape = np.shape(scores)
+            runs = f"{shape[0]} runs" + (f" x {shape[1]} tasks" if len(shape) == 2 else "")
+            ax.plot(taus, prof, color=f"C{i}", lw=1.6, label=f"{name} ({runs})")
+            ax.fill_between(taus, ci[0], ci[1], color=f"C{i}", alpha=0.2, lw=0)
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("final score τ")
+        ax.set_ylabel("fraction of runs > τ")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower left", fontsize=7)
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    fig.savefig(path, dpi=120)
+    return out
 
 
 def importance_bars(importance, path: str) -> str:
