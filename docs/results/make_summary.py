@@ -2,7 +2,8 @@
 and published_results.csv, into docs/results/README.md and the top-level README.md (between the
 `summary: begin/end` markers), and the statistics over every seed we have (seeds 1-4 of
 compare_runs.csv plus the fresh seeds of fresh_seeds/compare_runs.csv, where they landed) into
-docs/results/README.md (`stats: begin/end`), and their performance profiles into profiles.png. Run after an environment's runs land:
+docs/results/README.md (`stats: begin/end`), and their performance profiles into profiles.png.
+Run after an environment's runs land:
 
     uv run python docs/results/make_summary.py
 """
