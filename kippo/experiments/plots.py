@@ -1,5 +1,6 @@
 """Figures: training curves (Figure 4.2), performance profiles (rliable), hyperparameter importance
-(Figure 4.3), box plots (Figures 4.4-4.10) and contour plots (Figures 4.11-4.23), with the colour scale of Table 4.9:
+(Figure 4.3), box plots (Figures 4.4-4.10) and contour plots (Figures 4.11-4.23), with the colour
+scale of Table 4.9:
 
     standardised mean of final returns: blue > 0 (better than the baseline), white ~ 0, red < 0
     standardised std of final returns:  green < 1 (less variable), white ~ 1, purple > 1
