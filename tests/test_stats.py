@@ -274,6 +274,25 @@ def test_performance_profile_figure_draws_the_profiles_it_returns(tmp_path):
     np.testing.assert_array_equal(out["two tasks"]["A"][0], st.performance_profile(X, out["two tasks"]["taus"]))
 
 
+def test_selection_effect_picks_the_best_mean_and_measures_it_on_the_fresh_seeds():
+    picked = {"L16": [1.0, 2.0, 3.0], "L48": [4.0, 6.0, 8.0], "H1": [5.0, 5.0, 5.5]}
+    fresh = [3.0, 5.0, 4.0, 4.0]
+    r = st.selection_effect(picked, fresh, reps=4000, seed=1)
+    assert r["best"] == "L48" and r["n_settings"] == 3
+    assert r["picked_mean"] == 6.0 and r["fresh_mean"] == 4.0 and r["overstatement"] == 2.0
+    assert list(r["rank_of_mean"]) == ["L48", "H1", "L16"]
+    lo, hi = r["overstatement_ci"]
+    # the extremes: all picked seeds at 4 and all fresh at 5 (-1); all picked at 8, all fresh at 3 (+5)
+    assert -1.0 <= lo < 2.0 < hi <= 5.0
+    # the interval is that of the two means' difference, resampled independently within each
+    rng = np.random.default_rng(0)
+    x, y = np.array(picked["L48"]), np.array(fresh)
+    d = [rng.choice(x, 3).mean() - rng.choice(y, 4).mean() for _ in range(4000)]
+    assert abs(lo - np.percentile(d, 2.5)) < 0.35 and abs(hi - np.percentile(d, 97.5)) < 0.35
+    with pytest.raises(ValueError, match="at least one setting"):
+        st.selection_effect({}, fresh)
+
+
 # ---- errors ------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("call, match", [

@@ -152,6 +152,92 @@ def stats_table() -> str:
     return "\n".join(rows)
 
 
+def grid_settings(env: str) -> dict[tuple[int, int], dict[int, dict]]:
+    """(latent dim, horizon) -> seed -> run row, for the six settings of Tables 4.5/4.6 on seeds 1-4:
+    the grid's settings (ENV/grid/grid_runs.csv, label ..._L<l>_H<h>) and the selected setting
+    (the env's default), whose seeds 1-4 are compare_runs.csv's KIPPO rows."""
+    import re
+
+    from kippo.config import ENV_DEFAULTS
+
+    out: dict[tuple[int, int], dict[int, dict]] = {}
+    path = os.path.join(HERE, env, "grid", "grid_runs.csv")
+    if not os.path.exists(path):
+        return out
+    with open(path) as f:
+        for r in csv.DictReader(f):
+            m = re.search(r"_L(\d+)_H(\d+)", r["label"])
+            if m and r["final_ewma"] not in ("", "nan"):
+                out.setdefault((int(m.group(1)), int(m.group(2))), {})[int(r["seed"])] = r
+    d = ENV_DEFAULTS[env]
+    selected = {s: r for s, r in all_seeds(env).get("kippo", {}).items() if s <= 4}
+    out.setdefault((d["latent_dim"], d["horizon"]), selected)
+    return out
+
+
+def grid_table() -> str:
+    """Tables 4.5/4.6 with our code next to the thesis' rows, per environment whose grid has landed:
+    final EWMA mean ± std over seeds 1-4 and CTE, each setting; the selected setting (the default,
+    the thesis' pick) is marked."""
+    from kippo.config import ENV_DEFAULTS
+
+    th: dict[tuple[str, tuple[int, int]], dict] = {}
+    with open(os.path.join(HERE, "published_results.csv")) as f:
+        for r in csv.DictReader(f):
+            if r["source"] == "kippo_thesis" and r["table"] in ("4.5", "4.6") and r["method"] == "KIPPO":
+                lat, hor = (int(x.split("=")[1]) for x in r["setting"].split())
+                th[(r["env"], (lat, hor))] = r
+    rows = ["| environment | setting (latent, H) | seeds | ours: final EWMA | ours: CTE | thesis: final EWMA | "
+            "thesis: CTE |", "|---|---|---|---:|---:|---:|---:|"]
+    for env in ENVS:
+        grid = grid_settings(env)
+        if len(grid) < 2:
+            continue
+        d = ENV_DEFAULTS[env]
+        for key in sorted(grid, key=lambda k: (k[1] != d["horizon"], k[0], k[1])):
+            runs = grid[key]
+            v = np.array([float(r["final_ewma"]) for r in runs.values()])
+            cte = [float(r["cte"]) for r in runs.values() if r.get("cte")]
+            t = th.get((THESIS_ID.get(env, env), key))
+            mark = " (selected)" if key == (d["latent_dim"], d["horizon"]) else ""
+            rows.append(f"| {env} | {key[0]}, {key[1]}{mark} | {seeds_text(list(runs))} | {v.mean():.1f} ± {v.std():.1f} | "
+                        f"{np.mean(cte):.3g} | " + (f"{float(t['final_ewma_mean']):.1f} ± {float(t['final_ewma_std']):.1f} | "
+                                                   f"{float(t['cte_mean']):.3g} |" if t else "– | – |"))
+    return "\n".join(rows) if len(rows) > 2 else "(no environment's grid has landed yet)"
+
+
+def selection_table() -> str:
+    """The selection effect, measured: per environment whose six settings have seeds 1-4, the best
+    of six on seeds 1-4 (what Table 4.3 would report) against the same setting on the fresh seeds
+    5-12 (kippo.experiments.stats.selection_effect). Fresh seeds exist for the selected (default)
+    setting; if our best is another one, its fresh seeds are a unit still to run."""
+    from kippo.config import ENV_DEFAULTS
+    from kippo.experiments.stats import selection_effect
+
+    rows = ["| environment | settings | best of them on seeds 1-4 | its mean, seeds 1-4 | its mean, fresh seeds | "
+            "overstatement [95 % CI] | the selected setting: seeds 1-4 / fresh |", "|---|---:|---|---:|---:|---:|---:|"]
+    for env in ENVS:
+        grid = grid_settings(env)
+        if len(grid) < 6:
+            continue
+        d = ENV_DEFAULTS[env]
+        sel = (d["latent_dim"], d["horizon"])
+        picked = {k: [float(r["final_ewma"]) for r in v.values()] for k, v in grid.items()}
+        fresh_rows = {s: r for s, r in all_seeds(env).get("kippo", {}).items() if s > 4}
+        fresh = [float(r["final_ewma"]) for r in fresh_rows.values()]
+        best = max(picked, key=lambda k: np.mean(picked[k]))
+        sel_cell = f"{np.mean(picked[sel]):.1f} / " + (f"{np.mean(fresh):.1f} ({len(fresh)})" if fresh else "–")
+        if best == sel and len(fresh) >= 2:
+            r = selection_effect(picked, fresh, seed=0)
+            rows.append(f"| {env} | {len(picked)} | {best[0]}, {best[1]} | {r['picked_mean']:.1f} | "
+                        f"{r['fresh_mean']:.1f} ({len(fresh)} seeds) | "
+                        f"{_ci(r['overstatement'], r['overstatement_ci'])} | {sel_cell} |")
+        else:
+            rows.append(f"| {env} | {len(picked)} | {best[0]}, {best[1]} | {np.mean(picked[best]):.1f} | "
+                        f"(its fresh seeds not run) | – | {sel_cell} |")
+    return "\n".join(rows) if len(rows) > 2 else "(no environment has all six settings on seeds 1-4 yet)"
+
+
 def profiles_figure(path: str = os.path.join(HERE, "profiles.png")) -> str:
     """rliable's performance profiles of the final EWMA: one panel per environment (every seed each
     method has), and the six together (the seeds all share, min-max normalised per env as the stats
@@ -225,3 +311,6 @@ if __name__ == "__main__":
     write_section(os.path.join(HERE, "README.md"), "ewma", ewma)
     print(ewma)
     print("wrote", profiles_figure())
+    for name, body in (("grid", grid_table()), ("selection", selection_table())):
+        write_section(os.path.join(HERE, "README.md"), name, body)
+        print(body)

@@ -16,6 +16,7 @@ order). Two methods may have different numbers of runs but need the same tasks.
     performance_profile(s, taus)          fraction of runs with score > tau (run-score distribution)
     normalise(s, low, high), pooled_minmax(*s)   min-max per task, to aggregate over environments
     compare_methods(a, b)                 all of the above for a results table / notebook
+    selection_effect(picked_on, fresh)    how much a best-of-N pick overstates its setting on new seeds
 
 Randomness is a numpy Generator (`seed`: an int, a Generator or None), so intervals are
 deterministic given a seed. The default is 10,000 resamples (rliable uses 50,000 for intervals):
@@ -302,3 +303,36 @@ def compare_methods(a: Scores, b: Scores, seed: Seed = 0, reps: int = DEFAULT_RE
     out["p_a_gt_b"], out["p_a_gt_b_ci"] = point, (float(ci[0]), float(ci[1]))
     out["reps"], out["size"] = int(reps), size
     return out
+
+
+# ---- selection (the winner's curse) -----------------------------------------------------------
+
+def _diff_of_means_b(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    # x [B, n, 1], y [B, m, 1] -> [B]
+    return x.mean(axis=(1, 2)) - y.mean(axis=(1, 2))
+
+
+def selection_effect(picked_on: Mapping[Any, ArrayLike], fresh: ArrayLike, seed: Seed = 0, reps: int = DEFAULT_REPS,
+                     size: float = 0.95) -> dict:
+    """How much picking the best of several settings on the seeds it is then reported on overstates
+    that setting (thesis Table 4.4: "the best-performing values are reported").
+
+    picked_on: {setting: final scores [runs]} on the seeds the pick was made on (e.g. 1-4);
+    fresh: the scores of the picked setting (the one with the highest mean in picked_on) on new seeds.
+    Returns {"best", "n_settings", "picked_mean", "fresh_mean", "overstatement" (picked - fresh mean),
+    "overstatement_ci" (stratified bootstrap of the difference of the two means, the pick held
+    fixed: the seeds' uncertainty only), "rank_of_mean" ({setting: mean on the pick seeds})}.
+    A positive overstatement that its interval keeps above 0 is the winner's curse measured; the
+    fresh seeds were not used to pick, so their mean is unbiased for the picked setting."""
+    if len(picked_on) < 1:
+        raise ValueError("picked_on needs at least one setting")
+    means = {k: float(np.mean(_matrix(v, f"picked_on[{k!r}]")[0])) for k, v in picked_on.items()}
+    best = max(means, key=means.get)
+    x = _matrix(picked_on[best], "picked_on[best]")[0]
+    y = _matrix(fresh, "fresh")[0]
+    if x.shape[1] != 1 or y.shape[1] != 1:
+        raise ValueError("selection_effect takes one task: scores [runs]")
+    point, ci = stratified_bootstrap_ci(_diff_of_means_b, x, y, reps=reps, size=size, seed=seed, batched=True)
+    return {"best": best, "n_settings": len(picked_on), "picked_mean": means[best], "fresh_mean": float(y.mean()),
+            "overstatement": float(point), "overstatement_ci": (float(ci[0]), float(ci[1])),
+            "rank_of_mean": dict(sorted(means.items(), key=lambda kv: -kv[1]))}
