@@ -152,6 +152,56 @@ def stats_table() -> str:
     return "\n".join(rows)
 
 
+def seeds_figure(path: str = os.path.join(HERE, "seeds.png")) -> str:
+    """Every seed's final EWMA per environment and method (seeds 1-4 filled, fresh seeds 5-12 open),
+    our IQM with its 95 % interval (black), and the thesis' Table 4.3 mean ± std (red): where the
+    thesis' mark lies outside our interval, our code does not reproduce that row."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    from kippo.experiments.stats import iqm, stratified_bootstrap_ci
+
+    th = thesis()
+    fig = Figure(figsize=(13, 5.6), layout="constrained")
+    axes = fig.subplots(2, 3).ravel()
+    rng = np.random.default_rng(0)
+    for ax, env in zip(axes, ENVS):
+        per = all_seeds(env)
+        for x, (algo, method) in enumerate((("ppo", "PPO"), ("kippo", "KIPPO"))):
+            runs = per.get(algo, {})
+            if not runs:
+                continue
+            seeds = sorted(runs)
+            v = np.array([float(runs[s]["final_ewma"]) for s in seeds])
+            jitter = rng.uniform(-0.12, 0.12, len(v))
+            old = np.array([s <= 4 for s in seeds])
+            ax.scatter(x - 0.15 + jitter[old], v[old], s=22, color=f"C{x}", zorder=3)
+            ax.scatter(x - 0.15 + jitter[~old], v[~old], s=22, facecolors="none", edgecolors=f"C{x}", zorder=3)
+            point, ci = stratified_bootstrap_ci(iqm, v, seed=0)
+            ax.errorbar(x + 0.12, point, yerr=[[point - ci[0]], [ci[1] - point]], fmt="s", color="k", ms=4,
+                        capsize=3)
+            t = th[(THESIS_ID.get(env, env), method)]
+            tm, ts = float(t["final_ewma_mean"]), float(t["final_ewma_std"])
+            ax.errorbar(x + 0.3, tm, yerr=ts, fmt="D", color="tab:red", ms=4, capsize=3)
+        n = {a: len(per.get(a, {})) for a in ("ppo", "kippo")}
+        ax.set_xticks([0, 1], [f"PPO ({n['ppo']})", f"KIPPO ({n['kippo']})"])
+        ax.set_xlim(-0.5, 1.6)
+        ax.set_title(env, fontsize=10)
+        ax.set_ylabel("final EWMA return")
+        ax.grid(axis="y", alpha=0.3)
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], marker="o", ls="", color="grey", label="one seed, 1-4"),
+               Line2D([], [], marker="o", ls="", mfc="none", color="grey", label="one fresh seed, 5-12"),
+               Line2D([], [], marker="s", color="k", label="ours: IQM, 95 % CI"),
+               Line2D([], [], marker="D", color="tab:red", label="thesis Table 4.3: mean ± std, 4 seeds")]
+    fig.legend(handles=handles, loc="outside lower center", ncols=4, fontsize=8)
+    fig.savefig(path, dpi=120)
+    return path
+
+
 def grid_settings(env: str) -> dict[tuple[int, int], dict[int, dict]]:
     """(latent dim, horizon) -> seed -> run row, for the six settings of Tables 4.5/4.6 on seeds 1-4:
     the grid's settings (ENV/grid/grid_runs.csv, label ..._L<l>_H<h>) and the selected setting
@@ -311,6 +361,7 @@ if __name__ == "__main__":
     write_section(os.path.join(HERE, "README.md"), "ewma", ewma)
     print(ewma)
     print("wrote", profiles_figure())
+    print("wrote", seeds_figure())
     for name, body in (("grid", grid_table()), ("selection", selection_table())):
         write_section(os.path.join(HERE, "README.md"), name, body)
         print(body)
