@@ -152,6 +152,31 @@ def stats_table() -> str:
     return "\n".join(rows)
 
 
+def subsets_table() -> str:
+    """Could four lucky seeds of ours give the thesis' row? Per environment and method with at least
+    8 seeds: of all 4-seed subsets of our seeds, the range of their means and the share whose mean
+    reaches the thesis' Table 4.3 mean (the thesis reports 4 seeds). A share near 0 says that, with
+    our code, the thesis' number is not a lucky draw of seeds: selection of the setting on those
+    same seeds, the deviations or the software must account for it."""
+    from itertools import combinations
+
+    th = thesis()
+    rows = ["| environment | method | our seeds | 4-seed subset means: range | thesis' mean | subsets reaching it |",
+            "|---|---|---:|---:|---:|---:|"]
+    for env in ENVS:
+        per = all_seeds(env)
+        for algo, method in (("ppo", "PPO"), ("kippo", "KIPPO")):
+            runs = per.get(algo, {})
+            if len(runs) < 8:
+                continue
+            v = np.array([float(r["final_ewma"]) for r in runs.values()])
+            means = np.array([np.mean(c) for c in combinations(v, 4)])
+            t = float(th[(THESIS_ID.get(env, env), method)]["final_ewma_mean"])
+            rows.append(f"| {env} | {method} | {len(v)} | {means.min():.1f} to {means.max():.1f} | {t:.1f} | "
+                        f"{np.sum(means >= t)} of {len(means)} ({np.mean(means >= t):.0%}) |")
+    return "\n".join(rows)
+
+
 def seeds_figure(path: str = os.path.join(HERE, "seeds.png")) -> str:
     """Every seed's final EWMA per environment and method (seeds 1-4 filled, fresh seeds 5-12 open),
     our IQM with its 95 % interval (black), and the thesis' Table 4.3 mean ± std (red): where the
@@ -362,6 +387,6 @@ if __name__ == "__main__":
     print(ewma)
     print("wrote", profiles_figure())
     print("wrote", seeds_figure())
-    for name, body in (("grid", grid_table()), ("selection", selection_table())):
+    for name, body in (("subsets", subsets_table()), ("grid", grid_table()), ("selection", selection_table())):
         write_section(os.path.join(HERE, "README.md"), name, body)
         print(body)
