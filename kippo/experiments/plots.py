@@ -18,6 +18,8 @@ from matplotlib.cm import ScalarMappable
 from matplotlib.colors import TwoSlopeNorm
 from matplotlib.figure import Figure
 
+from kippo.experiments.stats import performance_profile
+
 MEAN_CMAP = "RdBu"    # red (worse) - white - blue (better)
 STD_CMAP = "PRGn_r"   # green (< 1, lower variability) - white - purple (> 1)
 METRICS = {"z_mean": ("Mean (standardised)", MEAN_CMAP, 0.0),
@@ -100,8 +102,6 @@ def performance_profiles(panels: list, path: str, n_taus: int = 101, seed: int =
     alone hides that. Taus span the pooled scores of the panel's methods.
 
     Returns {title: {"taus": [k], method: (profile [k], interval [2, k])}} and writes the PNG."""
-    from kippo.experiments.stats import performance_profile
-
     n = len(panels)
     cols = min(n, 4)
     rows = (n + cols - 1) // cols
