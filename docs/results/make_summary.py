@@ -112,17 +112,36 @@ def seeds_text(seeds: list[int]) -> str:
     return ", ".join(runs)
 
 
+def normalised_pool():
+    """The six environments together: (seeds all of them share, PPO [runs, envs], KIPPO [runs, envs]),
+    each env's scores min-max normalised over the pooled runs of both methods
+    (kippo.experiments.stats.pooled_minmax); None while some env lacks 2 shared seeds."""
+    from kippo.experiments.stats import normalise, pooled_minmax
+
+    runs, common = {}, None
+    for env in ENVS:
+        per = all_seeds(env)
+        runs[env] = {a: {s: float(r["final_ewma"]) for s, r in per.get(a, {}).items()} for a in ("ppo", "kippo")}
+        both = set(runs[env]["ppo"]) & set(runs[env]["kippo"])
+        common = both if common is None else common & both
+    if not common or len(common) < 2:
+        return None
+    cs = sorted(common)
+    p = np.array([[runs[e]["ppo"][s] for e in ENVS] for s in cs])  # [runs, envs]
+    k = np.array([[runs[e]["kippo"][s] for e in ENVS] for s in cs])
+    low, high = pooled_minmax(p, k)
+    return cs, normalise(p, low, high), normalise(k, low, high)
+
+
 def stats_table() -> str:
     """Per environment, rliable's statistics over every seed both methods have; then the six
     environments together, on the seeds all of them share, each env's scores min-max normalised
     over the pooled runs of both methods (kippo.experiments.stats.pooled_minmax)."""
-    from kippo.experiments.stats import compare_methods, normalise, pooled_minmax
+    from kippo.experiments.stats import compare_methods
 
     rows = ["| environment | seeds | PPO mean ± std | KIPPO mean ± std | PPO IQM [95 % CI] | KIPPO IQM [95 % CI] | "
             "P(KIPPO > PPO) [95 % CI] | Eq. 4.1 as printed: PPO / KIPPO |",
             "|---|---|---:|---:|---:|---:|---:|---:|"]
-    shared: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    common = None
     for env in ENVS:
         per = all_seeds(env)
         seeds = sorted(set(per.get("ppo", {})) & set(per.get("kippo", {})))
@@ -138,14 +157,10 @@ def stats_table() -> str:
         rows.append(f"| {env} | {seeds_text(seeds)} ({len(seeds)}) | {p.mean():.1f} ± {p.std():.1f} | "
                     f"{k.mean():.1f} ± {k.std():.1f} | {_ci(st['iqm_b'], st['iqm_b_ci'])} | "
                     f"{_ci(st['iqm_a'], st['iqm_a_ci'])} | {_ci(st['p_a_gt_b'], st['p_a_gt_b_ci'], '.2f')} | {eq_cell} |")
-        shared[env] = ({s: v for s, v in zip(seeds, p)}, {s: v for s, v in zip(seeds, k)})
-        common = set(seeds) if common is None else common & set(seeds)
-    if len(shared) == len(ENVS) and common and len(common) >= 2:
-        cs = sorted(common)
-        p = np.array([[shared[e][0][s] for e in ENVS] for s in cs])  # [runs, envs]
-        k = np.array([[shared[e][1][s] for e in ENVS] for s in cs])
-        low, high = pooled_minmax(p, k)
-        st = compare_methods(normalise(k, low, high), normalise(p, low, high), seed=0)
+    pool = normalised_pool()
+    if pool is not None:
+        cs, p, k = pool
+        st = compare_methods(k, p, seed=0)
         rows.append(f"| **all six** (min-max normalised per env) | {seeds_text(cs)} ({len(cs)} x 6) | "
                     f"{st['mean_b']:.2f} (normalised mean) | {st['mean_a']:.2f} (normalised mean) | {_ci(st['iqm_b'], st['iqm_b_ci'], '.2f')} | "
                     f"{_ci(st['iqm_a'], st['iqm_a_ci'], '.2f')} | {_ci(st['p_a_gt_b'], st['p_a_gt_b_ci'], '.2f')} | |")
@@ -300,8 +315,8 @@ def selection_table() -> str:
         picked = {k: [float(r["final_ewma"]) for r in v.values()] for k, v in grid.items()}
         fresh_rows = {s: r for s, r in all_seeds(env).get("kippo", {}).items() if s > 4}
         fresh = [float(r["final_ewma"]) for r in fresh_rows.values()]
-        best = max(picked, key=lambda k: np.mean(picked[k]))
         sel_cell = f"{np.mean(picked[sel]):.1f} / " + (f"{np.mean(fresh):.1f} ({len(fresh)})" if fresh else "–")
+        best = max(picked, key=lambda k: np.mean(picked[k]))  # selection_effect's pick, for the row without fresh seeds
         if best == sel and len(fresh) >= 2:
             r = selection_effect(picked, fresh, seed=0)
             rows.append(f"| {env} | {len(picked)} | {best[0]}, {best[1]} | {r['picked_mean']:.1f} | "
@@ -315,29 +330,21 @@ def selection_table() -> str:
 
 def profiles_figure(path: str = os.path.join(HERE, "profiles.png")) -> str:
     """rliable's performance profiles of the final EWMA: one panel per environment (every seed each
-    method has), and the six together (the seeds all share, min-max normalised per env as the stats
-    table's last row), into profiles.png."""
+    method has), and the six together (normalised_pool, as the stats table's last row), into
+    profiles.png."""
     from kippo.experiments.plots import performance_profiles
-    from kippo.experiments.stats import normalise, pooled_minmax
 
-    panels, shared, common = [], {}, None
+    panels = []
     for env in ENVS:
         per = all_seeds(env)
         if len(per.get("ppo", {})) < 2 or len(per.get("kippo", {})) < 2:
             continue
-        runs = {a: {s: float(r["final_ewma"]) for s, r in per[a].items()} for a in ("ppo", "kippo")}
-        panels.append((env, {"PPO": np.array(list(runs["ppo"].values())),
-                             "KIPPO": np.array(list(runs["kippo"].values()))}))
-        shared[env] = runs
-        both = set(runs["ppo"]) & set(runs["kippo"])
-        common = both if common is None else common & both
-    if len(shared) == len(ENVS) and common and len(common) >= 2:
-        cs = sorted(common)
-        p = np.array([[shared[e]["ppo"][s] for e in ENVS] for s in cs])  # [runs, envs]
-        k = np.array([[shared[e]["kippo"][s] for e in ENVS] for s in cs])
-        low, high = pooled_minmax(p, k)
-        panels.append((f"all six, min-max normalised (seeds {seeds_text(cs)})",
-                       {"PPO": normalise(p, low, high), "KIPPO": normalise(k, low, high)}))
+        panels.append((env, {m: np.array([float(r["final_ewma"]) for r in per[a].values()])
+                             for a, m in (("ppo", "PPO"), ("kippo", "KIPPO"))}))
+    pool = normalised_pool()
+    if pool is not None:
+        cs, p, k = pool
+        panels.append((f"all six, min-max normalised (seeds {seeds_text(cs)})", {"PPO": p, "KIPPO": k}))
     performance_profiles(panels, path)
     return path
 
