@@ -328,6 +328,42 @@ def selection_table() -> str:
     return "\n".join(rows) if len(rows) > 2 else "(no environment has all six settings on seeds 1-4 yet)"
 
 
+SWITCH_ENV = "Hopper-v4"
+
+
+def switches_table() -> str:
+    """Item 4 of issue 19, the deviations measured: each thesis-reading switch alone (kippo.config
+    SWITCHES, the non-default value) on SWITCH_ENV's fresh seeds, from
+    ENV/switches/<switch>_<value>/compare_runs.csv, against the default KIPPO and PPO on the same
+    seeds (fresh_seeds/compare_runs.csv): IQM with its interval, P(switch > default), P(switch > PPO)."""
+    from kippo.config import SWITCHES
+    from kippo.experiments.stats import compare_methods
+
+    base = all_seeds(SWITCH_ENV)
+    rows = ["| switch (alone) | seeds | its mean ± std | its IQM [95 % CI] | default KIPPO, same seeds: IQM | "
+            "P(switch > default) [95 % CI] | P(switch > PPO) [95 % CI] |", "|---|---|---:|---:|---:|---:|---:|"]
+    for name, choices in SWITCHES.items():
+        value = choices[1]
+        path = os.path.join(HERE, SWITCH_ENV, "switches", f"{name}_{value}", "compare_runs.csv")
+        if not os.path.exists(path):
+            continue
+        with open(path) as f:
+            runs = {int(r["seed"]): float(r["final_ewma"]) for r in csv.DictReader(f)
+                    if r["final_ewma"] not in ("", "nan")}
+        seeds = sorted(set(runs) & set(base.get("kippo", {})) & set(base.get("ppo", {})))
+        if len(seeds) < 2:
+            continue
+        x = np.array([runs[s] for s in seeds])
+        k = np.array([float(base["kippo"][s]["final_ewma"]) for s in seeds])
+        p = np.array([float(base["ppo"][s]["final_ewma"]) for s in seeds])
+        vs_k, vs_p = compare_methods(x, k, seed=0), compare_methods(x, p, seed=0)
+        rows.append(f"| `--{name.replace('_', '-')} {value}` | {seeds_text(seeds)} ({len(seeds)}) | "
+                    f"{x.mean():.1f} ± {x.std():.1f} | {_ci(vs_k['iqm_a'], vs_k['iqm_a_ci'])} | "
+                    f"{_ci(vs_k['iqm_b'], vs_k['iqm_b_ci'])} | {_ci(vs_k['p_a_gt_b'], vs_k['p_a_gt_b_ci'], '.2f')} | "
+                    f"{_ci(vs_p['p_a_gt_b'], vs_p['p_a_gt_b_ci'], '.2f')} |")
+    return "\n".join(rows) if len(rows) > 2 else "(no switch's runs have landed yet)"
+
+
 def profiles_figure(path: str = os.path.join(HERE, "profiles.png")) -> str:
     """rliable's performance profiles of the final EWMA: one panel per environment (every seed each
     method has), and the six together (normalised_pool, as the stats table's last row), into
@@ -394,6 +430,7 @@ if __name__ == "__main__":
     print(ewma)
     print("wrote", profiles_figure())
     print("wrote", seeds_figure())
-    for name, body in (("subsets", subsets_table()), ("grid", grid_table()), ("selection", selection_table())):
+    for name, body in (("subsets", subsets_table()), ("grid", grid_table()), ("selection", selection_table()),
+                       ("switches", switches_table())):
         write_section(os.path.join(HERE, "README.md"), name, body)
         print(body)
