@@ -415,22 +415,25 @@ def ewma_table() -> str:
     return "\n".join(rows)
 
 
+# every generated section: (markdown file, section name) -> the function that writes its body;
+# tests/test_published_results.py checks the committed files against these
+RESULTS_README = os.path.join(HERE, "README.md")
+SECTIONS = {
+    (RESULTS_README, "summary"): table, (os.path.join(ROOT, "README.md"), "summary"): table,
+    (RESULTS_README, "stats"): stats_table, (RESULTS_README, "ewma"): ewma_table,
+    (RESULTS_README, "subsets"): subsets_table, (RESULTS_README, "grid"): grid_table,
+    (RESULTS_README, "selection"): selection_table, (RESULTS_README, "switches"): switches_table,
+}
+
+
 if __name__ == "__main__":
     from kippo.bench import write_section
 
-    body = table()
-    for p in (os.path.join(HERE, "README.md"), os.path.join(ROOT, "README.md")):
-        write_section(p, "summary", body)
-    print(body)
-    stats = stats_table()
-    write_section(os.path.join(HERE, "README.md"), "stats", stats)
-    print(stats)
-    ewma = ewma_table()
-    write_section(os.path.join(HERE, "README.md"), "ewma", ewma)
-    print(ewma)
+    bodies: dict = {}
+    for (path, name), make in SECTIONS.items():
+        if make not in bodies:
+            bodies[make] = make()
+            print(bodies[make])
+        write_section(path, name, bodies[make])
     print("wrote", profiles_figure())
     print("wrote", seeds_figure())
-    for name, body in (("subsets", subsets_table()), ("grid", grid_table()), ("selection", selection_table()),
-                       ("switches", switches_table())):
-        write_section(os.path.join(HERE, "README.md"), name, body)
-        print(body)
