@@ -149,11 +149,27 @@ def machine() -> str:
             f"({torch.backends.cpu.get_cpu_capability()}), torch threads {torch.get_num_threads()} default / 1 used")
 
 
+def _markers(name: str) -> tuple[str, str]:
+    return f"<!-- {name}: begin -->", f"<!-- {name}: end -->"
+
+
+def read_section(path: str, name: str) -> Optional[str]:
+    """The body of section `name` of a markdown file as write_section wrote it (stripped), None
+    if the file lacks its markers: tests/test_results_docs.py compares the READMEs' sections with
+    what docs/results/make_summary.py would write now."""
+    begin, end = _markers(name)
+    with open(path, encoding="utf-8") as f:
+        text = f.read()
+    if begin not in text or end not in text:
+        return None
+    return text[text.index(begin) + len(begin):text.index(end)].strip()
+
+
 def write_section(path: str, name: str, body: str) -> None:
     """Replace the section `name` of a markdown file (between its `<!-- name: begin/end -->`
     markers), keeping the rest: each bench owns one section of docs/benchmarks.md, and
     docs/results/make_summary.py the summary table of the READMEs."""
-    begin, end = f"<!-- {name}: begin -->", f"<!-- {name}: end -->"
+    begin, end = _markers(name)
     section = f"{begin}\n{body.strip()}\n{end}"
     text = "# Benchmarks\n"
     if os.path.exists(path):

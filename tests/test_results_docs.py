@@ -8,6 +8,8 @@ import os
 
 import pytest
 
+from kippo.bench import read_section, write_section
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -22,29 +24,23 @@ def _load():
 MOD = _load()
 
 
-def section(path: str, name: str) -> str:
-    with open(path, encoding="utf-8") as f:
-        text = f.read()
-    begin, end = f"<!-- {name}: begin -->", f"<!-- {name}: end -->"
-    assert text.count(begin) == 1 and text.count(end) == 1, f"{path}: markers of section {name!r}"
-    return text[text.index(begin) + len(begin):text.index(end)].strip()
-
-
 @pytest.mark.parametrize("key", list(MOD.SECTIONS), ids=lambda k: f"{os.path.relpath(k[0], ROOT)}:{k[1]}")
 def test_generated_section_is_current(key):
     path, name = key
-    assert section(path, name) == MOD.SECTIONS[key]().strip(), (
+    assert read_section(path, name) == MOD.SECTIONS[key]().strip(), (
         f"{os.path.relpath(path, ROOT)}'s section {name!r} is not what make_summary.py writes from the "
         "committed CSVs now: run `uv run python docs/results/make_summary.py` and commit the result")
 
 
-def test_a_stale_section_is_caught(tmp_path):
-    # the check above can fail: the same extraction on a copy with one number changed differs
-    path = MOD.RESULTS_README
-    with open(path, encoding="utf-8") as f:
-        text = f.read()
-    body = section(path, "stats")
-    changed = text.replace(body, body.replace("12", "13", 1))
-    p = tmp_path / "README.md"
-    p.write_text(changed, encoding="utf-8")
-    assert section(str(p), "stats") != MOD.stats_table().strip()
+def test_read_section_mirrors_write_section(tmp_path):
+    # what the check above reads is what make_summary wrote; the text around a section is kept
+    p = str(tmp_path / "README.md")
+    with open(p, "w", encoding="utf-8") as f:
+        f.write("# title\n\nbefore\n")
+    assert read_section(p, "stats") is None
+    write_section(p, "stats", "\n| a | b |\n|---|---|\n")
+    write_section(p, "other", "x")
+    assert read_section(p, "stats") == "| a | b |\n|---|---|"
+    write_section(p, "stats", "| c |")
+    assert read_section(p, "stats") == "| c |" and read_section(p, "other") == "x"
+    assert open(p, encoding="utf-8").read().startswith("# title\n\nbefore\n")

@@ -416,7 +416,7 @@ def ewma_table() -> str:
 
 
 # every generated section: (markdown file, section name) -> the function that writes its body;
-# tests/test_published_results.py checks the committed files against these
+# tests/test_results_docs.py checks the committed files against these
 RESULTS_README = os.path.join(HERE, "README.md")
 SECTIONS = {
     (RESULTS_README, "summary"): table, (os.path.join(ROOT, "README.md"), "summary"): table,
