@@ -265,6 +265,18 @@ def grid_settings(env: str) -> dict[tuple[int, int], dict[int, dict]]:
     return out
 
 
+def grid_baseline(env: str) -> dict[int, dict]:
+    """seed -> run row of the grid's own PPO baseline (ENV/grid/grid_runs.csv, algo ppo): the same
+    seeds 1-4 as the reproduction's PPO, trained again with the grid (another commit or machine
+    draws other trajectories from the same seeds, so it is a second sample, not a copy)."""
+    path = os.path.join(HERE, env, "grid", "grid_runs.csv")
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        return {int(r["seed"]): r for r in csv.DictReader(f)
+                if r["algo"] == "ppo" and r["final_ewma"] not in ("", "nan")}
+
+
 def grid_table() -> str:
     """Tables 4.5/4.6 with our code next to the thesis' rows, per environment whose grid has landed:
     final EWMA mean ± std over seeds 1-4 and CTE, each setting; the selected setting (the default,
@@ -277,6 +289,8 @@ def grid_table() -> str:
             if r["source"] == "kippo_thesis" and r["table"] in ("4.5", "4.6") and r["method"] == "KIPPO":
                 lat, hor = (int(x.split("=")[1]) for x in r["setting"].split())
                 th[(r["env"], (lat, hor))] = r
+            elif r["source"] == "kippo_thesis" and r["table"] == "4.5" and r["method"] == "PPO":
+                th[(r["env"], "ppo")] = r
     rows = ["| environment | setting (latent, H) | seeds | ours: final EWMA | ours: CTE | thesis: final EWMA | "
             "thesis: CTE |", "|---|---|---|---:|---:|---:|---:|"]
     for env in ENVS:
@@ -284,6 +298,13 @@ def grid_table() -> str:
         if len(grid) < 2:
             continue
         d = ENV_DEFAULTS[env]
+        base = grid_baseline(env)
+        if base:
+            v = np.array([float(r["final_ewma"]) for r in base.values()])
+            t = th.get((THESIS_ID.get(env, env), "ppo"))
+            thesis = f"{float(t['final_ewma_mean']):.1f} ± {float(t['final_ewma_std']):.1f} | – |" if t else "– | – |"
+            rows.append(f"| {env} | PPO (the grid's baseline) | {seeds_text(list(base))} | "
+                        f"{v.mean():.1f} ± {v.std():.1f} | – | {thesis}")
         for key in sorted(grid, key=lambda k: (k[1] != d["horizon"], k[0], k[1])):
             runs = grid[key]
             v = np.array([float(r["final_ewma"]) for r in runs.values()])
