@@ -317,11 +317,21 @@ def grid_table() -> str:
     return "\n".join(rows) if len(rows) > 2 else "(no environment's grid has landed yet)"
 
 
+def best_fresh(env: str, setting: tuple[int, int]) -> list[float]:
+    """Final EWMAs of a non-default setting's fresh seeds (5-12), the unit a grid whose best of six
+    is not the default needs: ENV/selection/L<latent>_H<horizon>/compare_runs.csv, KIPPO rows."""
+    path = os.path.join(HERE, env, "selection", f"L{setting[0]}_H{setting[1]}", "compare_runs.csv")
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        return [float(r["final_ewma"]) for r in csv.DictReader(f) if r["algo"] == "kippo" and int(r["seed"]) > 4]
+
+
 def selection_table() -> str:
     """The selection effect, measured: per environment whose six settings have seeds 1-4, the best
     of six on seeds 1-4 (what Table 4.3 would report) against the same setting on the fresh seeds
     5-12 (kippo.experiments.stats.selection_effect). Fresh seeds exist for the selected (default)
-    setting; if our best is another one, its fresh seeds are a unit still to run."""
+    setting (fresh_seeds/); if our best is another one, its fresh seeds come from best_fresh."""
     from kippo.config import ENV_DEFAULTS
     from kippo.experiments.stats import selection_effect
 
@@ -338,10 +348,11 @@ def selection_table() -> str:
         fresh = [float(r["final_ewma"]) for r in fresh_rows.values()]
         sel_cell = f"{np.mean(picked[sel]):.1f} / " + (f"{np.mean(fresh):.1f} ({len(fresh)})" if fresh else "–")
         best = max(picked, key=lambda k: np.mean(picked[k]))  # selection_effect's pick, for the row without fresh seeds
-        if best == sel and len(fresh) >= 2:
-            r = selection_effect(picked, fresh, seed=0)
+        fresh_b = fresh if best == sel else best_fresh(env, best)
+        if len(fresh_b) >= 2:
+            r = selection_effect(picked, fresh_b, seed=0)
             rows.append(f"| {env} | {len(picked)} | {best[0]}, {best[1]} | {r['picked_mean']:.1f} | "
-                        f"{r['fresh_mean']:.1f} ({len(fresh)} seeds) | "
+                        f"{r['fresh_mean']:.1f} ({len(fresh_b)} seeds) | "
                         f"{_ci(r['overstatement'], r['overstatement_ci'])} | {sel_cell} |")
         else:
             rows.append(f"| {env} | {len(picked)} | {best[0]}, {best[1]} | {np.mean(picked[best]):.1f} | "
