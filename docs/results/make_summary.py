@@ -242,6 +242,16 @@ def seeds_figure(path: str = os.path.join(HERE, "seeds.png")) -> str:
     return path
 
 
+def grid_runs(env: str) -> list[dict]:
+    """The finished runs of ENV/grid/grid_runs.csv (the grid's settings and its baseline), [] before
+    the grid has landed."""
+    path = os.path.join(HERE, env, "grid", "grid_runs.csv")
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        return [r for r in csv.DictReader(f) if r["final_ewma"] not in ("", "nan")]
+
+
 def grid_settings(env: str) -> dict[tuple[int, int], dict[int, dict]]:
     """(latent dim, horizon) -> seed -> run row, for the six settings of Tables 4.5/4.6 on seeds 1-4:
     the grid's settings (ENV/grid/grid_runs.csv, label ..._L<l>_H<h>) and the selected setting
@@ -251,14 +261,13 @@ def grid_settings(env: str) -> dict[tuple[int, int], dict[int, dict]]:
     from kippo.config import ENV_DEFAULTS
 
     out: dict[tuple[int, int], dict[int, dict]] = {}
-    path = os.path.join(HERE, env, "grid", "grid_runs.csv")
-    if not os.path.exists(path):
+    runs = grid_runs(env)
+    if not runs:
         return out
-    with open(path) as f:
-        for r in csv.DictReader(f):
-            m = re.search(r"_L(\d+)_H(\d+)", r["label"])
-            if m and r["final_ewma"] not in ("", "nan"):
-                out.setdefault((int(m.group(1)), int(m.group(2))), {})[int(r["seed"])] = r
+    for r in runs:
+        m = re.search(r"_L(\d+)_H(\d+)", r["label"])
+        if m:
+            out.setdefault((int(m.group(1)), int(m.group(2))), {})[int(r["seed"])] = r
     d = ENV_DEFAULTS[env]
     selected = {s: r for s, r in all_seeds(env).get("kippo", {}).items() if s <= 4}
     out.setdefault((d["latent_dim"], d["horizon"]), selected)
@@ -269,12 +278,7 @@ def grid_baseline(env: str) -> dict[int, dict]:
     """seed -> run row of the grid's own PPO baseline (ENV/grid/grid_runs.csv, algo ppo): the same
     seeds 1-4 as the reproduction's PPO, trained again with the grid (another commit or machine
     draws other trajectories from the same seeds, so it is a second sample, not a copy)."""
-    path = os.path.join(HERE, env, "grid", "grid_runs.csv")
-    if not os.path.exists(path):
-        return {}
-    with open(path) as f:
-        return {int(r["seed"]): r for r in csv.DictReader(f)
-                if r["algo"] == "ppo" and r["final_ewma"] not in ("", "nan")}
+    return {int(r["seed"]): r for r in grid_runs(env) if r["algo"] == "ppo"}
 
 
 def grid_table() -> str:
