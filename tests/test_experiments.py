@@ -20,7 +20,7 @@ from kippo.experiments.ablate import plan as ablate_plan
 from kippo.experiments.analysis import (AnalyzeConfig, analyze, baseline_table, importance, load_sweep,
                                         standardise)
 from kippo.experiments.compare import CompareConfig, compare
-from kippo.experiments.grid import GridConfig, pairs
+from kippo.experiments.grid import GridConfig, grid, pairs
 from kippo.experiments.runner import ExperimentError, make_config, run_batch
 from kippo.experiments.space import THESIS_SPACE, load_space, normalise, sample, trial_id
 from kippo.experiments.sweep import SweepConfig, read_results, result_columns, run_trial_env, sweep
@@ -144,6 +144,29 @@ def test_tiny_compare_writes_table_and_plot_and_a_rerun_trains_nothing(tmp_path,
     first = [float(read_metrics(r).ewma_return.iloc[0]) for r in runs["run_dir"][runs["algo"] == "kippo"]]
     assert pd.read_csv(out / "compare.csv")["final_ewma_mean"].iloc[1] == pytest.approx(np.mean(first), rel=1e-4)
     assert {r: os.path.getmtime(os.path.join(r, "metrics.csv")) for r in runs["run_dir"]} == mtimes
+
+
+@pytest.mark.slow
+def test_a_grid_part_lands_with_report_only_while_refusing_runs_it_lacks_or_that_differ(tmp_path):
+    out = str(tmp_path / "grid")
+    # InvertedPendulum's default is (32, 3): this part trains the baseline, (8, 3) and (32, 3)
+    part = dict(env=(ENV,), seeds=(1,), steps=128, horizons=(3,), out=out, progress=False, overrides=dict(TINY))
+    first = grid(GridConfig(latent_dims=(8,), **part))
+    assert [r.status for b in first["results"] for r in b.runs] == ["trained"] * 3
+    metrics = [os.path.join(r.run_dir, "metrics.csv") for b in first["results"] for r in b.runs]
+    mtimes = [os.path.getmtime(m) for m in metrics]
+    # a setting not trained yet (16, 3) is refused by name, before any table is written over
+    table = (tmp_path / "grid" / "grid.csv").read_text()
+    with pytest.raises(ExperimentError, match=r"kippo_L16_H3.*holds no run yet"):
+        grid(GridConfig(latent_dims=(8, 16), report_only=True, **part))
+    assert (tmp_path / "grid" / "grid.csv").read_text() == table
+    # the runs read under another setting than they ran with are refused, not mixed into a row
+    with pytest.raises(ExperimentError, match="hidden_size=32 \\(planned 64\\)"):
+        grid(GridConfig(latent_dims=(8,), report_only=True, **{**part, "overrides": {**TINY, "hidden_size": 64}}))
+    again = grid(GridConfig(latent_dims=(8,), report_only=True, **part))
+    assert [r.status for b in again["results"] for r in b.runs] == ["read"] * 3
+    assert [r["final_ewma_mean"] for r in again["rows"]] == pytest.approx([r["final_ewma_mean"] for r in first["rows"]])
+    assert [os.path.getmtime(m) for m in metrics] == mtimes
 
 
 @pytest.mark.slow
@@ -456,3 +479,5 @@ def test_options_an_experiment_sets_itself_are_refused(tmp_path, capsys):
     assert "use --latent-dims" in capsys.readouterr().err
     assert cli_main(["compare", "--env", "CartPole-v1", "--out", str(tmp_path / "c")]) == 2
     assert "Box action space" in capsys.readouterr().err
+    assert cli_main(["grid", "--env", ENV, "--out", str(tmp_path / "g"), "--at-step", "64"]) == 2
+    assert "add --report-only" in capsys.readouterr().err

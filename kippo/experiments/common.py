@@ -42,6 +42,11 @@ class ExperimentOptions:
     kippo installed and --out on a shared filesystem, at the same path)"""
     progress: bool = True
     """show progress (rich)"""
+    report_only: bool = False
+    """write the tables (and figures) from the runs as they are now: no training, no lock taken,
+    e.g. for runs still going or to land one part of a grid while the next part trains"""
+    at_step: Optional[int] = None
+    """with --report-only: read every run at the last iteration at or before this step (same step for all)"""
     overrides: Annotated[dict, tyro.conf.Suppress] = field(default_factory=dict)
     """TrainConfig fields for every run (from the command line: any `kippo train` option)"""
 
@@ -58,6 +63,10 @@ def validate_options(opts: ExperimentOptions, command: str, controlled=CONTROLLE
         raise ExperimentError(f"--jobs {opts.jobs}: give at least 1 worker process")
     if opts.steps is not None and opts.steps < 1:
         raise ExperimentError(f"--steps {opts.steps}: must be a positive number of steps")
+    if opts.at_step is not None and not opts.report_only:
+        raise ExperimentError(f"--at-step {opts.at_step} reads runs without training: add --report-only")
+    if opts.at_step is not None and opts.at_step < 1:
+        raise ExperimentError(f"--at-step {opts.at_step}: must be a positive number of steps")
     check_overrides(opts.overrides, command, controlled, hint)
     tracking.check(bool(opts.overrides.get("track")))
     probe_envs(opts.env)
@@ -71,12 +80,12 @@ def probe_envs(env_ids) -> None:
             check_env_id(env_id).close()
 
 
-def experiment_lock(opts, read_only: bool = False):
+def experiment_lock(opts: ExperimentOptions):
     """One writer per experiment directory: `with experiment_lock(opts):` holds --out for the
     whole command (kippo.run.locking; a second command on it gets a one-line error naming the
     holder). --report-only takes no lock: it only reads the runs (it is meant for runs still
     going) and writes its tables atomically."""
-    if read_only:
+    if opts.report_only:
         return contextlib.nullcontext()
     return locking.hold(opts.out, "experiment directory")
 
@@ -94,15 +103,14 @@ class Batch:
     setting: object = None  # what the command's table shows for it
 
 
-def run_plan(title: str, batches: list[Batch], opts: ExperimentOptions, read_only: bool = False,
-             at_step: Optional[int] = None) -> list[tuple[Batch, BatchResult, BatchResult]]:
-    """The loop compare / ablate / grid share: train (or continue, or with read_only just read)
-    every batch under <out>/runs/<env>/<label>, then pair each with its environment's baseline,
-    the env's first batch. Returns (batch, result, baseline result) in the plan's order."""
+def run_plan(title: str, batches: list[Batch], opts: ExperimentOptions) -> list[tuple[Batch, BatchResult, BatchResult]]:
+    """The loop compare / ablate / grid share: train (or continue; with --report-only just read,
+    at --at-step) every batch under <out>/runs/<env>/<label>, then pair each with its
+    environment's baseline, the env's first batch. Returns (batch, result, baseline result) in the plan's order."""
     work = [(b.cfg, os.path.join(env_dir(opts.out, b.env_id), b.label), f"{b.env_id} {b.label}") for b in batches]
     os.makedirs(opts.out, exist_ok=True)
-    if read_only:
-        results = [read_batch(cfg, base_dir, label, at_step) for cfg, base_dir, label in work]
+    if opts.report_only:
+        results = [read_batch(cfg, base_dir, label, opts.at_step) for cfg, base_dir, label in work]
     else:
         with Reporter(title, len(work), opts.progress) as rep:
             results = rep.run_all(work, opts.jobs, opts.address)

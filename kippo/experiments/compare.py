@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Optional
 
 from kippo.algorithms import AlgoName, label
 from kippo.experiments.common import (PASS_THROUGH, Batch, ExperimentOptions, experiment_lock, parse, run_plan,
@@ -21,10 +20,6 @@ class CompareConfig(ExperimentOptions):
     """methods, the first is the baseline (e.g. --algos ppo kippo rpo kirpo)"""
     out: str = "runs/compare"
     """output directory: compare.csv / compare.md (Table 4.3), curves.png (Figure 4.2), runs/"""
-    report_only: bool = False
-    """write the table and figure from the runs as they are now (no training), e.g. for runs still going"""
-    at_step: Optional[int] = None
-    """with --report-only: read every run at the last iteration at or before this step (same step for all)"""
 
 
 DESCRIPTION = ("PPO vs KIPPO (vs RPO / KIRPO) over the same seeds: Table 4.3 (mean and std of the final "
@@ -39,11 +34,11 @@ def compare(cfg: CompareConfig) -> dict:
     if len(set(cfg.algos)) != len(cfg.algos):
         raise ExperimentError(f"--algos {list(cfg.algos)}: methods must be distinct")
     validate_options(cfg, "compare")
-    with experiment_lock(cfg, read_only=cfg.report_only):
+    with experiment_lock(cfg):
         overrides = with_tracking_group(cfg.overrides, "compare", cfg.out)
         plan = [Batch(env_id, algo, make_config(env_id, algo, cfg.seeds, cfg.steps, overrides))
                 for env_id in cfg.env for algo in cfg.algos]
-        done = run_plan("kippo compare", plan, cfg, read_only=cfg.report_only, at_step=cfg.at_step)
+        done = run_plan("kippo compare", plan, cfg)
         results = [r for _, r, _ in done]
         rows = [summary_row(r, "baseline" if r is base else "", base) for _, r, base in done]
         curves: dict = {}

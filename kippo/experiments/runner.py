@@ -6,6 +6,7 @@ that every experiment command passes through, and the summary statistics over se
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -202,6 +203,8 @@ def planned_iterations(cfg: TrainConfig) -> int:
 def read_batch(cfg: TrainConfig, base_dir: str, label: str = "", at_step: Optional[int] = None) -> BatchResult:
     """The seeds of `cfg` as they are in base_dir (no training), read at `at_step` (default: the
     last iteration each run reached); cfg.total_timesteps becomes the step the runs were read at."""
+    for s in cfg.trial_seeds:
+        _check_readable(cfg, s, seed_dir(base_dir, s))
     runs = [_read_run(seed_dir(base_dir, s), s, "read", at_step) for s in cfg.trial_seeds]
     steps = min(r.global_step for r in runs)
     return BatchResult(env_id=cfg.env_id, label=label, cfg=dataclasses.replace(cfg, total_timesteps=steps),
@@ -248,6 +251,20 @@ def _run_batch_held(cfg: TrainConfig, base_dir: str, label: str, callback, train
     for s in cfg.trial_seeds:
         out.runs.append(_read_run(seed_dir(base_dir, s), s, status[s]))
     return out
+
+
+def _check_readable(cfg: TrainConfig, seed: int, run_dir: str) -> None:
+    """A report-only read refuses a run that has not started, or that ran other settings than the
+    plan (its config.json; a key it lacks predates that option and is not compared), so a table
+    never mixes another setting's numbers into a row."""
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path) or not os.path.exists(os.path.join(run_dir, "metrics.csv")):
+        raise ExperimentError(f"{run_dir!r} holds no run yet (no config.json / metrics.csv): run the command "
+                              "without --report-only to train it, or leave this seed/setting out")
+    with open(path) as f:
+        saved = json.load(f)
+    planned = _planned(cfg, seed, run_dir)
+    _check_same_run(saved, {k: v for k, v in planned.items() if k in saved}, run_dir)
 
 
 def _read_run(run_dir: str, seed: int, status: str, at_step: Optional[int] = None) -> SeedRun:
