@@ -4,6 +4,7 @@ and clear errors for bad input."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -15,6 +16,7 @@ from kippo.run.logs import read_metrics
 
 from kippo import checkpoint as ckpt_mod
 from kippo.cli import main as cli_main
+from kippo.experiments import runner as runner_mod
 from kippo.experiments.ablate import AblateConfig
 from kippo.experiments.ablate import plan as ablate_plan
 from kippo.experiments.analysis import (AnalyzeConfig, analyze, baseline_table, importance, load_sweep,
@@ -24,6 +26,7 @@ from kippo.experiments.grid import GridConfig, grid, pairs
 from kippo.experiments.runner import ExperimentError, make_config, run_batch
 from kippo.experiments.space import THESIS_SPACE, load_space, normalise, sample, trial_id
 from kippo.experiments.sweep import SweepConfig, read_results, result_columns, run_trial_env, sweep
+from kippo.training import train
 
 TINY = dict(num_steps=64, num_minibatches=4, update_epochs=2, hidden_size=32, track_tensorboard=False)
 TINY_ARGS = ["--num-steps", "64", "--num-minibatches", "4", "--update-epochs", "2", "--hidden-size", "32",
@@ -170,7 +173,7 @@ def test_a_grid_part_lands_with_report_only_while_refusing_runs_it_lacks_or_that
 
 
 @pytest.mark.slow
-def test_an_interrupted_batch_resumes_and_a_changed_plan_is_refused(tmp_path):
+def test_an_interrupted_batch_resumes_and_a_changed_plan_is_refused(tmp_path, monkeypatch):
     cfg = make_config(ENV, "kippo", [1, 2], 192, TINY)  # 3 iterations
 
     def stop_after_two(iteration, _rows):
@@ -181,7 +184,13 @@ def test_an_interrupted_batch_resumes_and_a_changed_plan_is_refused(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         run_batch(cfg, base, callback=stop_after_two)
     assert ckpt_mod.load(os.path.join(base, "s1"))["iteration"] == 2
-    res = run_batch(cfg, base)
+    # a --jobs share (workers=1: trained in its job's process) resumes there too, not on a worker
+    # per core beside the other jobs' (which ran --jobs 2 as 4 processes on 2 cores)
+    seen = []
+    monkeypatch.setattr(runner_mod, "train", lambda job, callback=None: seen.append(job.workers) or
+                        train(job, callback=callback))
+    res = run_batch(dataclasses.replace(cfg, workers=1), base)
+    assert seen == [1]
     assert [r.status for r in res.runs] == ["resumed", "resumed"]
     for r in res.runs:
         assert ckpt_mod.load(r.run_dir)["iteration"] == 3

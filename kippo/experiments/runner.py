@@ -240,8 +240,10 @@ def _run_batch_held(cfg: TrainConfig, base_dir: str, label: str, callback, train
             by_iteration.setdefault(it, []).append(s)
     resolved_total = cfg.resolve().total_timesteps
     for _, group in sorted(by_iteration.items()):  # one resume per iteration reached
+        # workers as the batch's: a job's share (workers=1) resumes in its own process, not on one
+        # worker per core beside the other jobs' (which ran --jobs 2 as 4 processes on 2 cores)
         jobs.append(TrainConfig(resume=[seed_dir(base_dir, s) for s in group], total_timesteps=resolved_total,
-                                device=cfg.device, torch_threads=cfg.torch_threads, progress=False,
+                                device=cfg.device, torch_threads=cfg.torch_threads, workers=cfg.workers, progress=False,
                                 allow_env_module=typed_modules(cfg), **{k: getattr(cfg, k) for k in TRACKING}))
     for job in jobs:
         results = train(job, callback=callback)
