@@ -106,7 +106,8 @@ class Batch:
 def run_plan(title: str, batches: list[Batch], opts: ExperimentOptions) -> list[tuple[Batch, BatchResult, BatchResult]]:
     """The loop compare / ablate / grid share: train (or continue; with --report-only just read,
     at --at-step) every batch under <out>/runs/<env>/<label>, then pair each with its
-    environment's baseline, the env's first batch. Returns (batch, result, baseline result) in the plan's order."""
+    environment's baseline, the env's first batch. Returns (batch, result, baseline result) in
+    the plan's order."""
     work = [(b.cfg, os.path.join(env_dir(opts.out, b.env_id), b.label), f"{b.env_id} {b.label}") for b in batches]
     os.makedirs(opts.out, exist_ok=True)
     if opts.report_only:
