@@ -87,14 +87,21 @@ def poi_cell(env: str) -> str:
     return f"{_ci(st['p_a_gt_b'], st['p_a_gt_b_ci'], '.2f')}, {len(seeds)} seeds"
 
 
+def runs_csv(*parts: str) -> list[dict]:
+    """The rows of one unit's per-seed CSV, docs/results/<parts> (a compare_runs.csv or
+    grid_runs.csv); [] where that unit has not landed."""
+    path = os.path.join(HERE, *parts)
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
 def all_seeds(env: str) -> dict[str, dict[int, dict]]:
     """algo -> seed -> its compare_runs.csv row, over seeds 1-4 and the fresh seeds."""
     out: dict[str, dict[int, dict]] = {}
-    for path in (os.path.join(HERE, env, "compare_runs.csv"), os.path.join(HERE, env, "fresh_seeds", "compare_runs.csv")):
-        if os.path.exists(path):
-            with open(path) as f:
-                for r in csv.DictReader(f):
-                    out.setdefault(r["algo"], {})[int(r["seed"])] = r
+    for r in runs_csv(env, "compare_runs.csv") + runs_csv(env, "fresh_seeds", "compare_runs.csv"):
+        out.setdefault(r["algo"], {})[int(r["seed"])] = r
     return out
 
 
@@ -245,11 +252,7 @@ def seeds_figure(path: str = os.path.join(HERE, "seeds.png")) -> str:
 def grid_runs(env: str) -> list[dict]:
     """The finished runs of ENV/grid/grid_runs.csv (the grid's settings and its baseline), [] before
     the grid has landed."""
-    path = os.path.join(HERE, env, "grid", "grid_runs.csv")
-    if not os.path.exists(path):
-        return []
-    with open(path) as f:
-        return [r for r in csv.DictReader(f) if r["final_ewma"] not in ("", "nan")]
+    return [r for r in runs_csv(env, "grid", "grid_runs.csv") if r["final_ewma"] not in ("", "nan")]
 
 
 def grid_settings(env: str) -> dict[tuple[int, int], dict[int, dict]]:
@@ -324,11 +327,8 @@ def grid_table() -> str:
 def best_fresh(env: str, setting: tuple[int, int]) -> list[float]:
     """Final EWMAs of a non-default setting's fresh seeds (5-12), the unit a grid whose best of six
     is not the default needs: ENV/selection/L<latent>_H<horizon>/compare_runs.csv, KIPPO rows."""
-    path = os.path.join(HERE, env, "selection", f"L{setting[0]}_H{setting[1]}", "compare_runs.csv")
-    if not os.path.exists(path):
-        return []
-    with open(path) as f:
-        return [float(r["final_ewma"]) for r in csv.DictReader(f) if r["algo"] == "kippo" and int(r["seed"]) > 4]
+    rows = runs_csv(env, "selection", f"L{setting[0]}_H{setting[1]}", "compare_runs.csv")
+    return [float(r["final_ewma"]) for r in rows if r["algo"] == "kippo" and int(r["seed"]) > 4]
 
 
 def selection_table() -> str:
@@ -380,12 +380,9 @@ def switches_table() -> str:
             "P(switch > default) [95 % CI] | P(switch > PPO) [95 % CI] |", "|---|---|---:|---:|---:|---:|---:|"]
     for name, choices in SWITCHES.items():
         value = choices[1]
-        path = os.path.join(HERE, SWITCH_ENV, "switches", f"{name}_{value}", "compare_runs.csv")
-        if not os.path.exists(path):
-            continue
-        with open(path) as f:
-            runs = {int(r["seed"]): float(r["final_ewma"]) for r in csv.DictReader(f)
-                    if r["final_ewma"] not in ("", "nan")}
+        runs = {int(r["seed"]): float(r["final_ewma"])
+                for r in runs_csv(SWITCH_ENV, "switches", f"{name}_{value}", "compare_runs.csv")
+                if r["final_ewma"] not in ("", "nan")}
         seeds = sorted(set(runs) & set(base.get("kippo", {})) & set(base.get("ppo", {})))
         if len(seeds) < 2:
             continue
