@@ -316,3 +316,23 @@ def test_selection_effect_picks_the_best_mean_and_measures_it_on_the_fresh_seeds
 def test_shape_errors_are_clear(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_the_expected_best_of_n_equal_settings_is_the_normal_order_statistic():
+    # E[max of n standard normals]: 0, 1/sqrt(pi), 3/(2 sqrt(pi)), and the tabled 1.0294 (4), 1.2672 (6)
+    assert st.expected_max_of_normals(1) == 0.0
+    assert st.expected_max_of_normals(2) == pytest.approx(1 / np.sqrt(np.pi), abs=1e-9)
+    assert st.expected_max_of_normals(3) == pytest.approx(1.5 / np.sqrt(np.pi), abs=1e-9)
+    assert st.expected_max_of_normals(4) == pytest.approx(1.029375, abs=1e-6)
+    assert st.expected_max_of_normals(6) == pytest.approx(1.267206, abs=1e-6)
+    # six equally good settings, 4 seeds of spread 300 each: the best mean is 300 / 2 * 1.2672 high
+    assert st.null_overstatement(6, 4, 300.0) == pytest.approx(190.08, abs=0.01)
+    assert st.null_overstatement(1, 4, 300.0) == 0.0
+    # a simulation of the same pick agrees (mean of the best of six 4-seed means around a common 1000)
+    rng = np.random.default_rng(0)
+    best = (1000 + 300 * rng.standard_normal((20000, 6, 4))).mean(axis=2).max(axis=1)
+    assert best.mean() - 1000 == pytest.approx(st.null_overstatement(6, 4, 300.0), abs=3.0)
+    for bad in (dict(n_settings=0, n_seeds=4, sd=1.0), dict(n_settings=2.5, n_seeds=4, sd=1.0),
+                dict(n_settings=6, n_seeds=0, sd=1.0), dict(n_settings=6, n_seeds=4, sd=-1.0)):
+        with pytest.raises(ValueError, match="must be"):
+            st.null_overstatement(**bad)

@@ -284,13 +284,11 @@ def grid_baseline(env: str) -> dict[int, dict]:
     return {int(r["seed"]): r for r in grid_runs(env) if r["algo"] == "ppo"}
 
 
-def grid_table() -> str:
-    """Tables 4.5/4.6 with our code next to the thesis' rows, per environment whose grid has landed:
-    final EWMA mean ± std over seeds 1-4 and CTE, each setting; the selected setting (the default,
-    the thesis' pick) is marked."""
-    from kippo.config import ENV_DEFAULTS
-
-    th: dict[tuple[str, tuple[int, int]], dict] = {}
+def thesis_grid() -> dict:
+    """The thesis' Tables 4.5/4.6 from published_results.csv: (thesis env id, (latent, H)) -> its KIPPO
+    row, six distinct settings per env (the selected one is in both tables), and (env id, "ppo") -> its
+    PPO row."""
+    th: dict = {}
     with open(os.path.join(HERE, "published_results.csv")) as f:
         for r in csv.DictReader(f):
             if r["source"] == "kippo_thesis" and r["table"] in ("4.5", "4.6") and r["method"] == "KIPPO":
@@ -298,6 +296,16 @@ def grid_table() -> str:
                 th[(r["env"], (lat, hor))] = r
             elif r["source"] == "kippo_thesis" and r["table"] == "4.5" and r["method"] == "PPO":
                 th[(r["env"], "ppo")] = r
+    return th
+
+
+def grid_table() -> str:
+    """Tables 4.5/4.6 with our code next to the thesis' rows, per environment whose grid has landed:
+    final EWMA mean ± std over seeds 1-4 and CTE, each setting; the selected setting (the default,
+    the thesis' pick) is marked."""
+    from kippo.config import ENV_DEFAULTS
+
+    th = thesis_grid()
     rows = ["| environment | setting (latent, H) | seeds | ours: final EWMA | ours: CTE | thesis: final EWMA | "
             "thesis: CTE |", "|---|---|---|---:|---:|---:|---:|"]
     for env in ENVS:
@@ -337,10 +345,11 @@ def selection_table() -> str:
     5-12 (kippo.experiments.stats.selection_effect). Fresh seeds exist for the selected (default)
     setting (fresh_seeds/); if our best is another one, its fresh seeds come from best_fresh."""
     from kippo.config import ENV_DEFAULTS
-    from kippo.experiments.stats import selection_effect
+    from kippo.experiments.stats import null_overstatement, selection_effect
 
     rows = ["| environment | settings | best of them on seeds 1-4 | its mean, seeds 1-4 | its mean, fresh seeds | "
-            "overstatement [95 % CI] | the selected setting: seeds 1-4 / fresh |", "|---|---:|---|---:|---:|---:|---:|"]
+            "overstatement [95 % CI] | noise alone would give | the selected setting: seeds 1-4 / fresh |",
+            "|---|---:|---|---:|---:|---:|---:|---:|"]
     for env in ENVS:
         grid = grid_settings(env)
         if len(grid) < 6:
@@ -352,16 +361,46 @@ def selection_table() -> str:
         fresh = [float(r["final_ewma"]) for r in fresh_rows.values()]
         sel_cell = f"{np.mean(picked[sel]):.1f} / " + (f"{np.mean(fresh):.1f} ({len(fresh)})" if fresh else "–")
         best = max(picked, key=lambda k: np.mean(picked[k]))  # selection_effect's pick, for the row without fresh seeds
+        # six equally good settings at the pooled per-seed spread (ddof 1): the winner's curse of noise alone
+        sd = float(np.sqrt(np.mean([np.var(v, ddof=1) for v in picked.values()])))
+        noise = f"{null_overstatement(len(picked), min(map(len, picked.values())), sd):.1f}"
         fresh_b = fresh if best == sel else best_fresh(env, best)
         if len(fresh_b) >= 2:
             r = selection_effect(picked, fresh_b, seed=0)
             rows.append(f"| {env} | {len(picked)} | {best[0]}, {best[1]} | {r['picked_mean']:.1f} | "
                         f"{r['fresh_mean']:.1f} ({len(fresh_b)} seeds) | "
-                        f"{_ci(r['overstatement'], r['overstatement_ci'])} | {sel_cell} |")
+                        f"{_ci(r['overstatement'], r['overstatement_ci'])} | {noise} | {sel_cell} |")
         else:
             rows.append(f"| {env} | {len(picked)} | {best[0]}, {best[1]} | {np.mean(picked[best]):.1f} | "
-                        f"(its fresh seeds not run) | – | {sel_cell} |")
+                        f"(its fresh seeds not run) | – | {noise} | {sel_cell} |")
     return "\n".join(rows) if len(rows) > 2 else "(no environment has all six settings on seeds 1-4 yet)"
+
+
+def thesis_selection_table() -> str:
+    """The winner's curse in the thesis' own Tables 4.5/4.6, whose seeds we cannot rerun: how far its
+    best of six settings (Table 4.3's KIPPO row) stands above the mean of the six, against what noise
+    alone would make of six equally good settings on 4 seeds at the tables' pooled spread
+    (kippo.experiments.stats.null_overstatement; the mean of six estimates their common mean then, so
+    best - mean of six has that expectation). Far above it: the settings differ in truth. Next to it,
+    our KIPPO at the selected setting over all our seeds."""
+    from kippo.experiments.stats import null_overstatement
+
+    th = thesis_grid()
+    rows = ["| environment | thesis: PPO | thesis: best of six | mean of six | best - mean of six | "
+            "pooled std per seed | noise alone would give | ours: KIPPO, selected setting (seeds) |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for env in ENVS:
+        tid = THESIS_ID.get(env, env)
+        six = [r for (e, k), r in th.items() if e == tid and k != "ppo"]
+        if len(six) != 6:
+            raise ValueError(f"{tid}: {len(six)} settings in published_results.csv's Tables 4.5/4.6, expected 6")
+        m = np.array([float(r["final_ewma_mean"]) for r in six])
+        sd = float(np.sqrt(np.mean([float(r["final_ewma_std"]) ** 2 for r in six])))
+        noise = null_overstatement(6, int(six[0]["seeds"]), sd)
+        k = [float(r["final_ewma"]) for r in all_seeds(env).get("kippo", {}).values()]
+        rows.append(f"| {env} | {float(th[(tid, 'ppo')]['final_ewma_mean']):.1f} | {m.max():.1f} | {m.mean():.1f} | "
+                    f"{m.max() - m.mean():.1f} | {sd:.1f} | {noise:.1f} | {np.mean(k):.1f} ({len(k)}) |")
+    return "\n".join(rows)
 
 
 SWITCH_ENV = "Hopper-v4"
@@ -456,6 +495,7 @@ SECTIONS = {
     (RESULTS_README, "stats"): stats_table, (RESULTS_README, "ewma"): ewma_table,
     (RESULTS_README, "subsets"): subsets_table, (RESULTS_README, "grid"): grid_table,
     (RESULTS_README, "selection"): selection_table, (RESULTS_README, "switches"): switches_table,
+    (RESULTS_README, "thesis_selection"): thesis_selection_table,
 }
 
 

@@ -17,6 +17,7 @@ order). Two methods may have different numbers of runs but need the same tasks.
     normalise(s, low, high), pooled_minmax(*s)   min-max per task, to aggregate over environments
     compare_methods(a, b)                 all of the above for a results table / notebook
     selection_effect(picked_on, fresh)    how much a best-of-N pick overstates its setting on new seeds
+    null_overstatement(n, seeds, sd)      ... and how much it would if all N settings were equally good
 
 Randomness is a numpy Generator (`seed`: an int, a Generator or None), so intervals are
 deterministic given a seed. The default is 10,000 resamples (rliable uses 50,000 for intervals):
@@ -31,6 +32,7 @@ from collections.abc import Callable, Mapping
 from typing import Any, Union
 
 import numpy as np
+import scipy.integrate
 import scipy.stats
 
 ArrayLike = Any
@@ -336,3 +338,30 @@ def selection_effect(picked_on: Mapping[Any, ArrayLike], fresh: ArrayLike, seed:
     return {"best": best, "n_settings": len(picked_on), "picked_mean": means[best], "fresh_mean": float(y.mean()),
             "overstatement": float(point), "overstatement_ci": (float(ci[0]), float(ci[1])),
             "rank_of_mean": dict(sorted(means.items(), key=lambda kv: -kv[1]))}
+
+
+def expected_max_of_normals(n: int) -> float:
+    """E[max of n independent standard normals] (0 for n = 1, 1/sqrt(pi) for n = 2, ~1.267 for 6), by
+    quadrature of x * n * phi(x) * Phi(x)^(n-1)."""
+    if int(n) != n or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    n = int(n)
+    if n == 1:
+        return 0.0
+    f = lambda x: x * n * scipy.stats.norm.pdf(x) * scipy.stats.norm.cdf(x) ** (n - 1)  # noqa: E731
+    return float(scipy.integrate.quad(f, -np.inf, np.inf)[0])
+
+
+def null_overstatement(n_settings: int, n_seeds: int, sd: float) -> float:
+    """What picking the best of n_settings overstates it by when all of them are equally good: each
+    setting's score is the mean of n_seeds runs of spread sd (normal), so the best mean exceeds the
+    common true mean by sd / sqrt(n_seeds) * E[max of n_settings standard normals] on average.
+
+    Why: it is the winner's curse the noise alone makes, the yardstick for a measured selection
+    effect (selection_effect) and for a published best-of-N table whose seeds we cannot rerun. Real
+    differences between the settings make the pick's overstatement smaller than this."""
+    if n_seeds < 1:
+        raise ValueError(f"n_seeds must be at least 1, got {n_seeds!r}")
+    if not np.isfinite(sd) or sd < 0:
+        raise ValueError(f"sd must be a finite number >= 0, got {sd!r}")
+    return float(sd) / np.sqrt(n_seeds) * expected_max_of_normals(n_settings)
