@@ -348,8 +348,8 @@ def selection_table() -> str:
     from kippo.experiments.stats import null_overstatement, selection_effect
 
     rows = ["| environment | settings | best of them on seeds 1-4 | its mean, seeds 1-4 | its mean, fresh seeds | "
-            "overstatement [95 % CI] | noise alone would give | the selected setting: seeds 1-4 / fresh |",
-            "|---|---:|---|---:|---:|---:|---:|---:|"]
+            "overstatement [95 % CI] | best - mean of the settings, seeds 1-4 | noise alone would give | "
+            "the selected setting: seeds 1-4 / fresh |", "|---|---:|---|---:|---:|---:|---:|---:|---:|"]
     for env in ENVS:
         grid = grid_settings(env)
         if len(grid) < 6:
@@ -363,7 +363,8 @@ def selection_table() -> str:
         best = max(picked, key=lambda k: np.mean(picked[k]))  # selection_effect's pick, for the row without fresh seeds
         # six equally good settings at the pooled per-seed spread (ddof 1): the winner's curse of noise alone
         sd = float(np.sqrt(np.mean([np.var(v, ddof=1) for v in picked.values()])))
-        noise = f"{null_overstatement(len(picked), min(map(len, picked.values())), sd):.1f}"
+        spread = np.mean(picked[best]) - np.mean([np.mean(v) for v in picked.values()])
+        noise = f"{spread:.1f} | {null_overstatement(len(picked), min(map(len, picked.values())), sd):.1f}"
         fresh_b = fresh if best == sel else best_fresh(env, best)
         if len(fresh_b) >= 2:
             r = selection_effect(picked, fresh_b, seed=0)
