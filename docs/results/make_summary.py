@@ -343,7 +343,9 @@ def selection_table() -> str:
     """The selection effect, measured: per environment whose six settings have seeds 1-4, the best
     of six on seeds 1-4 (what Table 4.3 would report) against the same setting on the fresh seeds
     5-12 (kippo.experiments.stats.selection_effect). Fresh seeds exist for the selected (default)
-    setting (fresh_seeds/); if our best is another one, its fresh seeds come from best_fresh."""
+    setting (fresh_seeds/); if our best is another one, its fresh seeds come from best_fresh. Beside
+    it, how level the settings are: the best's lead over the mean of the settings on seeds 1-4, and
+    the lead noise alone would give six equally good ones (null_overstatement)."""
     from kippo.config import ENV_DEFAULTS
     from kippo.experiments.stats import null_overstatement, selection_effect
 
@@ -364,16 +366,16 @@ def selection_table() -> str:
         # six equally good settings at the pooled per-seed spread (ddof 1): the winner's curse of noise alone
         sd = float(np.sqrt(np.mean([np.var(v, ddof=1) for v in picked.values()])))
         spread = np.mean(picked[best]) - np.mean([np.mean(v) for v in picked.values()])
-        noise = f"{spread:.1f} | {null_overstatement(len(picked), min(map(len, picked.values())), sd):.1f}"
+        level = f"{spread:.1f} | {null_overstatement(len(picked), min(map(len, picked.values())), sd):.1f}"
         fresh_b = fresh if best == sel else best_fresh(env, best)
         if len(fresh_b) >= 2:
             r = selection_effect(picked, fresh_b, seed=0)
             rows.append(f"| {env} | {len(picked)} | {best[0]}, {best[1]} | {r['picked_mean']:.1f} | "
                         f"{r['fresh_mean']:.1f} ({len(fresh_b)} seeds) | "
-                        f"{_ci(r['overstatement'], r['overstatement_ci'])} | {noise} | {sel_cell} |")
+                        f"{_ci(r['overstatement'], r['overstatement_ci'])} | {level} | {sel_cell} |")
         else:
             rows.append(f"| {env} | {len(picked)} | {best[0]}, {best[1]} | {np.mean(picked[best]):.1f} | "
-                        f"(its fresh seeds not run) | – | {noise} | {sel_cell} |")
+                        f"(its fresh seeds not run) | – | {level} | {sel_cell} |")
     return "\n".join(rows) if len(rows) > 2 else "(no environment has all six settings on seeds 1-4 yet)"
 
 
