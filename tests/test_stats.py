@@ -336,3 +336,20 @@ def test_the_expected_best_of_n_equal_settings_is_the_normal_order_statistic():
                 dict(n_settings=6, n_seeds=0, sd=1.0), dict(n_settings=6, n_seeds=4, sd=-1.0)):
         with pytest.raises(ValueError, match="must be"):
             st.null_overstatement(**bad)
+
+
+def test_the_lead_of_the_best_of_equal_settings_has_its_hand_computed_tail():
+    # two settings: best - mean = |m1 - m2| / 2 with m1 - m2 ~ N(0, 2 sd^2 / k), so
+    # P(lead >= t) = 2 (1 - Phi(2 t sqrt(k) / (sqrt(2) sd))); sd 300, k 4, t 150: 2 (1 - Phi(sqrt(2)))
+    p = st.null_lead_pvalue(2, 4, 300.0, 150.0, draws=400_000, seed=1)
+    assert p == pytest.approx(2 * (1 - scipy.stats.norm.cdf(np.sqrt(2))), abs=0.003)  # 0.1573
+    # six settings: the mean lead is null_overstatement, so a lead at it is exceeded often, three times it rarely
+    e = st.null_overstatement(6, 4, 300.0)
+    assert 0.3 < st.null_lead_pvalue(6, 4, 300.0, e) < 0.6
+    assert st.null_lead_pvalue(6, 4, 300.0, 3 * e) < 0.001
+    assert st.null_lead_pvalue(6, 4, 300.0, 0.0) == 1.0
+    assert st.null_lead_pvalue(6, 4, 300.0, 440.2, seed=3) == st.null_lead_pvalue(6, 4, 300.0, 440.2, seed=3)
+    for bad, match in ((dict(n_settings=1), "n_settings"), (dict(n_seeds=0), "n_seeds"), (dict(sd=0.0), "sd")):
+        kw = dict(n_settings=6, n_seeds=4, sd=300.0, lead=1.0) | bad
+        with pytest.raises(ValueError, match=match):
+            st.null_lead_pvalue(**kw)

@@ -109,6 +109,11 @@ def _ci(point: float, ci, fmt: str = ".1f") -> str:
     return f"{point:{fmt}} [{ci[0]:{fmt}}, {ci[1]:{fmt}}]"
 
 
+def _p(p: float) -> str:
+    """A Monte-Carlo p-value of null_lead_pvalue's 200,000 draws: three decimals, or < 0.001."""
+    return f"{p:.3f}" if p >= 0.001 else "< 0.001"
+
+
 def seeds_text(seeds: list[int]) -> str:
     seeds = sorted(seeds)
     runs, start = [], seeds[0]
@@ -347,11 +352,12 @@ def selection_table() -> str:
     it, how level the settings are: the best's lead over the mean of the settings on seeds 1-4, and
     the lead noise alone would give six equally good ones (null_overstatement)."""
     from kippo.config import ENV_DEFAULTS
-    from kippo.experiments.stats import null_overstatement, selection_effect
+    from kippo.experiments.stats import null_lead_pvalue, null_overstatement, selection_effect
 
     rows = ["| environment | settings | best of them on seeds 1-4 | its mean, seeds 1-4 | its mean, fresh seeds | "
             "overstatement [95 % CI] | best - mean of the settings, seeds 1-4 | noise alone would give | "
-            "the selected setting: seeds 1-4 / fresh |", "|---|---:|---|---:|---:|---:|---:|---:|---:|"]
+            "P(noise alone leads this far) | the selected setting: seeds 1-4 / fresh |",
+            "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
     for env in ENVS:
         grid = grid_settings(env)
         if len(grid) < 6:
@@ -366,7 +372,9 @@ def selection_table() -> str:
         # six equally good settings at the pooled per-seed spread (ddof 1): the winner's curse of noise alone
         sd = float(np.sqrt(np.mean([np.var(v, ddof=1) for v in picked.values()])))
         spread = np.mean(picked[best]) - np.mean([np.mean(v) for v in picked.values()])
-        level = f"{spread:.1f} | {null_overstatement(len(picked), min(map(len, picked.values())), sd):.1f}"
+        k = min(map(len, picked.values()))
+        level = (f"{spread:.1f} | {null_overstatement(len(picked), k, sd):.1f} | "
+                 f"{_p(null_lead_pvalue(len(picked), k, sd, spread))}")
         fresh_b = fresh if best == sel else best_fresh(env, best)
         if len(fresh_b) >= 2:
             r = selection_effect(picked, fresh_b, seed=0)
@@ -386,12 +394,12 @@ def thesis_selection_table() -> str:
     (kippo.experiments.stats.null_overstatement; the mean of six estimates their common mean then, so
     best - mean of six has that expectation). Far above it: the settings differ in truth. Next to it,
     our KIPPO at the selected setting over all our seeds."""
-    from kippo.experiments.stats import null_overstatement
+    from kippo.experiments.stats import null_lead_pvalue, null_overstatement
 
     th = thesis_grid()
     rows = ["| environment | thesis: PPO | thesis: best of six | mean of six | best - mean of six | "
-            "pooled std per seed | noise alone would give | ours: KIPPO, selected setting (seeds) |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|"]
+            "pooled std per seed | noise alone would give | P(noise alone leads this far) | "
+            "ours: KIPPO, selected setting (seeds) |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for env in ENVS:
         tid = THESIS_ID.get(env, env)
         six = [r for (e, k), r in th.items() if e == tid and k != "ppo"]
@@ -399,10 +407,11 @@ def thesis_selection_table() -> str:
             raise ValueError(f"{tid}: {len(six)} settings in published_results.csv's Tables 4.5/4.6, expected 6")
         m = np.array([float(r["final_ewma_mean"]) for r in six])
         sd = float(np.sqrt(np.mean([float(r["final_ewma_std"]) ** 2 for r in six])))
-        noise = null_overstatement(6, int(six[0]["seeds"]), sd)
+        n_seeds = int(six[0]["seeds"])
+        noise, p = null_overstatement(6, n_seeds, sd), null_lead_pvalue(6, n_seeds, sd, m.max() - m.mean())
         k = [float(r["final_ewma"]) for r in all_seeds(env).get("kippo", {}).values()]
         rows.append(f"| {env} | {float(th[(tid, 'ppo')]['final_ewma_mean']):.1f} | {m.max():.1f} | {m.mean():.1f} | "
-                    f"{m.max() - m.mean():.1f} | {sd:.1f} | {noise:.1f} | {np.mean(k):.1f} ({len(k)}) |")
+                    f"{m.max() - m.mean():.1f} | {sd:.1f} | {noise:.1f} | {_p(p)} | {np.mean(k):.1f} ({len(k)}) |")
     return "\n".join(rows)
 
 

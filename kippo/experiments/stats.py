@@ -18,6 +18,7 @@ order). Two methods may have different numbers of runs but need the same tasks.
     compare_methods(a, b)                 all of the above for a results table / notebook
     selection_effect(picked_on, fresh)    how much a best-of-N pick overstates its setting on new seeds
     null_overstatement(n, seeds, sd)      ... and how much it would if all N settings were equally good
+    null_lead_pvalue(n, seeds, sd, lead)  how often noise alone puts the best of N `lead` above their mean
 
 Randomness is a numpy Generator (`seed`: an int, a Generator or None), so intervals are
 deterministic given a seed. The default is 10,000 resamples (rliable uses 50,000 for intervals):
@@ -365,3 +366,20 @@ def null_overstatement(n_settings: int, n_seeds: int, sd: float) -> float:
     if not np.isfinite(sd) or sd < 0:
         raise ValueError(f"sd must be a finite number >= 0, got {sd!r}")
     return float(sd) / np.sqrt(n_seeds) * expected_max_of_normals(n_settings)
+
+
+def null_lead_pvalue(n_settings: int, n_seeds: int, sd: float, lead: float, draws: int = 200_000,
+                     seed: Seed = 0) -> float:
+    """P(best - mean of n_settings >= lead) when all of them are equally good (each the mean of n_seeds
+    normal runs of spread sd): how often noise alone puts the best of N this far above the mean of the
+    N. A small value says the settings differ in truth (or sd understates the spread). Monte Carlo over
+    `draws` replays of the N settings (the standard error of a p near 0.05 is ~0.0005 at the default)."""
+    if int(n_settings) != n_settings or n_settings < 2:
+        raise ValueError(f"n_settings must be an integer >= 2 (a lead needs two settings), got {n_settings!r}")
+    if n_seeds < 1:
+        raise ValueError(f"n_seeds must be at least 1, got {n_seeds!r}")
+    if not np.isfinite(sd) or sd <= 0:
+        raise ValueError(f"sd must be a finite number > 0, got {sd!r}")
+    rng = np.random.default_rng(seed)
+    means = rng.standard_normal((draws, int(n_settings))) * (float(sd) / np.sqrt(n_seeds))  # [draws, settings]
+    return float(np.mean(means.max(axis=1) - means.mean(axis=1) >= lead))
