@@ -350,7 +350,8 @@ def selection_table() -> str:
     5-12 (kippo.experiments.stats.selection_effect). Fresh seeds exist for the selected (default)
     setting (fresh_seeds/); if our best is another one, its fresh seeds come from best_fresh. Beside
     it, how level the settings are: the best's lead over the mean of the settings on seeds 1-4, and
-    the lead noise alone would give six equally good ones (null_overstatement)."""
+    the lead noise alone would give six equally good ones (null_overstatement), and how often noise
+    alone leads that far (null_lead_pvalue)."""
     from kippo.config import ENV_DEFAULTS
     from kippo.experiments.stats import null_lead_pvalue, null_overstatement, selection_effect
 
@@ -371,10 +372,10 @@ def selection_table() -> str:
         best = max(picked, key=lambda k: np.mean(picked[k]))  # selection_effect's pick, for the row without fresh seeds
         # six equally good settings at the pooled per-seed spread (ddof 1): the winner's curse of noise alone
         sd = float(np.sqrt(np.mean([np.var(v, ddof=1) for v in picked.values()])))
-        spread = np.mean(picked[best]) - np.mean([np.mean(v) for v in picked.values()])
+        lead = np.mean(picked[best]) - np.mean([np.mean(v) for v in picked.values()])
         k = min(map(len, picked.values()))
-        level = (f"{spread:.1f} | {null_overstatement(len(picked), k, sd):.1f} | "
-                 f"{_p(null_lead_pvalue(len(picked), k, sd, spread))}")
+        level = (f"{lead:.1f} | {null_overstatement(len(picked), k, sd):.1f} | "
+                 f"{_p(null_lead_pvalue(len(picked), k, sd, lead))}")
         fresh_b = fresh if best == sel else best_fresh(env, best)
         if len(fresh_b) >= 2:
             r = selection_effect(picked, fresh_b, seed=0)
