@@ -109,9 +109,14 @@ def _ci(point: float, ci, fmt: str = ".1f") -> str:
     return f"{point:{fmt}} [{ci[0]:{fmt}}, {ci[1]:{fmt}}]"
 
 
-def _p(p: float) -> str:
-    """A Monte-Carlo p-value of null_lead_pvalue's 200,000 draws: three decimals, or < 0.001."""
-    return f"{p:.3f}" if p >= 0.001 else "< 0.001"
+def noise_cells(n_settings: int, n_seeds: int, sd: float, lead: float) -> str:
+    """The two "noise alone" cells of the selection tables: the lead six equally good settings would
+    give on average, and how often they lead as far as `lead` (a Monte-Carlo p: three decimals, or
+    < 0.001)."""
+    from kippo.experiments.stats import null_lead_pvalue, null_overstatement
+
+    p = null_lead_pvalue(n_settings, n_seeds, sd, lead)
+    return f"{null_overstatement(n_settings, n_seeds, sd):.1f} | " + (f"{p:.3f}" if p >= 0.001 else "< 0.001")
 
 
 def seeds_text(seeds: list[int]) -> str:
@@ -353,7 +358,7 @@ def selection_table() -> str:
     the lead noise alone would give six equally good ones (null_overstatement), and how often noise
     alone leads that far (null_lead_pvalue)."""
     from kippo.config import ENV_DEFAULTS
-    from kippo.experiments.stats import null_lead_pvalue, null_overstatement, selection_effect
+    from kippo.experiments.stats import selection_effect
 
     rows = ["| environment | settings | best of them on seeds 1-4 | its mean, seeds 1-4 | its mean, fresh seeds | "
             "overstatement [95 % CI] | best - mean of the settings, seeds 1-4 | noise alone would give | "
@@ -374,8 +379,7 @@ def selection_table() -> str:
         sd = float(np.sqrt(np.mean([np.var(v, ddof=1) for v in picked.values()])))
         lead = np.mean(picked[best]) - np.mean([np.mean(v) for v in picked.values()])
         k = min(map(len, picked.values()))
-        level = (f"{lead:.1f} | {null_overstatement(len(picked), k, sd):.1f} | "
-                 f"{_p(null_lead_pvalue(len(picked), k, sd, lead))}")
+        level = f"{lead:.1f} | {noise_cells(len(picked), k, sd, lead)}"
         fresh_b = fresh if best == sel else best_fresh(env, best)
         if len(fresh_b) >= 2:
             r = selection_effect(picked, fresh_b, seed=0)
@@ -395,8 +399,6 @@ def thesis_selection_table() -> str:
     (kippo.experiments.stats.null_overstatement; the mean of six estimates their common mean then, so
     best - mean of six has that expectation). Far above it: the settings differ in truth. Next to it,
     our KIPPO at the selected setting over all our seeds."""
-    from kippo.experiments.stats import null_lead_pvalue, null_overstatement
-
     th = thesis_grid()
     rows = ["| environment | thesis: PPO | thesis: best of six | mean of six | best - mean of six | "
             "pooled std per seed | noise alone would give | P(noise alone leads this far) | "
@@ -409,10 +411,10 @@ def thesis_selection_table() -> str:
         m = np.array([float(r["final_ewma_mean"]) for r in six])
         sd = float(np.sqrt(np.mean([float(r["final_ewma_std"]) ** 2 for r in six])))
         n_seeds = int(six[0]["seeds"])
-        noise, p = null_overstatement(6, n_seeds, sd), null_lead_pvalue(6, n_seeds, sd, m.max() - m.mean())
         k = [float(r["final_ewma"]) for r in all_seeds(env).get("kippo", {}).values()]
         rows.append(f"| {env} | {float(th[(tid, 'ppo')]['final_ewma_mean']):.1f} | {m.max():.1f} | {m.mean():.1f} | "
-                    f"{m.max() - m.mean():.1f} | {sd:.1f} | {noise:.1f} | {_p(p)} | {np.mean(k):.1f} ({len(k)}) |")
+                    f"{m.max() - m.mean():.1f} | {sd:.1f} | {noise_cells(6, n_seeds, sd, m.max() - m.mean())} | "
+                    f"{np.mean(k):.1f} ({len(k)}) |")
     return "\n".join(rows)
 
 
