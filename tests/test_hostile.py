@@ -139,6 +139,13 @@ def pickle_ckpt(ctx: Ctx, name: str, payload) -> Path:
     return p
 
 
+def legacy_bytes(obj) -> bytes:
+    """obj in torch's legacy (pre-1.6, non-zip) format, which torch >= 2.16 refuses unread."""
+    buf = io.BytesIO()
+    torch.save(obj, buf, _use_new_zipfile_serialization=False)
+    return buf.getvalue()
+
+
 def in_run(ctx: Ctx, data: bytes | None = None, obj=None) -> Path:
     """A copy of the trained run whose latest.pt is replaced by `data` bytes or `obj` (torch.save)."""
     run = ctx.run_copy()
@@ -270,6 +277,15 @@ CASES = [
     Case("pickle-legacy-format", "inspect",
          lambda c: INSPECT(c, c.file("l.pt", pickle.dumps(_Call(os.system, _touch(c.marker)), protocol=2))),
          r"pickled Python code.*posix\.system"),
+    Case("pickle-legacy-protocol-4", "load",
+         lambda c: LOAD(c.file("l4.pt", pickle.dumps({"w": [_Call(subprocess.Popen, ["touch", str(c.marker)])]},
+                                                     protocol=4))), r"pickled Python code.*subprocess\.Popen"),
+    Case("legacy-torch-format-numpy", "eval",
+         lambda c: EVAL(c.file("ln.pt", legacy_bytes({"w": __import__("numpy").zeros(3)}))),
+         r"pickled Python code.*numpy"),
+    Case("legacy-torch-format-tensors", "load",
+         lambda c: LOAD(c.file("lt.pt", legacy_bytes({"format": "kippo-checkpoint", "w": torch.zeros(2)}))),
+         r"legacy non-zip format|format version"),  # torch >= 2.16 refuses it unread; older torch reads it
     Case("pickle-builtins-eval", "view",
          lambda c: VIEW(pickle_ckpt(c, "v.pt", _Call(eval, f"open({str(c.marker)!r}, 'w')"))), r"pickled Python code"),
     Case("pickle-subprocess", "load",
@@ -770,3 +786,24 @@ def test_a_corrupt_latent_history_is_a_value_error_and_a_resume_replaces_it(trai
     train(TrainConfig(resume=[str(run)], total_timesteps=192, progress=False))
     h = latent_history.read(str(run))
     assert h is not None and list(h.iteration) == [3]
+
+
+def test_pickled_globals_names_the_code_of_every_protocol_and_nothing_in_plain_data(tmp_path):
+    """The static scan behind the legacy-format message (torch >= 2.16 no longer looks inside such
+    files): every protocol's GLOBAL / STACK_GLOBAL, memoised names, Python 2 names mapped as
+    Python 3 reads them, several pickles in a row, and no false alarm on plain data or text."""
+    from kippo.checkpoint.io import pickled_globals
+
+    f = tmp_path / "p.pkl"
+    for proto in range(pickle.HIGHEST_PROTOCOL + 1):
+        obj = {"a": [_Call(os.system, "x")], "b": _Call(subprocess.Popen, ["y"]), "c": _Call(os.system, "z")}
+        f.write_bytes(pickle.dumps(obj, protocol=proto))
+        assert pickled_globals(str(f)) == [f"{os.system.__module__}.system", "subprocess.Popen"], proto
+    f.write_bytes(pickle.dumps(1, protocol=2) + pickle.dumps(_Call(eval, "1"), protocol=2))
+    assert pickled_globals(str(f)) == ["builtins.eval"]
+    f.write_bytes(pickle.dumps({"x": [1.0, "posix system", b"c"], "y": (None, True)}, protocol=4))
+    assert pickled_globals(str(f)) == []
+    f.write_bytes(b"cposix\nsystem\n(not a pickle after this")  # starts as a protocol-0 GLOBAL, never ends
+    assert pickled_globals(str(f)) == []
+    f.write_bytes(legacy_bytes({"w": torch.zeros(2)}))
+    assert "torch._utils._rebuild_tensor_v2" in pickled_globals(str(f))  # allowed by weights-only: not called code
