@@ -249,9 +249,29 @@ def test_compare_methods_row():
     assert (r["n_tasks"], r["n_runs_a"], r["n_runs_b"], r["reps"], r["size"]) == (3, 5, 4, 2000, 0.95)
     assert r["iqm_a"] == st.iqm(X) and r["mean_b"] == st.mean(Y)
     assert r["p_a_gt_b"] == st.probability_of_improvement(X, Y)
-    for k in ("iqm_a", "iqm_b", "mean_a", "mean_b", "p_a_gt_b"):
+    assert r["mean_diff"] == pytest.approx(r["mean_a"] - r["mean_b"], abs=1e-12)
+    for k in ("iqm_a", "iqm_b", "mean_a", "mean_b", "p_a_gt_b", "mean_diff"):
         lo, hi = r[f"{k}_ci"]
         assert lo <= r[k] <= hi, k
+
+
+def test_mean_difference_by_hand():
+    """a = 1, 2, 3 against b = 10, 10: the difference is 2 - 10 = -8. A resample of a has mean 1 (all
+    three draws 1) with chance 1/27 = 3.7 % and mean 3 likewise, both above the 2.5 % tails, so the
+    95 % percentile interval is exactly the extremes, -9 and -7 (b has no spread)."""
+    r = st.compare_methods(np.array([1.0, 2.0, 3.0]), np.array([10.0, 10.0]), seed=0, reps=20000)
+    assert r["mean_diff"] == -8.0
+    assert r["mean_diff_ci"] == (-9.0, -7.0)
+
+
+def test_the_difference_leaves_the_older_intervals_unchanged():
+    """The difference's stream is a fourth child of the seed: the first three, and so every interval
+    published before it was added, are the same draws as with three children."""
+    r = st.compare_methods(X, Y, seed=3, reps=2000)
+    ga, _, gp = np.random.default_rng(3).spawn(3)
+    assert r["p_a_gt_b_ci"] == tuple(st.stratified_bootstrap_ci(st.probability_of_improvement, X, Y, reps=2000,
+                                                                seed=gp)[1])
+    assert r["iqm_a_ci"][0] == st.stratified_bootstrap_ci(st.iqm, X, reps=2000, seed=ga)[1][0]
 
 
 def test_performance_profile_figure_draws_the_profiles_it_returns(tmp_path):

@@ -425,13 +425,15 @@ def switches_table() -> str:
     """Item 4 of issue 19, the deviations measured: each thesis-reading switch alone (kippo.config
     SWITCHES, the non-default value) on SWITCH_ENV's fresh seeds, from
     ENV/switches/<switch>_<value>/compare_runs.csv, against the default KIPPO and PPO on the same
-    seeds (fresh_seeds/compare_runs.csv): IQM with its interval, P(switch > default), P(switch > PPO)."""
+    seeds (fresh_seeds/compare_runs.csv): IQM with its interval, the difference of means to the default
+    (the effect in returns), P(switch > default), P(switch > PPO)."""
     from kippo.config import SWITCHES
     from kippo.experiments.stats import compare_methods
 
     base = all_seeds(SWITCH_ENV)
     rows = ["| switch (alone) | seeds | its mean ± std | its IQM [95 % CI] | default KIPPO, same seeds: IQM | "
-            "P(switch > default) [95 % CI] | P(switch > PPO) [95 % CI] |", "|---|---|---:|---:|---:|---:|---:|"]
+            "switch - default: mean [95 % CI] | P(switch > default) [95 % CI] | P(switch > PPO) [95 % CI] |",
+            "|---|---|---:|---:|---:|---:|---:|---:|"]
     for name, choices in SWITCHES.items():
         value = choices[1]
         runs = {int(r["seed"]): float(r["final_ewma"])
@@ -446,7 +448,8 @@ def switches_table() -> str:
         vs_k, vs_p = compare_methods(x, k, seed=0), compare_methods(x, p, seed=0)
         rows.append(f"| `--{name.replace('_', '-')} {value}` | {seeds_text(seeds)} ({len(seeds)}) | "
                     f"{x.mean():.1f} ± {x.std():.1f} | {_ci(vs_k['iqm_a'], vs_k['iqm_a_ci'])} | "
-                    f"{_ci(vs_k['iqm_b'], vs_k['iqm_b_ci'])} | {_ci(vs_k['p_a_gt_b'], vs_k['p_a_gt_b_ci'], '.2f')} | "
+                    f"{_ci(vs_k['iqm_b'], vs_k['iqm_b_ci'])} | {_ci(vs_k['mean_diff'], vs_k['mean_diff_ci'])} | "
+                    f"{_ci(vs_k['p_a_gt_b'], vs_k['p_a_gt_b_ci'], '.2f')} | "
                     f"{_ci(vs_p['p_a_gt_b'], vs_p['p_a_gt_b_ci'], '.2f')} |")
     return "\n".join(rows) if len(rows) > 2 else "(no switch's runs have landed yet)"
 

@@ -285,16 +285,25 @@ def _iqm_and_mean_b(s: np.ndarray) -> np.ndarray:
     return np.stack([_iqm_b(s), _mean_b(s)], axis=1)
 
 
+def _diff_of_means_b(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    # x [B, n, tasks], y [B, m, tasks] -> [B]: mean over runs and tasks of x minus that of y
+    return x.mean(axis=(1, 2)) - y.mean(axis=(1, 2))
+
+
 def compare_methods(a: Scores, b: Scores, seed: Seed = 0, reps: int = DEFAULT_REPS, size: float = 0.95) -> dict:
     """Method a against method b on one environment (vectors [runs]) or several ([runs, tasks] or
     dicts {env: [runs]}; normalise them first for iqm / mean to mean anything across environments).
 
     Returns {"n_tasks", "n_runs_a", "n_runs_b", "iqm_a", "iqm_a_ci", "iqm_b", "iqm_b_ci", "mean_a",
-    "mean_a_ci", "mean_b", "mean_b_ci", "p_a_gt_b", "p_a_gt_b_ci", "reps", "size"}, each *_ci a
-    (lower, upper) tuple of the stratified-bootstrap percentile interval (`size`, 95 % by default).
-    The intervals of a, of b and of P(a > b) use three independent streams spawned from `seed`."""
+    "mean_a_ci", "mean_b", "mean_b_ci", "p_a_gt_b", "p_a_gt_b_ci", "mean_diff", "mean_diff_ci",
+    "reps", "size"}, each *_ci a (lower, upper) tuple of the stratified-bootstrap percentile interval
+    (`size`, 95 % by default); mean_diff is mean_a - mean_b, the effect in the scores' own units
+    (returns, or normalised scores), a and b resampled independently as for P(a > b).
+    The intervals of a, of b, of P(a > b) and of the difference use four independent streams spawned
+    from `seed` (the first three as before the difference was added: spawning one more child leaves
+    the earlier children unchanged, so published intervals did not move)."""
     xa, xb, keys = _pair(a, b)
-    ga, gb, gp = np.random.default_rng(seed).spawn(3)
+    ga, gb, gp, gd = np.random.default_rng(seed).spawn(4)
     out: dict = {"n_tasks": xa.shape[1], "n_runs_a": xa.shape[0], "n_runs_b": xb.shape[0]}
     if keys is not None:
         out["tasks"] = keys
@@ -304,16 +313,13 @@ def compare_methods(a: Scores, b: Scores, seed: Seed = 0, reps: int = DEFAULT_RE
         out[f"mean_{tag}"], out[f"mean_{tag}_ci"] = float(point[1]), (float(ci[0, 1]), float(ci[1, 1]))
     point, ci = stratified_bootstrap_ci(probability_of_improvement, xa, xb, reps=reps, size=size, seed=gp)
     out["p_a_gt_b"], out["p_a_gt_b_ci"] = point, (float(ci[0]), float(ci[1]))
+    point, ci = stratified_bootstrap_ci(_diff_of_means_b, xa, xb, reps=reps, size=size, seed=gd, batched=True)
+    out["mean_diff"], out["mean_diff_ci"] = float(point), (float(ci[0]), float(ci[1]))
     out["reps"], out["size"] = int(reps), size
     return out
 
 
 # ---- selection (the winner's curse) -----------------------------------------------------------
-
-def _diff_of_means_b(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    # x [B, n, 1], y [B, m, 1] -> [B]
-    return x.mean(axis=(1, 2)) - y.mean(axis=(1, 2))
-
 
 def selection_effect(picked_on: Mapping[Any, ArrayLike], fresh: ArrayLike, seed: Seed = 0, reps: int = DEFAULT_REPS,
                      size: float = 0.95) -> dict:
