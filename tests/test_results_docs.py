@@ -44,3 +44,17 @@ def test_read_section_mirrors_write_section(tmp_path):
     write_section(p, "stats", "| c |")
     assert read_section(p, "stats") == "| c |" and read_section(p, "other") == "x"
     assert open(p, encoding="utf-8").read().startswith("# title\n\nbefore\n")
+
+
+def test_grid_table_keeps_the_thesis_settings_not_run_yet(monkeypatch):
+    # a grid landed part-way (here Hopper's with two of its six settings) still lists the thesis' other
+    # four rows, marked as not run, so that the table says what is missing
+    real = MOD.grid_settings
+    monkeypatch.setattr(MOD, "grid_settings", lambda env: {k: v for k, v in real(env).items()
+                                                           if k in ((16, 3), (48, 3))} if env == "Hopper-v4" else {})
+    monkeypatch.setattr(MOD, "grid_baseline", lambda env: {})
+    rows = [r.split(" | ") for r in MOD.grid_table().splitlines() if r.startswith("| Hopper-v4")]
+    assert [r[1] for r in rows] == ["16, 3", "32, 3", "48, 3 (selected)", "48, 1", "48, 5", "48, 10"]
+    assert [r[1] for r in rows if r[3] == "not run yet"] == ["32, 3", "48, 1", "48, 5", "48, 10"]
+    assert rows[-1][5] == "1789.5 ± 132.2"  # the thesis' (48, 10), Table 4.6
+    assert rows[0][3] != "not run yet" and rows[0][2] == "1-4"

@@ -330,15 +330,21 @@ def grid_table() -> str:
             thesis = f"{float(t['final_ewma_mean']):.1f} ± {float(t['final_ewma_std']):.1f} | – |" if t else "– | – |"
             rows.append(f"| {env} | PPO (the grid's baseline) | {seeds_text(list(base))} | "
                         f"{v.mean():.1f} ± {v.std():.1f} | – | {thesis}")
-        for key in sorted(grid, key=lambda k: (k[1] != d["horizon"], k[0], k[1])):
+        # the thesis' settings we have not trained yet stay in the table, so a part-way grid shows what is missing
+        thesis_keys = [k[1] for k in th if k[0] == THESIS_ID.get(env, env) and k[1] != "ppo"]
+        for key in sorted(set(grid) | set(thesis_keys), key=lambda k: (k[1] != d["horizon"], k[0], k[1])):
+            t = th.get((THESIS_ID.get(env, env), key))
+            thesis = (f"{float(t['final_ewma_mean']):.1f} ± {float(t['final_ewma_std']):.1f} | "
+                      f"{float(t['cte_mean']):.3g} |" if t else "– | – |")
+            mark = " (selected)" if key == (d["latent_dim"], d["horizon"]) else ""
+            if key not in grid:
+                rows.append(f"| {env} | {key[0]}, {key[1]} | – | not run yet | – | {thesis}")
+                continue
             runs = grid[key]
             v = np.array([float(r["final_ewma"]) for r in runs.values()])
             cte = [float(r["cte"]) for r in runs.values() if r.get("cte")]
-            t = th.get((THESIS_ID.get(env, env), key))
-            mark = " (selected)" if key == (d["latent_dim"], d["horizon"]) else ""
-            rows.append(f"| {env} | {key[0]}, {key[1]}{mark} | {seeds_text(list(runs))} | {v.mean():.1f} ± {v.std():.1f} | "
-                        f"{np.mean(cte):.3g} | " + (f"{float(t['final_ewma_mean']):.1f} ± {float(t['final_ewma_std']):.1f} | "
-                                                   f"{float(t['cte_mean']):.3g} |" if t else "– | – |"))
+            rows.append(f"| {env} | {key[0]}, {key[1]}{mark} | {seeds_text(list(runs))} | "
+                        f"{v.mean():.1f} ± {v.std():.1f} | {np.mean(cte):.3g} | {thesis}")
     return "\n".join(rows) if len(rows) > 2 else "(no environment's grid has landed yet)"
 
 
