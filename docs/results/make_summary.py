@@ -173,13 +173,15 @@ def stats_table() -> str:
                    f"(seeds {seeds_text([seeds[i] for i in have])})" if have else "(episodes not kept)")
         rows.append(f"| {env} | {seeds_text(seeds)} ({len(seeds)}) | {p.mean():.1f} ± {p.std():.1f} | "
                     f"{k.mean():.1f} ± {k.std():.1f} | {_ci(st['iqm_b'], st['iqm_b_ci'])} | "
-                    f"{_ci(st['iqm_a'], st['iqm_a_ci'])} | {_ci(st['p_a_gt_b'], st['p_a_gt_b_ci'], '.2f')} | {eq_cell} |")
+                    f"{_ci(st['iqm_a'], st['iqm_a_ci'])} | {_ci(st['p_a_gt_b'], st['p_a_gt_b_ci'], '.2f')} | "
+                    f"{eq_cell} |")
     pool = normalised_pool()
     if pool is not None:
         cs, p, k = pool
         st = compare_methods(k, p, seed=0)
         rows.append(f"| **all six** (min-max normalised per env) | {seeds_text(cs)} ({len(cs)} x 6) | "
-                    f"{st['mean_b']:.2f} (normalised mean) | {st['mean_a']:.2f} (normalised mean) | {_ci(st['iqm_b'], st['iqm_b_ci'], '.2f')} | "
+                    f"{st['mean_b']:.2f} (normalised mean) | {st['mean_a']:.2f} (normalised mean) | "
+                    f"{_ci(st['iqm_b'], st['iqm_b_ci'], '.2f')} | "
                     f"{_ci(st['iqm_a'], st['iqm_a_ci'], '.2f')} | {_ci(st['p_a_gt_b'], st['p_a_gt_b_ci'], '.2f')} | |")
     return "\n".join(rows)
 
