@@ -333,9 +333,10 @@ def grid_table() -> str:
             rows.append(f"| {env} | PPO (the grid's baseline) | {seeds_text(list(base))} | "
                         f"{v.mean():.1f} ± {v.std():.1f} | – | {thesis}")
         # the thesis' settings we have not trained yet stay in the table, so a part-way grid shows what is missing
-        thesis_keys = [k[1] for k in th if k[0] == THESIS_ID.get(env, env) and k[1] != "ppo"]
-        for key in sorted(set(grid) | set(thesis_keys), key=lambda k: (k[1] != d["horizon"], k[0], k[1])):
-            t = th.get((THESIS_ID.get(env, env), key))
+        tid = THESIS_ID.get(env, env)
+        thesis_keys = {k for e, k in th if e == tid and k != "ppo"}
+        for key in sorted(set(grid) | thesis_keys, key=lambda k: (k[1] != d["horizon"], k[0], k[1])):
+            t = th.get((tid, key))
             thesis = (f"{float(t['final_ewma_mean']):.1f} ± {float(t['final_ewma_std']):.1f} | "
                       f"{float(t['cte_mean']):.3g} |" if t else "– | – |")
             mark = " (selected)" if key == (d["latent_dim"], d["horizon"]) else ""
