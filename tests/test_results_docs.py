@@ -58,3 +58,63 @@ def test_grid_table_keeps_the_thesis_settings_not_run_yet(monkeypatch):
     assert [r[1] for r in rows if r[3] == "not run yet"] == ["32, 3", "48, 1", "48, 5", "48, 10"]
     assert rows[-1][5] == "1789.5 ± 132.2"  # the thesis' (48, 10), Table 4.6
     assert rows[0][3] != "not run yet" and rows[0][2] == "1-4"
+
+
+def _load_append():
+    spec = importlib.util.spec_from_file_location("append_grid_setting", os.path.join(
+        ROOT, "docs", "results", "append_grid_setting.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _write(path, fields, rows):
+    import csv
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def test_append_grid_setting_puts_a_compare_unit_where_kippo_grid_would(tmp_path):
+    # a landed grid of Walker2d (baseline 1000 ± 100, (16, 1)) and a `kippo compare` unit of (48, 10)
+    from kippo.experiments.tables import RUN_FIELDS, SUMMARY_FIELDS
+    app = _load_append()
+    grid = tmp_path / "res" / "Walker2d-v4" / "grid"
+    grid.mkdir(parents=True)
+    unit = tmp_path / "unit"
+    unit.mkdir()
+    koop = dict(env="Walker2d-v4", method="KIPPO", algo="kippo", hidden_layers=2, hidden_size=128, w_rec=0.75,
+                w_pred_latent=0.1, w_pred_state=0.5, seeds=2, steps=999424)
+    _write(grid / "grid.csv", SUMMARY_FIELDS, [
+        dict(env="Walker2d-v4", method="PPO", setting="baseline", algo="ppo", final_ewma_mean=1000,
+             final_ewma_std=100, seeds=2, steps=999424, wall_s=1),
+        dict(koop, setting="latent=16 H=1", latent_dim=16, horizon=1, final_ewma_mean=800, final_ewma_std=50,
+             cte_mean=0.1, cte_std=0.01, pct_diff_mean=-20, pct_diff_std=-50, wall_s=2)])
+    _write(grid / "grid_runs.csv", RUN_FIELDS, [
+        dict(env="Walker2d-v4", label="Walker2d-v4 ppo", algo="ppo", seed=s, final_ewma=v, status="read")
+        for s, v in ((1, 900), (2, 1100))] + [
+        dict(env="Walker2d-v4", label="Walker2d-v4 kippo_L16_H1", algo="kippo", seed=s, final_ewma=v, status="read")
+        for s, v in ((1, 750), (2, 850))])
+    _write(unit / "compare.csv", SUMMARY_FIELDS, [
+        dict(koop, setting="baseline", latent_dim=48, horizon=10, final_ewma_mean=1200, final_ewma_std=150,
+             cte_mean=0.2, cte_std=0.02, wall_s=3)])
+    _write(unit / "compare_runs.csv", RUN_FIELDS, [
+        dict(env="Walker2d-v4", label="Walker2d-v4 kippo", algo="kippo", seed=s, final_ewma=v, status="read")
+        for s, v in ((1, 1050), (2, 1350))])
+    row = app.main("Walker2d-v4", str(unit), str(tmp_path / "res"))
+    # % differences as kippo grid computes them against its baseline: 100 (1200 - 1000) / 1000, 100 (150 - 100) / 100
+    assert row["setting"] == "latent=48 H=10" and row["pct_diff_mean"] == 20.0 and row["pct_diff_std"] == 50.0
+    runs = app.read(str(grid / "grid_runs.csv"))
+    assert [(r["label"], r["seed"], r["final_ewma"]) for r in runs[4:]] == [
+        ("Walker2d-v4 kippo_L48_H10", "1", "1050"), ("Walker2d-v4 kippo_L48_H10", "2", "1350")]
+    assert len(app.read(str(grid / "grid.csv"))) == 3
+    md = open(grid / "grid.md").read()
+    assert "|  | 10 | 1200.00 | 150.00 | 0.200 | 0.020 |" in md.split("Prediction horizon")[1]
+    assert "|  | 16 | 800.00 | 50.00 |" in md.split("Prediction horizon")[0]
+    with pytest.raises(SystemExit, match="already has"):  # a second append would count the unit twice
+        app.main("Walker2d-v4", str(unit), str(tmp_path / "res"))
+    _write(unit / "compare_runs.csv", RUN_FIELDS, [dict(env="Walker2d-v4", algo="kippo", seed=5, final_ewma=1)])
+    _write(grid / "grid.csv", SUMMARY_FIELDS, app.read(str(grid / "grid.csv"))[:2])
+    with pytest.raises(SystemExit, match="not the grid's seeds"):
+        app.main("Walker2d-v4", str(unit), str(tmp_path / "res"))
