@@ -118,3 +118,34 @@ def test_append_grid_setting_puts_a_compare_unit_where_kippo_grid_would(tmp_path
     _write(grid / "grid.csv", SUMMARY_FIELDS, app.read(str(grid / "grid.csv"))[:2])
     with pytest.raises(SystemExit, match="not the grid's seeds"):
         app.main("Walker2d-v4", str(unit), str(tmp_path / "res"))
+
+
+def test_append_grid_setting_builds_a_grid_a_unit_at_a_time(tmp_path):
+    # no ENV/grid yet: a setting first (no baseline, so no % difference), then the PPO baseline, which
+    # goes first and gives the setting its % difference; a second baseline is refused
+    from kippo.experiments.tables import RUN_FIELDS, SUMMARY_FIELDS
+    app = _load_append()
+    res = tmp_path / "res"
+    koop = dict(env="BipedalWalker-v3", method="KIPPO", algo="kippo", setting="baseline", latent_dim=16, horizon=3,
+                final_ewma_mean=220, final_ewma_std=10, cte_mean=0.1, cte_std=0.01, seeds=2)
+    ppo = dict(env="BipedalWalker-v3", method="PPO", algo="ppo", setting="baseline", final_ewma_mean=200,
+               final_ewma_std=20, seeds=2)
+    for name, row, vals in (("k", koop, (210, 230)), ("p", ppo, (180, 220))):
+        (tmp_path / name).mkdir()
+        _write(tmp_path / name / "compare.csv", SUMMARY_FIELDS, [row])
+        _write(tmp_path / name / "compare_runs.csv", RUN_FIELDS, [
+            dict(env="BipedalWalker-v3", label=f"BipedalWalker-v3 {row['algo']}", algo=row["algo"], seed=s,
+                 final_ewma=v) for s, v in zip((1, 2), vals)])
+    first = app.main("BipedalWalker-v3", str(tmp_path / "k"), str(res))
+    assert first["setting"] == "latent=16 H=3" and first["pct_diff_mean"] == ""
+    app.main("BipedalWalker-v3", str(tmp_path / "p"), str(res))
+    grid = res / "BipedalWalker-v3" / "grid"
+    summary = app.read(str(grid / "grid.csv"))
+    assert [r["setting"] for r in summary] == ["baseline", "latent=16 H=3"]
+    assert float(summary[1]["pct_diff_mean"]) == 10.0 and float(summary[1]["pct_diff_std"]) == -50.0
+    assert [r["label"] for r in app.read(str(grid / "grid_runs.csv"))] == (
+        ["BipedalWalker-v3 ppo"] * 2 + ["BipedalWalker-v3 kippo_L16_H3"] * 2)
+    md = open(grid / "grid.md").read()
+    assert md.count(app.NOTE) == 2 and "(16, 3), trained alone" in md and "PPO (the baseline), trained alone" in md
+    with pytest.raises(SystemExit, match="already has its baseline"):
+        app.main("BipedalWalker-v3", str(tmp_path / "p"), str(res))
