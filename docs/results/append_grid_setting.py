@@ -22,6 +22,7 @@ import os
 import sys
 
 from kippo.config import ENV_DEFAULTS
+from kippo.experiments.grid import _lead  # the setting columns of kippo grid's own grid.md
 from kippo.experiments.runner import pct_diff
 from kippo.experiments.tables import RUN_FIELDS, SUMMARY_FIELDS, ewma_cte_markdown, fmt, write_csv
 
@@ -31,10 +32,6 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 def read(path: str) -> list[dict]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
-
-
-def _lead(*names):
-    return lambda r: ["–" if r["setting"] == "baseline" else fmt(r[n], 0) for n in names]
 
 
 def grid_markdown(env: str, rows: list[dict], seeds: list[int], notes: list[str]) -> str:
@@ -47,7 +44,9 @@ def grid_markdown(env: str, rows: list[dict], seeds: list[int], notes: list[str]
                   key=lambda r: int(r["horizon"]))
     md = f"# kippo grid\n\nFinal EWMA and CTE, mean and std over seeds {seeds}; the baseline first.\n\n"
     if notes:
-        md += "".join(f"{n}\n" for n in notes) + "\nThe other rows: `kippo grid`.\n\n"
+        md += "".join(f"{n}\n" for n in notes) + "\n"
+        if len(rows) > len(notes):  # one row per appended unit; the rest came from kippo grid itself
+            md += "The other rows: `kippo grid`.\n\n"
     md += "## Latent dimension (Table 4.5), at the default horizon\n\n"
     md += ewma_cte_markdown(base + by_l, ["Latent Dim."], _lead("latent_dim"))
     md += "\n## Prediction horizon (Table 4.6), at the default latent dimension\n\n"
