@@ -79,6 +79,10 @@ class TrainConfig:
     workers: Optional[int] = None
     """processes to split --seeds over (default: one per CPU core, at most one per seed); each
     trains its share batched. The numbers of a seed do not depend on it"""
+    spare_core: Literal["auto", "on", "off"] = "auto"
+    """KIPPO: run the representation's half of each minibatch in a second process on a free core,
+    with the same numbers (kippo.training.spare_core). auto (default): on when a core is free for
+    each worker (one seed on a 2-core machine), off when the seeds' workers fill the cores"""
     allow_env_module: tuple[str, ...] = ()
     """with --resume: Python modules a checkpoint's env id may import (an id `mod:Env-v0` imports
     `mod`, i.e. runs its code; refused unless named here). Never saved in a checkpoint"""
@@ -164,6 +168,10 @@ class TrainConfig:
     grad: Literal["manual", "autograd"] = "manual"
     """how the losses' gradients are computed: manual (default: hand-written, kippo.algo.losses) or
     autograd (torch.autograd through the same forward: the reference, ~2x slower on CPU)"""
+    kernels: Literal["fast", "reference"] = "fast"
+    """the representation's arithmetic: fast (default: kippo.algo.kernels' faster tanh, rounding
+    differently in the last bits) or reference (torch.tanh, the arithmetic before them; a run
+    saved before this option resumes with it)"""
 
     # derived by resolve() from the above: in config.json, not command-line options
     batch_size: Annotated[int, tyro.conf.Suppress] = 0

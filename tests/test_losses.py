@@ -162,7 +162,7 @@ def test_gradient_isolation_both_ways_on_the_trainers_path(tmp_path, grad):
     state, mb = _real_minibatch(tmp_path, grad=grad)
     state.opt_ac.zero_grad()
     sums = torch.zeros(3, state.S)
-    x = representation_grad(state, mb, sums)
+    x = representation_grad(state, mb.windows, sums)
     assert not x.requires_grad and torch.all(state.opt_ac.grad == 0), "the representation's loss reached the actor-critic"
     km_grad = state.opt_km.grad.clone()
     assert (km_grad.abs().sum(1) > 0).all()
@@ -179,7 +179,7 @@ def test_manual_gradients_equal_autograd_on_a_real_hopper_minibatch(tmp_path):
     for grad in ("manual", "autograd"):
         state, mb = _real_minibatch(tmp_path / grad, grad=grad)
         sums = torch.zeros(3, state.S)
-        x = representation_grad(state, mb, sums)
+        x = representation_grad(state, mb.windows, sums)
         pt = ppo_grad(state, x, mb)
         got[grad] = (sums, x, pt, state.opt_km.grad.clone(), state.opt_ac.grad.clone())
     (s1, x1, p1, k1, a1), (s2, x2, p2, k2, a2) = got["manual"], got["autograd"]

@@ -51,6 +51,14 @@ class FlatAdam:
                 p.grad = view  # autograd accumulates into it in place
         self.param_groups = [{"lr": lr, "betas": betas, "eps": eps}]
 
+    def share_memory_(self) -> "FlatAdam":
+        """Move the buffers (and with them the parameters and gradients, views into them) to
+        shared memory, so a forked process updates the very weights this one reads
+        (kippo.training.spare_core). Same storages, same values: the arithmetic is unchanged."""
+        for t in (self.data, self.grad, self.exp_avg, self.exp_avg_sq, self.step_count):
+            t.share_memory_()
+        return self
+
     def _views(self, flat: torch.Tensor) -> list[torch.Tensor]:
         """Per-parameter views [S, *shape] of a flat [S, P] buffer."""
         S = flat.shape[0]

@@ -17,7 +17,7 @@ from kippo.config import TRACKING
 def snapshot_config(state: TrainState, s: int) -> dict:
     """Trial s's config as a single run's (its seed and run directory; written to config.json too)."""
     d = dataclasses.replace(state.cfg, seed=state.seeds[s], seeds=None, run_dir=state.run_dirs[s], resume=None,
-                            workers=None).to_dict()
+                            workers=None, spare_core="auto").to_dict()
     d.pop("allow_env_module", None)  # the user's opt-in of one command: never part of a run
     for name in TRACKING:  # where the numbers are logged to (W&B): one command's choice, not the run's
         d.pop(name, None)

@@ -16,6 +16,7 @@ from kippo.executors.train_workers import train_on_workers
 from kippo.run import locking, tracking
 from kippo.run.procs import cores
 from kippo.run.results import TrialResult
+from kippo.training import spare_core
 from kippo.training.loop import Callback, train_group
 from kippo.training.resume import check_run_dirs, prepare
 
@@ -32,10 +33,11 @@ def train(cfg: Optional[TrainConfig] = None, callback: Optional[Callback] = None
     cfg, run_dirs, resume = prepare(_config(cfg, options))
     check_env_id(cfg.env_id).close()  # a clear error for unknown ids / discrete actions, before work
     check_device(cfg.device)
+    workers = n_workers(cfg)
+    cfg = dataclasses.replace(cfg, spare_core=spare_core.resolve(cfg, workers))  # auto -> on / off
     tracking.check(cfg.track)  # --track: wandb installed, and a key or offline mode (no login prompt mid-run)
     with locking.hold(run_dirs, "run directory"):
         ckpts = check_run_dirs(cfg, run_dirs, resume)
-        workers = n_workers(cfg)
         if workers > 1:
             return train_on_workers(train_group, cfg, run_dirs, resume, workers, callback)
         return train_group(cfg, run_dirs, ckpts, callback)

@@ -25,10 +25,8 @@ import torch
 
 from kippo import checkpoint as ckpt_mod
 from kippo.algo.inference import NumpyPolicy, draw_action_noise
-from kippo.algo.losses import PPOTerms, koopman_losses, koopman_losses_backward, ppo_loss, ppo_loss_backward
 from kippo.algo.metrics import cte, explained_variance, step_errors
-from kippo.algo.optim import clip_grad_norm_joint_
-from kippo.algo.rollout import RolloutStorage, build_windows, compute_gae
+from kippo.algo.rollout import RolloutStorage, compute_gae
 from kippo.algo.state import TrainState, build_state
 from kippo.algo.terms import TERMS
 from kippo.config import TrainConfig
@@ -41,6 +39,9 @@ from kippo.run.logs import RunWriter
 from kippo.run.procs import memory_mb
 from kippo.run.progress import Progress
 from kippo.run.results import TrialResult
+from kippo.training.minibatch import (Minibatch, UpdateBatch, clip_and_step, gather, gather_windows,  # noqa: F401
+                                      ppo_grad, representation_grad, representation_windows, shuffle, update_batch)
+from kippo.training.spare_core import SpareCore
 
 Callback = Callable[[int, list[dict]], None]
 # --grad autograd accumulates into the optimisers' flat buffers (kippo.algo.optim: each .grad is a
@@ -63,6 +64,8 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
             raise CheckpointError(
                 f"{run_dirs[0]!r}: its checkpoint does not fit a {cfg.env_id} training ({type(e).__name__}: "
                 f"{first_line(e, 150)}); it was edited or made with another env version: retrain") from None
+    # forked before the writers start their threads; it shares the representation's weights
+    spare = SpareCore(state) if cfg.spare_core == "on" and state.km is not None else None
     configs = [ckpt_mod.snapshot_config(state, s) for s in range(state.S)]
     for d, c in zip(run_dirs, configs):
         os.makedirs(os.path.join(d, "checkpoints"), exist_ok=True)
@@ -88,7 +91,7 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
             advantages, returns = compute_gae(storage.rewards, storage.values, storage.dones,
                                               policy.value(state.next_obs), state.next_done, cfg.gamma,
                                               cfg.gae_lambda)
-            stats = update(state, storage, advantages, returns)
+            stats = update(state, storage, advantages, returns, spare)
             state.iteration += 1
             timing = {"sps": cfg.num_steps * state.S / (time.time() - t0), "rollout_s": t_rollout,
                       "update_s": time.time() - t0 - t_rollout, "learning_rate": lr}
@@ -119,6 +122,8 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
                 else "no iteration had completed, so there is no checkpoint")
         raise DivergenceError(f"{e}; {kept}. Lower --learning-rate or the loss weights and retry.") from None
     finally:
+        if spare is not None:
+            spare.close()
         if progress is not None:
             progress.close()
         if not ended:  # an error: the logs end without a summary (a W&B run as failed)
@@ -179,76 +184,41 @@ _PPO_SUMMED = ("clipfrac", "pg_loss", "value_loss")
 _KM_SUMMED = tuple(term.metric for term in TERMS)
 
 
-@dataclass
-class UpdateBatch:
-    """An iteration's rollout as the update reads it, [S, T, ...] tensors (trial first)."""
-    obs: torch.Tensor  # [S, T, obs]
-    actions: torch.Tensor  # [S, T, A] the policy's samples (the PPO ratio's)
-    logprobs: torch.Tensor  # [S, T]
-    advantages: torch.Tensor  # [S, T]
-    returns: torch.Tensor  # [S, T]
-    values: torch.Tensor  # [S, T]
-    rpo_noise: Optional[torch.Tensor]  # [S, epochs, T, A] (RPO)
-    windows: Optional[tuple]  # the representation's: states [S, T, H+1, d], acts [S, T, H, A], mask [S, T, H]
-
-
-@dataclass
-class Minibatch:
-    """One minibatch of every trial, gathered from an UpdateBatch: the same fields, [S, M, ...]."""
-    obs: torch.Tensor
-    actions: torch.Tensor
-    logprobs: torch.Tensor
-    advantages: torch.Tensor
-    returns: torch.Tensor
-    values: torch.Tensor
-    rpo_noise: Optional[torch.Tensor]
-    windows: Optional[tuple]
-
-
-def update_batch(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, returns: np.ndarray) -> UpdateBatch:
-    cfg, dev, T = state.cfg, state.device, state.cfg.num_steps
-    t = lambda a: torch.from_numpy(a).to(dev)
-    rpo = None
-    if cfg.uses_rpo:  # [S, epochs, T, A]: one draw per trial per iteration
-        rpo = torch.stack([torch.empty(cfg.update_epochs, T, state.envs.act_dim).uniform_(
-            -cfg.rpo_alpha, cfg.rpo_alpha, generator=g) for g in state.gens]).to(dev)
-    windows = representation_windows(cfg, storage, dev) if state.km is not None else None
-    return UpdateBatch(t(storage.obs), t(storage.actions), t(storage.logprobs), t(advantages), t(returns),
-                       t(storage.values), rpo, windows)
-
-
-def gather(batch: UpdateBatch, mb: torch.Tensor, epoch: int, start: int) -> Minibatch:
-    """Rows mb [S, M] of each trial (trial s's rows mb[s]); the RPO noise of this epoch's slice."""
-    S, M = mb.shape
-    ar = torch.arange(S, device=mb.device)[:, None]  # [S, 1]: x[ar, mb] -> [S, M, ...]
-    windows = tuple(w[ar, mb] for w in batch.windows) if batch.windows is not None else None
-    rpo = batch.rpo_noise[:, epoch, start:start + M] if batch.rpo_noise is not None else None
-    return Minibatch(batch.obs[ar, mb], batch.actions[ar, mb], batch.logprobs[ar, mb], batch.advantages[ar, mb],
-                     batch.returns[ar, mb], batch.values[ar, mb], rpo, windows)
-
-
-def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, returns: np.ndarray) -> UpdateStats:
+def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, returns: np.ndarray,
+           spare: Optional[SpareCore] = None) -> UpdateStats:
     """CleanRL's update epochs over shuffled minibatches, per trial, with the representation's
     losses (thesis Eq. 3.3-3.7) and its own optimiser beside the policy's: on each minibatch the
     representation's gradient, then PPO's on its phi_x(x) (computed before the representation's
-    step, with the stop-gradient: PPO never updates the representation), then both steps."""
+    step, with the stop-gradient: PPO never updates the representation), then both steps. With
+    `spare` the representation's half runs there, on the same numbers (kippo.training.spare_core)."""
     cfg, km, S, T = state.cfg, state.km, state.S, state.cfg.num_steps
     batch = update_batch(state, storage, advantages, returns)
     sums = torch.zeros(len(_PPO_SUMMED), S, device=state.device)
     km_sums = torch.zeros(len(_KM_SUMMED), S, device=state.device)
+    perms = None
+    if spare is not None:  # every epoch's shuffle now (no --target-kl there: all epochs run)
+        perms = torch.stack([shuffle(state) for _ in range(cfg.update_epochs)])  # [E, S, T]
+        spare.start(batch.windows, perms, state.opt_km.param_groups[0]["lr"])
     n_mb = 0
     M = cfg.minibatch_size
     for epoch in range(cfg.update_epochs):
-        perm = torch.from_numpy(np.stack([r.permutation(T) for r in state.np_rngs])).to(state.device)  # [S, T]
+        perm = perms[epoch] if perms is not None else shuffle(state)  # [S, T]
         for start in range(0, T, M):
-            mb = gather(batch, perm[:, start:start + M], epoch, start)
-            x = representation_grad(state, mb, km_sums) if km is not None else mb.obs
+            mb = gather(batch, perm[:, start:start + M], epoch, start, windows=spare is None)
+            if km is None:
+                x = mb.obs
+            elif spare is None:
+                x = representation_grad(state, mb.windows, km_sums)
+            else:
+                x = spare.phi(n_mb)
             pt = ppo_grad(state, x, mb)
-            clip_and_step(state)
+            clip_and_step(state, representation=spare is None)
             sums += torch.stack([pt.clipfrac, pt.pg_loss, pt.v_loss])
             n_mb += 1
         if cfg.target_kl is not None and float(pt.approx_kl[0]) > cfg.target_kl:
             break  # as CleanRL: the policy moved far enough this iteration (one trial, S == 1)
+    if spare is not None:
+        km_sums = spare.finish()
     km_sums = km_sums.cpu().numpy() if km is not None else np.full((len(_KM_SUMMED), S), np.nan)
     means = {k: v / n_mb for k, v in zip(_PPO_SUMMED + _KM_SUMMED, np.concatenate([sums.cpu().numpy(), km_sums]))}
     bad = [(k, s) for k in ("pg_loss", "value_loss", *(_KM_SUMMED if km is not None else ())) for s in range(S)
@@ -261,63 +231,6 @@ def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, r
         with torch.inference_mode():
             state.last_cte = rollout_cte(km, *batch.windows)
     return UpdateStats(last, means)
-
-
-def representation_windows(cfg: TrainConfig, storage: RolloutStorage, device) -> tuple:
-    """The representation's H-step windows (states, acts, mask) of this rollout. Its actions are by
-    default those the env executed (clipped to the box), --km-actions sampled the policy's; its
-    mask keeps the transition into a terminal state unless --terminal-target masked."""
-    t = lambda a: torch.from_numpy(a).to(device)
-    acts = storage.applied if cfg.km_actions == "applied" else storage.actions
-    return build_windows(t(storage.obs), t(storage.next_obs), t(acts), t(storage.ended), cfg.horizon,
-                         keep_terminal=cfg.terminal_target == "kept")
-
-
-def representation_grad(state: TrainState, mb: Minibatch, sums: torch.Tensor) -> torch.Tensor:
-    """The representation's losses on one minibatch and their gradient in opt_km's buffer (by hand,
-    or with autograd under --grad autograd); adds the terms to `sums` [len(TERMS), S] and returns
-    phi_x(x_t) of the window starts [S, M, L], detached: the actor-critic's input."""
-    cfg = state.cfg
-    weights = [getattr(cfg, term.weight) for term in TERMS]
-    state.opt_km.zero_grad()
-    if cfg.grad == "manual":
-        kt = koopman_losses_backward(state.km, *mb.windows, *weights)
-    else:
-        kt = koopman_losses(state.km, *mb.windows, need_latent=cfg.w_pred_latent > 0, need_state=cfg.w_pred_state > 0)
-        kt.total(*weights).sum().backward()  # trials are independent: the sum's gradient is each one's
-    sums += torch.stack([getattr(kt, term.name).detach() for term in TERMS])
-    return kt.y0.detach()
-
-
-def ppo_grad(state: TrainState, x: torch.Tensor, mb: Minibatch) -> PPOTerms:
-    """CleanRL's PPO loss on one minibatch (x [S, M, in]: observations, or phi_x(x)) and its
-    gradient in opt_ac's buffer (by hand, or with autograd under --grad autograd)."""
-    cfg = state.cfg
-    args = (state.ac, x, mb.actions, mb.logprobs, mb.advantages, mb.returns, mb.values)
-    kw = dict(clip_coef=cfg.clip_coef, norm_adv=cfg.norm_adv, clip_vloss=cfg.clip_vloss, rpo_noise=mb.rpo_noise)
-    state.opt_ac.zero_grad()
-    if cfg.grad == "manual":
-        return ppo_loss_backward(*args, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef, **kw)
-    pt = ppo_loss(*args, **kw)
-    pt.total(cfg.ent_coef, cfg.vf_coef).sum().backward()
-    return PPOTerms(*(v.detach() for v in (pt.pg_loss, pt.v_loss, pt.entropy, pt.old_approx_kl, pt.approx_kl,
-                                           pt.clipfrac)))
-
-
-def clip_and_step(state: TrainState) -> None:
-    """The gradient-norm clips, per trial, then the Adam steps: by default the actor-critic to
-    --max-grad-norm and the representation to --koopman-max-grad-norm; --grad-clip joint clips
-    both together to --max-grad-norm (Algorithm 3 lines 19-21: one step on L_KI + L_PPO)."""
-    cfg, opt_km = state.cfg, state.opt_km
-    if opt_km is not None and cfg.grad_clip == "joint":
-        clip_grad_norm_joint_([state.opt_ac, opt_km], cfg.max_grad_norm)
-    else:
-        if opt_km is not None and cfg.koopman_max_grad_norm > 0:
-            opt_km.clip_grad_norm_per_trial_(cfg.koopman_max_grad_norm)
-        state.opt_ac.clip_grad_norm_per_trial_(cfg.max_grad_norm)
-    if opt_km is not None:
-        opt_km.step()
-    state.opt_ac.step()
 
 
 def rollout_cte(km, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor) -> list[float]:

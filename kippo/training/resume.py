@@ -51,7 +51,7 @@ def _default_run_dir(cfg: TrainConfig, seed: int) -> str:
     return os.path.join(cfg.runs_root, f"{cfg.env_id.replace('/', '_')}__{cfg.algo}__s{seed}__{stamp}")
 
 
-_NOT_CONFIG = ("seed", "seeds", "run_dir", "resume", "workers", "allow_env_module")
+_NOT_CONFIG = ("seed", "seeds", "run_dir", "resume", "workers", "spare_core", "allow_env_module")
 
 
 def _export_refused(d: str) -> ConfigError:
@@ -109,10 +109,12 @@ def prepare(cfg: TrainConfig) -> tuple[TrainConfig, list[str], Optional[list[str
         raise ConfigError(f"--total-timesteps {cfg.total_timesteps}: {cfg.resume[0]!r} has already trained {trained} "
                           "steps; give a larger budget to continue, or leave it out (the saved run's)")
     fields = {k: v for k, v in saved[0].items() if k != "allow_env_module"}
+    fields.setdefault("kernels", "reference")  # saved before --kernels: its arithmetic was the reference
     new = dataclasses.replace(
         TrainConfig.from_dict(fields), seed=seeds[0], seeds=seeds if len(seeds) > 1 else None,
         total_timesteps=cfg.total_timesteps if cfg.total_timesteps is not None else saved[0]["total_timesteps"],
         device=cfg.device, progress=cfg.progress, torch_threads=cfg.torch_threads, workers=cfg.workers,
+        spare_core=cfg.spare_core,
         resume=list(cfg.resume), allow_env_module=tuple(cfg.allow_env_module),
         **{k: getattr(cfg, k) for k in TRACKING}).resolve()  # this command's --track (W&B), not the run's
     return new, run_dirs, paths

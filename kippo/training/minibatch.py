@@ -1,0 +1,145 @@
+"""One iteration's update data and one minibatch's steps, as plain functions of the TrainState:
+the iteration's tensors (`update_batch`), its shuffles, a minibatch gathered from them, the
+representation's gradient and step, PPO's gradient and step. kippo.training.loop.update runs
+them in order; kippo.training.spare_core runs the representation's half on the spare core."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+
+from kippo.algo.losses import PPOTerms, koopman_losses, koopman_losses_backward, ppo_loss, ppo_loss_backward
+from kippo.algo.optim import clip_grad_norm_joint_
+from kippo.algo.rollout import RolloutStorage, build_windows
+from kippo.algo.state import TrainState
+from kippo.algo.terms import TERMS
+from kippo.config import TrainConfig
+
+
+@dataclass
+class UpdateBatch:
+    """An iteration's rollout as the update reads it, [S, T, ...] tensors (trial first)."""
+    obs: torch.Tensor  # [S, T, obs]
+    actions: torch.Tensor  # [S, T, A] the policy's samples (the PPO ratio's)
+    logprobs: torch.Tensor  # [S, T]
+    advantages: torch.Tensor  # [S, T]
+    returns: torch.Tensor  # [S, T]
+    values: torch.Tensor  # [S, T]
+    rpo_noise: Optional[torch.Tensor]  # [S, epochs, T, A] (RPO)
+    windows: Optional[tuple]  # the representation's: states [S, T, H+1, d], acts [S, T, H, A], mask [S, T, H]
+
+
+@dataclass
+class Minibatch:
+    """One minibatch of every trial, gathered from an UpdateBatch: the same fields, [S, M, ...]."""
+    obs: torch.Tensor
+    actions: torch.Tensor
+    logprobs: torch.Tensor
+    advantages: torch.Tensor
+    returns: torch.Tensor
+    values: torch.Tensor
+    rpo_noise: Optional[torch.Tensor]
+    windows: Optional[tuple]
+
+
+def update_batch(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, returns: np.ndarray) -> UpdateBatch:
+    cfg, dev, T = state.cfg, state.device, state.cfg.num_steps
+    t = lambda a: torch.from_numpy(a).to(dev)
+    rpo = None
+    if cfg.uses_rpo:  # [S, epochs, T, A]: one draw per trial per iteration
+        rpo = torch.stack([torch.empty(cfg.update_epochs, T, state.envs.act_dim).uniform_(
+            -cfg.rpo_alpha, cfg.rpo_alpha, generator=g) for g in state.gens]).to(dev)
+    windows = representation_windows(cfg, storage, dev) if state.km is not None else None
+    return UpdateBatch(t(storage.obs), t(storage.actions), t(storage.logprobs), t(advantages), t(returns),
+                       t(storage.values), rpo, windows)
+
+
+def representation_windows(cfg: TrainConfig, storage: RolloutStorage, device) -> tuple:
+    """The representation's H-step windows (states, acts, mask) of this rollout. Its actions are by
+    default those the env executed (clipped to the box), --km-actions sampled the policy's; its
+    mask keeps the transition into a terminal state unless --terminal-target masked."""
+    t = lambda a: torch.from_numpy(a).to(device)
+    acts = storage.applied if cfg.km_actions == "applied" else storage.actions
+    return build_windows(t(storage.obs), t(storage.next_obs), t(acts), t(storage.ended), cfg.horizon,
+                         keep_terminal=cfg.terminal_target == "kept")
+
+
+def shuffle(state: TrainState) -> torch.Tensor:
+    """One epoch's minibatch order, per trial from its own generator: [S, T]."""
+    return torch.from_numpy(np.stack([r.permutation(state.cfg.num_steps) for r in state.np_rngs])).to(state.device)
+
+
+def gather(batch: UpdateBatch, mb: torch.Tensor, epoch: int, start: int, windows: bool = True) -> Minibatch:
+    """Rows mb [S, M] of each trial (trial s's rows mb[s]); the RPO noise of this epoch's slice.
+    windows=False leaves the representation's windows out (the spare core gathers them)."""
+    S, M = mb.shape
+    ar = torch.arange(S, device=mb.device)[:, None]  # [S, 1]: x[ar, mb] -> [S, M, ...]
+    rpo = batch.rpo_noise[:, epoch, start:start + M] if batch.rpo_noise is not None else None
+    return Minibatch(batch.obs[ar, mb], batch.actions[ar, mb], batch.logprobs[ar, mb], batch.advantages[ar, mb],
+                     batch.returns[ar, mb], batch.values[ar, mb], rpo,
+                     gather_windows(batch, mb) if windows and batch.windows is not None else None)
+
+
+def gather_windows(batch, mb: torch.Tensor) -> tuple:
+    """The representation's windows of rows mb [S, M]: states [S, M, H+1, d], acts, mask."""
+    ar = torch.arange(mb.shape[0], device=mb.device)[:, None]
+    return tuple(w[ar, mb] for w in batch.windows)
+
+
+def representation_grad(state: TrainState, windows: tuple, sums: torch.Tensor) -> torch.Tensor:
+    """The representation's losses on one minibatch's windows and their gradient in opt_km's buffer
+    (by hand, or with autograd under --grad autograd); adds the terms to `sums` [len(TERMS), S]
+    and returns phi_x(x_t) of the window starts [S, M, L], detached: the actor-critic's input."""
+    cfg = state.cfg
+    weights = [getattr(cfg, term.weight) for term in TERMS]
+    state.opt_km.zero_grad()
+    if cfg.grad == "manual":
+        kt = koopman_losses_backward(state.km, *windows, *weights)
+    else:
+        kt = koopman_losses(state.km, *windows, need_latent=cfg.w_pred_latent > 0, need_state=cfg.w_pred_state > 0)
+        kt.total(*weights).sum().backward()  # trials are independent: the sum's gradient is each one's
+    sums += torch.stack([getattr(kt, term.name).detach() for term in TERMS])
+    return kt.y0.detach()
+
+
+def ppo_grad(state: TrainState, x: torch.Tensor, mb: Minibatch) -> PPOTerms:
+    """CleanRL's PPO loss on one minibatch (x [S, M, in]: observations, or phi_x(x)) and its
+    gradient in opt_ac's buffer (by hand, or with autograd under --grad autograd)."""
+    cfg = state.cfg
+    args = (state.ac, x, mb.actions, mb.logprobs, mb.advantages, mb.returns, mb.values)
+    kw = dict(clip_coef=cfg.clip_coef, norm_adv=cfg.norm_adv, clip_vloss=cfg.clip_vloss, rpo_noise=mb.rpo_noise)
+    state.opt_ac.zero_grad()
+    if cfg.grad == "manual":
+        return ppo_loss_backward(*args, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef, **kw)
+    pt = ppo_loss(*args, **kw)
+    pt.total(cfg.ent_coef, cfg.vf_coef).sum().backward()
+    return PPOTerms(*(v.detach() for v in (pt.pg_loss, pt.v_loss, pt.entropy, pt.old_approx_kl, pt.approx_kl,
+                                           pt.clipfrac)))
+
+
+def clip_and_step(state: TrainState, representation: bool = True) -> None:
+    """The gradient-norm clips, per trial, then the Adam steps: by default the actor-critic to
+    --max-grad-norm and the representation to --koopman-max-grad-norm; --grad-clip joint clips
+    both together to --max-grad-norm (Algorithm 3 lines 19-21: one step on L_KI + L_PPO).
+    representation=False: the actor-critic's only (the spare core steps the representation)."""
+    cfg = state.cfg
+    km = representation and state.opt_km is not None
+    if km and cfg.grad_clip == "joint":
+        clip_grad_norm_joint_([state.opt_ac, state.opt_km], cfg.max_grad_norm)
+        state.opt_km.step()
+    else:
+        if km:
+            representation_step(state)
+        state.opt_ac.clip_grad_norm_per_trial_(cfg.max_grad_norm)
+    state.opt_ac.step()
+
+
+def representation_step(state: TrainState) -> None:
+    """The representation's own clip (--koopman-max-grad-norm, per trial) and Adam step."""
+    cfg = state.cfg
+    if cfg.koopman_max_grad_norm > 0:
+        state.opt_km.clip_grad_norm_per_trial_(cfg.koopman_max_grad_norm)
+    state.opt_km.step()

@@ -1,0 +1,170 @@
+"""The representation's update on the spare core (--spare-core): one seed trains on one core and
+leaves the other idle; this puts half of each minibatch's work there, without changing a number.
+
+On each minibatch the update computes the representation's gradient, then PPO's on its
+phi_x(x_t) (detached: PPO never updates the representation), then the two clipped Adam steps. The
+two halves share nothing but phi_x(x_t). So a forked helper process runs the representation's
+half of every minibatch of an iteration (forward, gradient, clip, Adam step) and writes each
+minibatch's phi_x(x_t) into shared memory as soon as it has it; this process runs PPO's half of
+minibatch k once phi_x(x_t) of k is there, while the helper goes on with k's backward and k+1.
+
+The helper runs the same functions on the same numbers in the same order as the in-process
+update, so a run is bit for bit the same with it or without (tests/test_trainer.py). The
+representation's parameters and Adam state live in shared memory (FlatAdam.share_memory_): this
+process reads the weights the helper writes (the rollout's policy, the CTE, the checkpoints,
+a resume's restore) in place, between iterations, when the helper is idle.
+
+Off (the in-process update) where it cannot help or cannot be exact: PPO (no representation),
+--grad-clip joint (one clip over both halves' gradients), --target-kl (the epochs stop on PPO's
+kl, which the helper would run past), a GPU, and by default when the seeds' worker processes
+already fill the cores.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import signal
+import sys
+import traceback
+from types import SimpleNamespace
+from typing import Optional
+
+import torch
+
+from kippo.algo.terms import TERMS
+from kippo.config import TrainConfig
+from kippo.errors import ConfigError
+from kippo.run.procs import cores
+from kippo.training.minibatch import gather_windows, representation_grad, representation_step
+
+
+def why_not(cfg: TrainConfig) -> Optional[str]:
+    """Why this training cannot use the spare core (None: it can)."""
+    if not cfg.uses_koopman:
+        return f"--algo {cfg.algo} learns no representation"
+    if cfg.grad_clip == "joint":
+        return "--grad-clip joint clips both halves' gradients together"
+    if cfg.target_kl is not None:
+        return "--target-kl stops the epochs on PPO's kl, which the representation's process would run past"
+    if cfg.device != "cpu":
+        return f"--device {cfg.device}"
+    if sys.platform != "linux":
+        return "the helper process is forked, which only Linux does safely here"
+    return None
+
+
+def resolve(cfg: TrainConfig, workers: int) -> str:
+    """--spare-core auto/on/off -> on/off for a training on `workers` processes: auto is on when a
+    core is free for every worker's helper and nothing rules it out; on where it is ruled out is
+    a ConfigError, before any work."""
+    reason = why_not(cfg)
+    if cfg.spare_core == "on" and reason is not None:
+        raise ConfigError(f"--spare-core on: {reason}; drop --spare-core (auto) or say --spare-core off")
+    if cfg.spare_core == "off" or reason is not None:
+        return "off"
+    if cfg.spare_core == "on":
+        return "on"
+    return "on" if cores() >= 2 * workers else "off"
+
+
+class SpareCore:
+    """This process's side of the helper. Per iteration: `start` (the windows, every epoch's
+    shuffles, the learning rate), then `phi(k)` for each minibatch k in order, then `finish`
+    (the representation's loss sums, [len(TERMS), S]). `close` ends the helper."""
+
+    def __init__(self, state):
+        cfg = state.cfg
+        S, T, H = state.S, cfg.num_steps, cfg.horizon
+        d, A, L = state.envs.obs_dim, state.envs.act_dim, state.km.latent_dim
+        E, M = cfg.update_epochs, cfg.minibatch_size
+        shared = lambda *shape, dtype=torch.float32: torch.zeros(*shape, dtype=dtype).share_memory_()
+        state.opt_km.share_memory_()  # the weights, gradients and Adam moments: read here, written there
+        self.windows = (shared(S, T, H + 1, d), shared(S, T, H, A), shared(S, T, H))  # as update_batch's
+        self.perms = shared(E, S, T, dtype=torch.long)  # every epoch's shuffle, drawn here
+        self.y0 = shared(E * (T // M), S, M, L)  # phi_x(x_t) of minibatch k's window starts
+        self.sums = shared(len(TERMS), S)
+        ctx = mp.get_context("fork")  # the helper inherits the state; nothing is pickled
+        self.ready = ctx.Semaphore(0)  # released once per minibatch whose phi_x(x_t) is written
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_serve, args=(state, self, child), name="kippo-representation", daemon=True)
+        self.proc.start()
+        child.close()
+
+    def start(self, windows: tuple, perms: torch.Tensor, lr: float) -> None:
+        for dst, src in zip(self.windows, windows):
+            dst.copy_(src)
+        self.perms.copy_(perms)
+        try:
+            self.conn.send(lr)
+        except (BrokenPipeError, OSError):
+            self._check()
+            raise
+
+    def phi(self, k: int) -> torch.Tensor:
+        """phi_x(x_t) [S, M, L] of minibatch k, once the helper has it."""
+        while not self.ready.acquire(timeout=1.0):
+            self._check()
+        return self.y0[k]
+
+    def finish(self) -> torch.Tensor:
+        while not self.conn.poll(1.0):
+            self._check()
+        self._raise_if_error(self.conn.recv())
+        return self.sums.clone()
+
+    def _check(self) -> None:
+        if self.conn.poll():
+            self._raise_if_error(self.conn.recv())
+        if not self.proc.is_alive():
+            raise RuntimeError(f"the representation's process (--spare-core) ended with exit code "
+                               f"{self.proc.exitcode} mid-update; rerun with --spare-core off to see the error here")
+
+    @staticmethod
+    def _raise_if_error(msg: tuple) -> None:
+        kind, info = msg
+        if kind == "error":
+            raise RuntimeError(f"the representation's process (--spare-core) failed:\n{info}")
+
+    def close(self) -> None:
+        try:
+            self.conn.send(None)
+        except (BrokenPipeError, OSError):
+            pass
+        self.proc.join(timeout=5)
+        if self.proc.is_alive():  # mid-iteration (Ctrl-C, an error here): its work is not wanted
+            self.proc.terminate()
+            self.proc.join()
+        self.conn.close()
+
+
+def _serve(state, shared: SpareCore, conn) -> None:
+    """The helper: the representation's half of every minibatch, as kippo.training.loop.update
+    runs it in-process (the same calls in the same order)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's; it ends this process
+    torch.set_num_threads(state.cfg.torch_threads)
+    cfg, S, T, M = state.cfg, state.S, state.cfg.num_steps, state.cfg.minibatch_size
+    batch = SimpleNamespace(windows=shared.windows)
+    while True:
+        try:
+            lr = conn.recv()
+        except EOFError:  # the parent is gone
+            break
+        if lr is None:
+            break
+        try:
+            state.opt_km.param_groups[0]["lr"] = lr
+            sums = torch.zeros(len(TERMS), S)
+            k = 0
+            for epoch in range(cfg.update_epochs):
+                for start in range(0, T, M):
+                    windows = gather_windows(batch, shared.perms[epoch, :, start:start + M])
+                    shared.y0[k].copy_(representation_grad(state, windows, sums))
+                    shared.ready.release()
+                    representation_step(state)
+                    k += 1
+            shared.sums.copy_(sums)
+            conn.send(("done", None))
+        except BaseException:  # noqa: BLE001 - reported to the parent, which raises it
+            conn.send(("error", traceback.format_exc()))
+            break
+    conn.close()
