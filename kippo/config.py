@@ -168,10 +168,11 @@ class TrainConfig:
     grad: Literal["manual", "autograd"] = "manual"
     """how the losses' gradients are computed: manual (default: hand-written, kippo.algo.losses) or
     autograd (torch.autograd through the same forward: the reference, ~2x slower on CPU)"""
-    kernels: Literal["fast", "reference"] = "fast"
-    """the representation's arithmetic: fast (default: kippo.algo.kernels' faster tanh, rounding
-    differently in the last bits) or reference (torch.tanh, the arithmetic before them; a run
-    saved before this option resumes with it)"""
+    kernels: Literal["fast", "compiled", "reference"] = "fast"
+    """the representation's arithmetic (kippo.algo.kernels): fast (default: a faster tanh and thin
+    weight gradients, rounding differently in the last bits), compiled (the same through
+    torch.compile: ~35 s to compile once, cached on disk; for long runs) or reference (the
+    arithmetic before them; a run saved before this option resumes with it)"""
 
     # derived by resolve() from the above: in config.json, not command-line options
     batch_size: Annotated[int, tyro.conf.Suppress] = 0

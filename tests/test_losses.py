@@ -138,8 +138,8 @@ def _real_minibatch(tmp_path, env_id: str = "Hopper-v4", seeds=(1, 2), **kw):
     from kippo.algo.rollout import RolloutStorage, compute_gae
     from kippo.algo.state import build_state
     from kippo.training.loop import collect_rollout, gather, update_batch
-    cfg = TrainConfig(env_id=env_id, algo="kippo", seeds=list(seeds), num_steps=64, num_minibatches=4, update_epochs=1,
-                      hidden_size=32, progress=False, track_tensorboard=False, **kw).resolve()
+    cfg = TrainConfig(**{**dict(env_id=env_id, algo="kippo", seeds=list(seeds), num_steps=64, num_minibatches=4,
+                                update_epochs=1, hidden_size=32, progress=False, track_tensorboard=False), **kw}).resolve()
     probe = check_env_id(env_id)
     state = build_state(cfg, [str(tmp_path / f"s{s}") for s in seeds], control_dt(probe))
     probe.close()
@@ -333,3 +333,39 @@ def test_hand_written_ppo_gradients_equal_autograd(norm_adv, clip_vloss, rpo, en
         torch.testing.assert_close(getattr(t_ours, name), getattr(t_ref, name).detach(), rtol=1e-5, atol=1e-6)
     for (name, p_ref), p in zip(ref.named_parameters(), ours.parameters()):
         torch.testing.assert_close(p.grad, p_ref.grad, rtol=1e-4, atol=1e-6, msg=lambda m: f"{name}: {m}")
+
+
+@pytest.mark.parametrize("kernels", ["fast", pytest.param("compiled", marks=pytest.mark.slow)])
+def test_fast_kernels_agree_with_the_reference_on_a_real_hopper_minibatch(tmp_path, kernels):
+    """--kernels fast / compiled (kippo.algo.kernels) against --kernels reference on a real Hopper
+    minibatch at the trainer's sizes (2 x 128 networks, 64 windows of H = 3): every loss term and
+    phi_x(x_t) within 1e-5 relative, and each parameter's gradient within 1e-5 of its norm
+    (elementwise within 1e-5 of its largest entry)."""
+    from kippo.training.minibatch import representation_grad
+    got = {}
+    for k in ("reference", kernels):
+        state, mb = _real_minibatch(tmp_path / k, kernels=k, seeds=(1,), hidden_size=128, num_steps=2048,
+                                    num_minibatches=32)
+        sums = torch.zeros(3, state.S)
+        y0 = representation_grad(state, mb.windows, sums)
+        got[k] = (sums, y0, {n: p.grad.clone() for n, p in state.km.named_parameters()})
+    (s_ref, y_ref, g_ref), (s, y, g) = got["reference"], got[kernels]
+    assert not torch.equal(s, s_ref) or not torch.equal(y, y_ref), "the fast kernels computed the reference's bits"
+    torch.testing.assert_close(s, s_ref, rtol=1e-5, atol=0)
+    assert float((y - y_ref).norm() / y_ref.norm()) < 1e-5
+    for name, ref in g_ref.items():
+        assert float((g[name] - ref).norm()) <= 1e-5 * float(ref.norm()), name
+        assert float((g[name] - ref).abs().max()) <= 1e-5 * float(ref.abs().max()), name
+
+
+def test_fast_tanh_error_over_the_float32_range():
+    """The fast tanh (2 sigmoid(2z) - 1) against float64's, over 1M float32 values of both signs:
+    its error is absolute, under 2.5e-7 everywhere and within 32 ulps where |tanh| >= 1/16 (near
+    0 it is many ulps: tanh(z) ~ z is below the ulp of 1 there); torch.tanh is within 1 ulp."""
+    from kippo.algo import kernels
+    fast, ref = kernels.tanh_errors(True), kernels.tanh_errors(False)
+    assert fast["max_abs"] < 2.5e-7 and fast["max_ulps_where_abs_ge_1_16"] < 32
+    assert fast["max_ulps"] > 1e3  # as documented: near 0 the error is large in ulps
+    assert ref["max_ulps"] <= 1.0
+    z = torch.linspace(-30, 30, 10001)
+    assert torch.all(kernels.tanh(z, True).abs() <= 1.0)  # saturates, no overflow

@@ -286,3 +286,48 @@ def test_existing_run_dir_is_not_overwritten(tiny):
     train(cfg)
     with pytest.raises(ConfigError, match="--resume"):
         train(tiny())
+
+
+@pytest.mark.parametrize("kernels", ["fast", "reference"])
+def test_spare_core_gives_the_same_numbers_bit_for_bit(tiny, tmp_path, kernels):
+    """--spare-core on (the representation's half of each minibatch in a forked helper that
+    shares its weights) trains exactly as the in-process update: every metric and every weight of
+    a Hopper run, the representation's Adam state too."""
+    kw = dict(env_id="Hopper-v4", num_steps=256, num_minibatches=4, update_epochs=2, total_timesteps=256 * 3,
+              latent_dim=16, horizon=3, kernels=kernels)
+    on = train(tiny(run_dir=str(tmp_path / "on"), spare_core="on", **kw))[0]
+    off = train(tiny(run_dir=str(tmp_path / "off"), spare_core="off", **kw))[0]
+    assert len(rows(on.run_dir)) == 3 and rows(on.run_dir) == rows(off.run_dir)
+    k_on, k_off = ckpt_mod.load(on.run_dir), ckpt_mod.load(off.run_dir)
+    for part in ("actor_critic", "koopman"):
+        for name, t in k_off["model"][part].items():
+            assert torch.equal(k_on["model"][part][name], t), name
+    for name, t in k_off["optim"]["koopman"]["exp_avg_sq"].items():
+        assert torch.equal(k_on["optim"]["koopman"]["exp_avg_sq"][name], t), name
+    assert k_on["config"]["spare_core"] == "auto"  # an execution choice, not part of the run
+
+
+def test_spare_core_is_on_where_a_core_is_free_and_refused_where_it_cannot_be_exact(tiny, monkeypatch):
+    from kippo.errors import ConfigError
+    from kippo.training import spare_core
+    monkeypatch.setattr(spare_core, "cores", lambda: 2)
+    assert spare_core.resolve(tiny(), workers=1) == "on"
+    assert spare_core.resolve(tiny(), workers=2) == "off"  # the seeds' workers fill the cores
+    assert spare_core.resolve(tiny(spare_core="on"), workers=2) == "on"
+    assert spare_core.resolve(tiny(algo="ppo"), workers=1) == "off"
+    assert spare_core.resolve(tiny(grad_clip="joint"), workers=1) == "off"
+    for bad, word in ((dict(grad_clip="joint"), "--grad-clip joint"), (dict(target_kl=0.02), "--target-kl"),
+                      (dict(algo="ppo"), "learns no representation")):
+        with pytest.raises(ConfigError, match=word):
+            spare_core.resolve(tiny(spare_core="on", **bad), workers=1)
+
+
+def test_spare_core_failure_is_reported_not_hung(tiny, monkeypatch):
+    """The helper's exception reaches the trainer as an error that says where it happened."""
+    from kippo.training import spare_core
+
+    def broken(*a, **k):
+        raise ValueError("broken on purpose")
+    monkeypatch.setattr(spare_core, "representation_grad", broken)  # the forked helper inherits it
+    with pytest.raises(RuntimeError, match="(?s)representation.s process.*broken on purpose"):
+        train(tiny(spare_core="on"))

@@ -8,6 +8,7 @@ from typing import Optional
 
 import torch
 
+from kippo.algo import kernels
 from kippo.algo.networks import ActorCritic, KoopmanModel
 from kippo.algo.terms import TERMS  # noqa: F401 - the terms koopman_forward computes, named once
 
@@ -27,19 +28,19 @@ class PPOTerms:
 
 # ---- the networks' forward, keeping what a hand-written backward needs ----------------------------
 
-def _mlp_forward(mlp, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
-    """x [S, N, in] -> out [S, N, out] and each layer's input (the activations backward needs)."""
+def _mlp_forward(mlp, x: torch.Tensor, fast: bool = False) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """x [S, N, in] -> out [S, N, out] and each layer's input (the activations backward needs).
+    fast: the hidden layers through kippo.algo.kernels (--kernels fast; the representation's)."""
     inputs = []
     last = len(mlp.layers) - 1
     for i, layer in enumerate(mlp.layers):
         inputs.append(x)
-        x = layer(x)
-        if i < last:
-            x = torch.tanh(x)
+        x = kernels.linear_tanh(layer, x, fast) if i < last else layer(x)
     return x, inputs
 
 
-def _mlp_backward(mlp, inputs: list[torch.Tensor], d_out: torch.Tensor, need_input_grad: bool) -> Optional[torch.Tensor]:
+def _mlp_backward(mlp, inputs: list[torch.Tensor], d_out: torch.Tensor, need_input_grad: bool,
+                  fast: bool = False) -> Optional[torch.Tensor]:
     """Accumulate the layers' weight and bias gradients into their .grad for d_out = dL/d(out);
     returns dL/d(input) when asked. A hidden layer's output is tanh(z) = the next layer's input."""
     d = d_out
@@ -51,7 +52,7 @@ def _mlp_backward(mlp, inputs: list[torch.Tensor], d_out: torch.Tensor, need_inp
         if w.shape[1] == 1:  # the mul-and-sum head (networks.BLinear)
             layer.weight.grad.add_((d * x).sum(1, keepdim=True))
         else:
-            layer.weight.grad.baddbmm_(d.transpose(1, 2), x)  # [S, out, N] @ [S, N, in]
+            kernels.add_weight_grad_(layer, d, x, fast)
         layer.bias.grad.add_(d.sum(1))
         if i > 0 or need_input_grad:
             d = d * w if w.shape[1] == 1 else torch.bmm(d, w)  # [S, N, out] @ [S, out, in]
@@ -153,7 +154,8 @@ class KoopmanForward:
 
 
 def koopman_forward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor,
-                    need_latent: bool = True, need_state: bool = True) -> tuple[KoopmanTerms, KoopmanForward]:
+                    need_latent: bool = True, need_state: bool = True,
+                    fast: bool = False) -> tuple[KoopmanTerms, KoopmanForward]:
     """Thesis Eq. 3.3-3.6 for windows states [S, M, H+1, d], acts [S, M, H, A], mask [S, M, H]: the
     one forward both gradients use (autograd's through `koopman_losses`, and
     `koopman_losses_backward`'s by hand).
@@ -162,19 +164,20 @@ def koopman_forward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tenso
     L_pred-ls = mean over batch of (1/H) sum_h m_h * mean_features (y_hat_h - phi_x(x_{t+h}))^2
     L_pred-ss = mean over batch of (1/H) sum_h m_h * mean_features (phi_x^-1(y_hat_h) - x_{t+h})^2
     Masked terms count as zero and the batch mean divides by |B| (Algorithm 3, lines 11-16). A
-    term whose weight is 0 (need_latent / need_state False) is not computed: it is 0.
+    term whose weight is 0 (need_latent / need_state False) is not computed: it is 0. fast: the
+    networks' arithmetic of --kernels fast (kippo.algo.kernels), else the reference's.
     """
     S, M, H1, d = states.shape
     H = H1 - 1
     zero = states.new_zeros(S)
     # the targets phi_x(x_{t+h}) need the encoder on every window state; else on the starts only
     enc_in = states.reshape(S, M * H1, d) if need_latent else states[:, :, 0]
-    y_enc, enc_acts = _mlp_forward(model.encoder, enc_in)
+    y_enc, enc_acts = _mlp_forward(model.encoder, enc_in, fast)
     L = y_enc.shape[-1]
     y0 = y_enc.view(S, M, H1, L)[:, :, 0] if need_latent else y_enc  # [S, M, L]
     ys = y_hat = v = aenc_acts = r_state = r_lat = None
     if need_latent or need_state:  # y_h = y_{h-1} K^T + B phi_u(u_{h-1})
-        v, aenc_acts = _mlp_forward(model.action_encoder, acts.reshape(S, M * H, -1))  # [S, M*H, La]
+        v, aenc_acts = _mlp_forward(model.action_encoder, acts.reshape(S, M * H, -1), fast)  # [S, M*H, La]
         bv = torch.bmm(v, model.B.transpose(1, 2)).view(S, M, H, L)
         kt = model.K.transpose(1, 2)
         ys = [y0]
@@ -183,13 +186,13 @@ def koopman_forward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tenso
         y_hat = torch.stack(ys[1:], 2)  # [S, M, H, L]
     if need_state:  # one decoder pass for the reconstruction and the H predictions
         dec_in = torch.cat([y0.unsqueeze(2), y_hat], 2).view(S, M * H1, L)
-        x_dec, dec_acts = _mlp_forward(model.decoder, dec_in)
+        x_dec, dec_acts = _mlp_forward(model.decoder, dec_in, fast)
         x_dec = x_dec.view(S, M, H1, d)
         r_rec = x_dec[:, :, 0] - states[:, :, 0]  # [S, M, d]
         r_state = x_dec[:, :, 1:] - states[:, :, 1:]  # [S, M, H, d]
         pred_state = ((r_state ** 2).mean(-1) * mask).sum(-1).div(H).mean(1)
     else:
-        x_dec, dec_acts = _mlp_forward(model.decoder, y0)
+        x_dec, dec_acts = _mlp_forward(model.decoder, y0, fast)
         r_rec = x_dec - states[:, :, 0]
         pred_state = zero
     rec = (r_rec ** 2).mean((1, 2))
@@ -203,9 +206,9 @@ def koopman_forward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tenso
 
 
 def koopman_losses(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor,
-                   need_latent: bool = True, need_state: bool = True) -> KoopmanTerms:
+                   need_latent: bool = True, need_state: bool = True, fast: bool = False) -> KoopmanTerms:
     """`koopman_forward`'s terms, for autograd (--grad autograd, and the tests' reference)."""
-    return koopman_forward(model, states, acts, mask, need_latent, need_state)[0]
+    return koopman_forward(model, states, acts, mask, need_latent, need_state, fast)[0]
 
 
 # ---- the representation's losses with hand-written gradients -------------------------------------
@@ -219,7 +222,7 @@ def koopman_losses(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor
 
 @torch.no_grad()
 def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor,
-                            w_rec: float, w_pred_latent: float, w_pred_state: float) -> KoopmanTerms:
+                            w_rec: float, w_pred_latent: float, w_pred_state: float, fast: bool = False) -> KoopmanTerms:
     """`koopman_losses` and the gradient of w_rec L_rec + w_pred_latent L_pred-ls + w_pred_state
     L_pred-ss (per trial, summed over trials), added to the model's parameters' .grad.
 
@@ -229,7 +232,7 @@ def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: tor
     H = H1 - 1
     L = model.K.shape[-1]
     need_latent, need_state = w_pred_latent > 0, w_pred_state > 0
-    terms, f = koopman_forward(model, states, acts, mask, need_latent, need_state)
+    terms, f = koopman_forward(model, states, acts, mask, need_latent, need_state, fast)
     y_enc, enc_acts, ys, y_hat, v, aenc_acts = f.y_enc, f.enc_acts, f.ys, f.y_hat, f.v, f.aenc_acts
     x_dec, dec_acts, r_rec, r_state, r_lat = f.x_dec, f.dec_acts, f.r_rec, f.r_state, f.r_lat
     # ---- backward: dL/d(everything) for L = sum over trials of the weighted terms ----
@@ -238,11 +241,11 @@ def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: tor
         d_xdec = torch.empty_like(x_dec)
         d_xdec[:, :, 0] = d_rec
         d_xdec[:, :, 1:] = r_state * (mask * (2.0 * w_pred_state / (H * M * d))).unsqueeze(-1)
-        d_dec_in = _mlp_backward(model.decoder, dec_acts, d_xdec.view(S, M * H1, d), True).view(S, M, H1, L)
+        d_dec_in = _mlp_backward(model.decoder, dec_acts, d_xdec.view(S, M * H1, d), True, fast).view(S, M, H1, L)
         d_y0 = d_dec_in[:, :, 0]
         d_yhat = d_dec_in[:, :, 1:]
     else:
-        d_y0 = _mlp_backward(model.decoder, dec_acts, d_rec, True)
+        d_y0 = _mlp_backward(model.decoder, dec_acts, d_rec, True, fast)
         d_yhat = None
     if need_latent:
         d_lat = r_lat * (mask * (2.0 * w_pred_latent / (H * M * L))).unsqueeze(-1)  # dL/d y_hat (and -dL/d target)
@@ -258,14 +261,14 @@ def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: tor
         d_y0 = d_y0 + g
         d_bv = d_bv.view(S, M * H, L)
         model.B.grad.baddbmm_(d_bv.transpose(1, 2), v)
-        _mlp_backward(model.action_encoder, aenc_acts, torch.bmm(d_bv, model.B), False)
+        _mlp_backward(model.action_encoder, aenc_acts, torch.bmm(d_bv, model.B), False, fast)
     if need_latent:
         d_enc = torch.empty_like(y_enc).view(S, M, H1, L)
         d_enc[:, :, 0] = d_y0
         d_enc[:, :, 1:] = -d_lat
-        _mlp_backward(model.encoder, enc_acts, d_enc.view(S, M * H1, L), False)
+        _mlp_backward(model.encoder, enc_acts, d_enc.view(S, M * H1, L), False, fast)
     else:
-        _mlp_backward(model.encoder, enc_acts, d_y0, False)
+        _mlp_backward(model.encoder, enc_acts, d_y0, False, fast)
     return terms
 
 

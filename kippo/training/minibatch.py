@@ -11,6 +11,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from kippo.algo import kernels
 from kippo.algo.losses import PPOTerms, koopman_losses, koopman_losses_backward, ppo_loss, ppo_loss_backward
 from kippo.algo.optim import clip_grad_norm_joint_
 from kippo.algo.rollout import RolloutStorage, build_windows
@@ -95,11 +96,14 @@ def representation_grad(state: TrainState, windows: tuple, sums: torch.Tensor) -
     and returns phi_x(x_t) of the window starts [S, M, L], detached: the actor-critic's input."""
     cfg = state.cfg
     weights = [getattr(cfg, term.weight) for term in TERMS]
+    fast = cfg.kernels != "reference"
     state.opt_km.zero_grad()
     if cfg.grad == "manual":
-        kt = koopman_losses_backward(state.km, *windows, *weights)
+        backward = kernels.compiled(koopman_losses_backward) if cfg.kernels == "compiled" else koopman_losses_backward
+        kt = backward(state.km, *windows, *weights, fast=fast)
     else:
-        kt = koopman_losses(state.km, *windows, need_latent=cfg.w_pred_latent > 0, need_state=cfg.w_pred_state > 0)
+        kt = koopman_losses(state.km, *windows, need_latent=cfg.w_pred_latent > 0, need_state=cfg.w_pred_state > 0,
+                            fast=fast)
         kt.total(*weights).sum().backward()  # trials are independent: the sum's gradient is each one's
     sums += torch.stack([getattr(kt, term.name).detach() for term in TERMS])
     return kt.y0.detach()

@@ -29,6 +29,10 @@ TIMING = {"time_s", "sps", "rollout_s", "update_s"}  # columns that measure the 
 RUNS = {
     "hopper_ppo": dict(env_id="Hopper-v4", algo="ppo", seed=1, total_timesteps=3 * 2048),
     "hopper_kippo": dict(env_id="Hopper-v4", algo="kippo", seed=1, total_timesteps=3 * 2048),
+    # the representation's reference arithmetic (--kernels reference): the numbers of hopper_kippo
+    # before --kernels fast became the default, unchanged
+    "hopper_kippo_reference": dict(env_id="Hopper-v4", algo="kippo", seed=1, total_timesteps=3 * 2048,
+                                   kernels="reference"),
     "linear_kippo": dict(env_id="kippo/LinearSystem-v0", algo="kippo", seeds=[1, 2], total_timesteps=3 * 2048),
 }
 
