@@ -28,6 +28,9 @@ def test_golden_run_reproduces_bit_for_bit(tmp_path, name):
         pytest.skip(f"golden.json has no entry for this platform {here} (it has "
                     f"{[e['platform'] for e in SAVED]}): add one with `uv run python tests/golden/golden.py` "
                     "run at a commit known to be right")
+    if name not in entry["runs"]:  # made on another machine before this run's arithmetic changed
+        pytest.skip(f"golden.json's entry for {here} predates {name}'s arithmetic ({entry.get('stale', '')}): "
+                    "add it with `uv run python tests/golden/golden.py` on such a machine")
     got = golden.run(name, str(tmp_path))
     want = entry["runs"][name]
     assert sorted(got) == sorted(want)

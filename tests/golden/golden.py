@@ -102,7 +102,7 @@ def main() -> None:
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as root:
         entry = {"platform": platform(), "runs": {name: run(name, root) for name in RUNS}}
-    saved = load() if os.path.exists(GOLDEN) else []
+    saved = load() if os.path.exists(GOLDEN) else []  # other platforms' entries are kept as they are
     golden = {"platforms": [e for e in saved if e["platform"] != entry["platform"]] + [entry]}
     with open(GOLDEN, "w") as f:
         json.dump(golden, f, indent=1, sort_keys=True)
