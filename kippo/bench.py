@@ -29,6 +29,7 @@ import torch
 import tyro
 from rich.console import Console
 
+from kippo import bench_floor
 from kippo.envs import TrialEnvs, check_env_id
 from kippo.errors import ConfigError
 from kippo.run.atomic import write_text
@@ -87,14 +88,15 @@ def env_only(env_id: str, steps: int, mode: str) -> float:
     return steps / (time.perf_counter() - t)
 
 
-def training(env_id: str, algo: str, seeds: int, iterations: int, root: Optional[str] = None) -> dict:
-    """One measurement in a fresh process, of this checkout or of the checkout at `root`."""
+def training(env_id: str, algo: str, seeds: int, iterations: int, root: Optional[str] = None, **options) -> dict:
+    """One measurement in a fresh process, of this checkout or of the checkout at `root`;
+    options: TrainConfig fields (this checkout's)."""
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     if root is not None:  # the other checkout's packages first on the path
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     # this file's measuring code, run on the other checkout's packages (PYTHONPATH): every checkout
     # is measured the same way, whatever its own bench did
-    cmd = [sys.executable, ONE, env_id, algo, str(seeds), str(iterations)]
+    cmd = [sys.executable, ONE, env_id, algo, str(seeds), str(iterations)] + [f"{k}={v}" for k, v in options.items()]
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=root)
     if out.returncode != 0:
         raise RuntimeError(f"benchmark child failed: {' '.join(cmd)} (in {root or 'this checkout'})\n{out.stderr[-2000:]}")
@@ -182,18 +184,31 @@ def write_section(path: str, name: str, body: str) -> None:
     write_text(path, text)
 
 
-# the issue's targets (Hopper-v4): (figure, target text, value from the results, passes)
-def targets(r: dict, cleanrl_sps: Optional[float], seeds: int) -> list[tuple[str, str, Optional[float], str]]:
-    p1, k1, pn, kn = (r[k]["sps"] for k in ("ppo_x1", "kippo_x1", f"ppo_x{seeds}", f"kippo_x{seeds}"))
-    return [
-        ("KIPPO / PPO wall time, 1 seed", "<= 1.25x", p1 / k1, "x"),
-        (f"KIPPO {seeds} x 1M steps wall (min; aggregate steps/s)", "<= 25 min (>= 2,700 steps/s)",
+# issue 35's targets: (figure, target text, value from the results, unit); r_by_env: env -> results
+def targets(r_by_env: dict, cleanrl_sps: Optional[float], seeds: int, base: Optional[dict]) -> list[tuple]:
+    r = r_by_env["Hopper-v4"]
+    p1, k1, k1c, pn, kn = (r[k]["sps"] for k in ("ppo_x1", "kippo_x1", "kippo_x1_onecore", f"ppo_x{seeds}",
+                                                  f"kippo_x{seeds}"))
+    out = [
+        ("KIPPO / PPO wall time, 1 seed, one core (--spare-core off)", "<= 1.6x", p1 / k1c, "x"),
+        ("KIPPO / PPO wall time, 1 seed, with the spare core (the default)", "<= 1.25x", p1 / k1, "x"),
+        (f"KIPPO {seeds} x 1M steps wall (min; aggregate steps/s)", "<= 20 min (>= 3,500 steps/s)",
          1e6 * seeds / kn / 60, "min"),
-        (f"{seeds}-seed PPO aggregate vs 1-seed PPO", ">= 3x", pn / p1, "x"),
+    ]
+    if "HalfCheetah-v4" in r_by_env:
+        out.append((f"HalfCheetah-v4 KIPPO (H 10), {seeds} x 1M steps wall", "<= 40 min",
+                    1e6 * seeds / r_by_env["HalfCheetah-v4"][f"kippo_x{seeds}"]["sps"] / 60, "min"))
+    if base is not None:
+        out += [("PPO 1 seed, this checkout / the first --against", ">= 0.95x (not slower, within noise)",
+                 p1 / base["ppo_x1"]["sps"], "x"),
+                (f"PPO {seeds} seeds, this checkout / the first --against", ">= 0.95x (not slower, within noise)",
+                 pn / base[f"ppo_x{seeds}"]["sps"], "x")]
+    out += [
         ("1-seed PPO vs CleanRL's script", ">= 1.5x", p1 / cleanrl_sps if cleanrl_sps else None, "x"),
         (f"memory, {seeds}-seed KIPPO (MB: PSS summed over its processes; a checkout that does not report "
          "PSS: its peak RSS)", "<= 1,024 MB", _memory(r[f"kippo_x{seeds}"]), "MB"),
     ]
+    return out
 
 
 def _memory(m: dict) -> float:
@@ -201,8 +216,10 @@ def _memory(m: dict) -> float:
     return pss if pss is not None and pss == pss else m["peak_rss_mb"]
 
 
-_LIMITS = {"<= 1.25x": lambda v: v <= 1.25, "<= 25 min (>= 2,700 steps/s)": lambda v: v <= 25,
-           ">= 3x": lambda v: v >= 3, ">= 1.5x": lambda v: v >= 1.5, "<= 1,024 MB": lambda v: v <= 1024}
+_LIMITS = {"<= 1.6x": lambda v: v <= 1.6, "<= 1.25x": lambda v: v <= 1.25,
+           "<= 20 min (>= 3,500 steps/s)": lambda v: v <= 20, "<= 40 min": lambda v: v <= 40,
+           ">= 0.95x (not slower, within noise)": lambda v: v >= 0.95, ">= 1.5x": lambda v: v >= 1.5,
+           "<= 1,024 MB": lambda v: v <= 1024}
 
 
 def _fmt(v: Optional[float], unit: str) -> str:
@@ -220,6 +237,9 @@ def run(cfg: BenchConfig) -> str:
         sides = [("this checkout", None)] + [(o.rev if o.rev == o.sha else f"{o.rev} ({o.sha})", o.path)
                                              for o in others]
         cleanrl_sps = None
+        by_env: dict[str, dict] = {}
+        floors: list = []
+        achieved: dict[str, dict] = {}
         for env_id in cfg.envs:
             r: dict[str, dict] = {name: {} for name, _ in sides}
             with console.status(f"{env_id}: env only") as status:
@@ -229,14 +249,33 @@ def run(cfg: BenchConfig) -> str:
                     env["cleanrl"] = cleanrl(cfg.cleanrl_script, env_id, cfg.iterations)
                     if env_id == "Hopper-v4":
                         cleanrl_sps = env["cleanrl"]
-                for algo in ("ppo", "kippo"):
-                    for n in (1, cfg.seeds):
-                        for name, root in reversed(sides):  # the other checkout first, then this one
-                            status.update(f"{env_id}: {algo} x{n} ({name})")
-                            r[name][f"{algo}_x{n}"] = training(env_id, algo, n, cfg.iterations, root)
+                status.update(f"{env_id}: the representation's floor")
+                floors.append(bench_floor.measure(env_id))  # first, on a core nothing else uses
+                onecore, comp = ({"spare_core": "off"}, "_onecore"), ({"kernels": "compiled"}, "_compiled")
+                for algo, n, (options, suffix) in (("ppo", 1, ({}, "")), ("kippo", 1, ({}, "")), ("kippo", 1, onecore),
+                                                   ("kippo", 1, comp), ("ppo", cfg.seeds, ({}, "")),
+                                                   ("kippo", cfg.seeds, ({}, "")), ("kippo", cfg.seeds, comp)):
+                    key = f"{algo}_x{n}{suffix}"
+                    for name, root in reversed(sides):  # the other checkout first, then this one
+                        if options and root is not None:  # an older checkout: one core and one arithmetic
+                            if "spare_core" in options:
+                                r[name][key] = r[name][f"{algo}_x{n}"]
+                            continue
+                        status.update(f"{env_id}: {key} ({name})")
+                        r[name][key] = training(env_id, algo, n, cfg.iterations, root, **options)
             block = _env_block(env_id, env, r, sides, cfg.seeds)
-            if env_id == "Hopper-v4":
-                block += _targets_block(r, sides, env.get("cleanrl"), cfg.seeds)
+            console.print("\n".join(block))
+            lines += block
+            by_env[env_id] = r
+            rep = lambda x: x["kippo_x1_onecore"]["update_s"] - x["ppo_x1"]["update_s"]
+            achieved[env_id] = {"fast": rep(r[sides[0][0]])}
+            if len(sides) > 1:
+                achieved[env_id]["reference"] = rep(r[sides[1][0]])
+        floor_block = bench_floor.report(floors, achieved)
+        console.print("\n".join(floor_block))
+        lines += floor_block
+        if "Hopper-v4" in by_env:
+            block = _targets_block(by_env, sides, cleanrl_sps, cfg.seeds)
             console.print("\n".join(block))
             lines += block
     argv = " ".join(["kippo bench"] + sys.argv[2:]) if sys.argv[1:2] == ["bench"] else "kippo bench"
@@ -264,14 +303,19 @@ def _env_block(env_id: str, env: dict, r: dict, sides: list, seeds: int) -> list
             f"| env only, kippo's vectorised statistics | {env['kippo']:.0f} |" + " |" * (len(names) - 1)]
     if "cleanrl" in env:
         rows.append(f"| CleanRL ppo_continuous_action.py, 1 seed | {env['cleanrl']:.0f} |" + " |" * (len(names) - 1))
-    for key, what in (("ppo_x1", "PPO, 1 seed"), ("kippo_x1", "KIPPO, 1 seed"),
+    for key, what in (("ppo_x1", "PPO, 1 seed"), ("kippo_x1", "KIPPO, 1 seed (the default: the spare core)"),
+                      ("kippo_x1_onecore", "KIPPO, 1 seed, one core (--spare-core off; older checkouts: KIPPO, 1 seed)"),
+                      ("kippo_x1_compiled", "KIPPO, 1 seed, --kernels compiled"),
                       (f"ppo_x{seeds}", f"PPO, {seeds} seeds (aggregate)"),
-                      (f"kippo_x{seeds}", f"KIPPO, {seeds} seeds (aggregate)")):
-        rows.append(f"| {what} | " + " | ".join(f"{r[n][key]['sps']:.0f}" for n in names) + " |")
+                      (f"kippo_x{seeds}", f"KIPPO, {seeds} seeds (aggregate)"),
+                      (f"kippo_x{seeds}_compiled", f"KIPPO, {seeds} seeds (aggregate), --kernels compiled")):
+        rows.append(f"| {what} | " + " | ".join(f"{r[n][key]['sps']:.0f}" if key in r[n] else "" for n in names)
+                    + " |")
     rows += ["", "Ratios (each checkout's own):", "", "| ratio | " + " | ".join(names) + " |",
              "|---|" + "---:|" * len(names)]
     ratio = {
         "KIPPO wall time / PPO's, 1 seed": lambda x: x["ppo_x1"]["sps"] / x["kippo_x1"]["sps"],
+        "KIPPO wall time / PPO's, 1 seed, one core": lambda x: x["ppo_x1"]["sps"] / x["kippo_x1_onecore"]["sps"],
         f"PPO {seeds} seeds / 1 seed": lambda x: x[f"ppo_x{seeds}"]["sps"] / x["ppo_x1"]["sps"],
         f"KIPPO {seeds} seeds / 1 seed": lambda x: x[f"kippo_x{seeds}"]["sps"] / x["kippo_x1"]["sps"],
     }
@@ -282,7 +326,7 @@ def _env_block(env_id: str, env: dict, r: dict, sides: list, seeds: int) -> list
     for other in names[1:]:
         rows += ["", f"Speed-up of this checkout over {other} (same run): "
                  + ", ".join(f"{k.replace('_x', ' x')} {r[names[0]][k]['sps'] / r[other][k]['sps']:.2f}x"
-                             for k in r[names[0]]) + "."]
+                             for k in r[names[0]] if k in r[other]) + "."]
     rows += ["", "Memory (MB: PSS summed over the processes at the end / peak RSS summed, shared pages counted in "
              "each process) and where an iteration's time goes (median seconds; rollout = env steps + policy "
              "forward, update = GAE, windows, 10 epochs x 32 minibatches; several seeds: one worker's):", "",
@@ -292,19 +336,21 @@ def _env_block(env_id: str, env: dict, r: dict, sides: list, seeds: int) -> list
     for k in r[names[0]]:
         rows.append(f"| {k.replace('_x', ' x')} | " + " | ".join(
             f"{pss(r[n][k])} / {r[n][k]['peak_rss_mb']:.0f} / {r[n][k]['rollout_s']:.2f} / {r[n][k]['update_s']:.2f}"
-            for n in names) + " |")
+            if k in r[n] else "-" for n in names) + " |")
     return rows + [""]
 
 
-def _targets_block(r: dict, sides: list, cleanrl_sps: Optional[float], seeds: int) -> list[str]:
+def _targets_block(by_env: dict, sides: list, cleanrl_sps: Optional[float], seeds: int) -> list[str]:
     names = [n for n, _ in sides]
-    figs = {n: targets(r[n], cleanrl_sps, seeds) for n in names}
-    rows = ["#### Targets (Hopper-v4)", "", "| figure | target | " + " | ".join(names) + " | this checkout |",
+    base = by_env["Hopper-v4"][names[1]] if len(names) > 1 else None
+    figs = {n: targets({e: r[n] for e, r in by_env.items()}, cleanrl_sps, seeds, base if n == names[0] else None)
+            for n in names}
+    rows = ["### Targets (issue 35)", "", "| figure | target | " + " | ".join(names) + " | this checkout |",
             "|---|---|" + "---:|" * len(names) + "---|"]
     for i, (what, target, _, unit) in enumerate(figs[names[0]]):
-        vals = [figs[n][i][2] for n in names]
+        vals = [next((f[2] for f in figs[n] if f[0] == what), None) for n in names]
         if unit == "min":
-            cells = [f"{v:.0f} min ({1e6 * seeds / v / 60:.0f} steps/s)" for v in vals]
+            cells = [f"{v:.0f} min ({1e6 * seeds / v / 60:.0f} steps/s)" if v else "-" for v in vals]
         else:
             cells = [_fmt(v, unit) for v in vals]
         v0 = vals[0]

@@ -32,7 +32,7 @@ except ImportError:  # an older checkout (flat kippo/: kippo.trainer)
         n_workers, split = (lambda cfg: 1), None
 
 
-def _one(env_id: str, algo: str, seeds: int, iterations: int) -> dict:
+def _one(env_id: str, algo: str, seeds: int, iterations: int, **options) -> dict:
     """Runs in a child process: train a few iterations, report steady-state SPS and peak RSS.
     With several seeds the trainer splits them over worker processes: the aggregate SPS is the sum
     of the workers' (each row's sps is its own process's) and the peak RSS this process's plus
@@ -40,7 +40,7 @@ def _one(env_id: str, algo: str, seeds: int, iterations: int) -> dict:
     with tempfile.TemporaryDirectory() as d:
         cfg = TrainConfig(env_id=env_id, algo=algo, total_timesteps=2048 * iterations, run_dir=os.path.join(d, "r"),
                           seeds=list(range(1, seeds + 1)) if seeds > 1 else None, progress=False,
-                          track_tensorboard=False, checkpoint_every=10**9)
+                          track_tensorboard=False, checkpoint_every=10**9, **options)
         t = time.perf_counter()
         res = train(cfg)
         wall = time.perf_counter() - t
@@ -58,4 +58,5 @@ def _one(env_id: str, algo: str, seeds: int, iterations: int) -> dict:
 if __name__ == "__main__":
     warnings.filterwarnings("ignore")
     env_id, algo, seeds, iterations = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
-    print(json.dumps(_one(env_id, algo, seeds, iterations)))
+    options = dict(a.split("=", 1) for a in sys.argv[5:])  # TrainConfig fields, e.g. spare_core=off
+    print(json.dumps(_one(env_id, algo, seeds, iterations, **options)))

@@ -21,3 +21,19 @@ def test_bench_one_measures_a_batched_training_on_this_layout():
     assert out.returncode == 0, out.stderr[-2000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
     assert r["sps"] > 0 and r["wall_s"] > 0
+
+
+def test_the_floor_counts_the_representations_products_by_hand():
+    """bench_floor's FLOP count on a tiny config, against the products written out by hand."""
+    from kippo import bench_floor
+    from kippo.config import TrainConfig
+    cfg = TrainConfig(env_id="Hopper-v4", num_steps=8, num_minibatches=2, hidden_size=4, hidden_layers=1,
+                      latent_dim=2, horizon=2).resolve()  # M = 4, La = L = 2
+    g = bench_floor.minibatch_gemms(3, 1, cfg)  # obs 3, act 1
+    M, H, L = 4, 2, 2
+    want = [(M * 3, 3, 4), (4, M * 3, 3), (M * 3, 4, 2), (2, M * 3, 4), (M * 3, 2, 4),  # encoder 3 -> 4 -> 2
+            (M * 3, 2, 4), (4, M * 3, 2), (M * 3, 4, 2), (M * 3, 4, 3), (3, M * 3, 4), (M * 3, 3, 4),  # decoder
+            (M * 2, 1, 4), (4, M * 2, 1), (M * 2, 4, 2), (2, M * 2, 4), (M * 2, 2, 4),  # action encoder 1 -> 4 -> 2
+            (M * H, L, L), (L, M * H, L), (M * H, L, L),  # B
+            (M, L, L), (M, L, L), (L, M, L), (M, L, L), (L, M, L), (M, L, L)]  # K over H = 2
+    assert sorted(g) == sorted(want)
