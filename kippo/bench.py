@@ -57,6 +57,9 @@ class BenchConfig:
     against: tuple[str, ...] = ()
     """git revisions (e.g. main, HEAD~3) to measure beside this checkout in the same run, each
     from a temporary worktree, measurement by measurement"""
+    repeats: int = 1
+    """measure each training this many times, the checkouts alternating, and report the median
+    (a shared machine drifts by tens of percent over minutes: alternating repeats cancel it)"""
 
 
 def env_only(env_id: str, steps: int, mode: str) -> float:
@@ -211,6 +214,12 @@ def targets(r_by_env: dict, cleanrl_sps: Optional[float], seeds: int, base: Opti
     return out
 
 
+def _median(results: list[dict]) -> dict:
+    """Each number's median over repeated measurements of one training."""
+    return {k: float(np.median([x[k] for x in results])) if isinstance(results[0][k], (int, float)) else results[0][k]
+            for k in results[0]}
+
+
 def _memory(m: dict) -> float:
     pss = m.get("pss_mb")
     return pss if pss is not None and pss == pss else m["peak_rss_mb"]
@@ -256,13 +265,19 @@ def run(cfg: BenchConfig) -> str:
                                                    ("kippo", 1, comp), ("ppo", cfg.seeds, ({}, "")),
                                                    ("kippo", cfg.seeds, ({}, "")), ("kippo", cfg.seeds, comp)):
                     key = f"{algo}_x{n}{suffix}"
-                    for name, root in reversed(sides):  # the other checkout first, then this one
-                        if options and root is not None:  # an older checkout: one core and one arithmetic
-                            if "spare_core" in options:
-                                r[name][key] = r[name][f"{algo}_x{n}"]
-                            continue
-                        status.update(f"{env_id}: {key} ({name})")
-                        r[name][key] = training(env_id, algo, n, cfg.iterations, root, **options)
+                    got: dict[str, list] = {}
+                    for rep in range(cfg.repeats):
+                        for name, root in reversed(sides):  # the other checkout first, then this one
+                            if options and root is not None:  # an older checkout: one core and one arithmetic
+                                continue
+                            status.update(f"{env_id}: {key} ({name}, {rep + 1}/{cfg.repeats})")
+                            got.setdefault(name, []).append(training(env_id, algo, n, cfg.iterations, root,
+                                                                     **options))
+                    for name, root in sides:
+                        if name in got:
+                            r[name][key] = _median(got[name])
+                        elif "spare_core" in options:  # an older checkout's KIPPO on one core is its KIPPO
+                            r[name][key] = r[name][f"{algo}_x{n}"]
             block = _env_block(env_id, env, r, sides, cfg.seeds)
             console.print("\n".join(block))
             lines += block
@@ -286,7 +301,9 @@ def run(cfg: BenchConfig) -> str:
         "Ratios are measured in the same run, on the same machine; absolute numbers move with the load "
         "on a shared machine. Training SPS is the median over iterations after the first (warm-up), "
         "2048 steps per trial per iteration, CleanRL's defaults, CPU. Several seeds: the aggregate over "
-        "the worker processes `kippo train --seeds` starts (one per core).", "",
+        "the worker processes `kippo train --seeds` starts (one per core)."
+        + (f" Each training measured {cfg.repeats} times, the checkouts alternating: the median." if cfg.repeats > 1
+           else ""), "",
     ] + lines)
     if cfg.out:
         write_section(cfg.out, "kippo.bench", report)
