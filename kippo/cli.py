@@ -136,6 +136,8 @@ class ZooConfig:
     """(maintainers) export these run directories into the zoo, evaluate them, update the index"""
     episodes: int = 10
     """evaluation episodes per added agent (frozen statistics, deterministic)"""
+    reevaluate: bool = False
+    """(maintainers) rerun `kippo eval` on every shipped agent and rewrite the index's eval columns"""
 
 
 def _zoo(argv: list[str]) -> int:
@@ -144,18 +146,21 @@ def _zoo(argv: list[str]) -> int:
         raise ConfigError(f"--episodes {cfg.episodes}: evaluate at least 1 episode")
     if cfg.add:
         publish.add(list(cfg.add), episodes=cfg.episodes)
+    if cfg.reevaluate:
+        publish.reevaluate()
     agents = zoo.index()
     n = sorted({a["eval"]["episodes"] for a in agents})
-    table = Table(title=f"kippo zoo: shipped agents (EWMA: end of training; eval: {'/'.join(map(str, n))} "
-                  "deterministic episodes, frozen statistics)")
+    table = Table(title=f"kippo zoo: shipped agents (EWMA: end of training; eval: `kippo eval NAME`, "
+                  f"{'/'.join(map(str, n))} deterministic episodes, frozen statistics, env seeds as shown)")
     table.add_column("name", no_wrap=True)  # what the user types next: never cut
-    for col in ("steps", "EWMA", "eval return", "kB"):
+    for col in ("steps", "EWMA", "eval return", "eval seeds", "kB"):
         table.add_column(col, justify="right", no_wrap=True, min_width=len(col) + 1)
     for a in agents:
         ev = a["eval"]
         table.add_row(f"zoo:{a['env']}/{a['algo']}", f"{a['steps']:,}",
                       "-" if a["final_ewma"] is None else f"{a['final_ewma']:.1f}",
-                      f"{ev['mean']:.1f} ± {ev['std']:.1f}", f"{a['bytes'] / 1024:.0f}")
+                      f"{ev['mean']:.1f} ± {ev['std']:.1f}", f"{ev['seed']}-{ev['seed'] + ev['episodes'] - 1}",
+                      f"{a['bytes'] / 1024:.0f}")
     Console().print(table)
     print(f"files: {zoo.HERE}")
     if not zoo.index():

@@ -16,6 +16,11 @@ from kippo.config import check_device, check_seed
 from kippo.errors import ConfigError
 
 
+# the first episode's env seed of every evaluation a user sees by default: kippo eval, the zoo's
+# index, kippo inspect's rollouts and robustness audit, kippo view; one agent, one noise-free return
+EVAL_SEED = 12345
+
+
 @dataclass
 class EvalConfig:
     """Evaluate a trained checkpoint (file or run directory)."""
@@ -23,7 +28,7 @@ class EvalConfig:
     checkpoint: tyro.conf.Positional[str]
     """checkpoint file or run directory"""
     episodes: int = 10
-    seed: int = 12345
+    seed: int = EVAL_SEED
     """seed of the first evaluation episode (episode i uses seed + i)"""
     stochastic: bool = False
     """sample actions instead of taking the mean"""
@@ -61,7 +66,7 @@ class Policy:
         return np.clip(a, self.low, self.high)
 
 
-def evaluate(checkpoint: str, episodes: int = 10, seed: int = 12345, stochastic: bool = False,
+def evaluate(checkpoint: str, episodes: int = 10, seed: int = EVAL_SEED, stochastic: bool = False,
              device: str = "cpu", ckpt: Optional[dict] = None, allow_env_module=()) -> np.ndarray:
     """Raw episodic returns of `episodes` episodes (episode i: a fresh env reset with seed + i)."""
     if episodes < 1:

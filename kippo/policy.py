@@ -60,6 +60,7 @@ class FrozenPolicy:
         if batch.ndim != 2 or batch.shape[1] != self.obs_dim:
             raise ValueError(f"observation of shape {tuple(obs.shape)}: this policy ({self.env_id}) takes "
                              f"[{self.obs_dim}] or [N, {self.obs_dim}]; flatten dict/image observations first")
+        check_finite(batch, single)
         a = self.mean_action(self.normalize(batch))
         if not deterministic:
             a = a + self.std * self.rng.standard_normal(a.shape).astype(np.float32)
@@ -68,6 +69,23 @@ class FrozenPolicy:
 
     def __repr__(self) -> str:
         return f"FrozenPolicy({self.env_id}, {self.algo}, obs {self.obs_dim} -> action {self.act_dim})"
+
+
+def check_finite(batch: np.ndarray, single: bool) -> None:
+    """ValueError naming the entries of observations [N, d] that are NaN or infinite: the networks
+    would turn them into NaN actions (or, for an infinity, the clip's bound), and a controller fed
+    those does something undefined. A deployment API says so instead of passing them on."""
+    bad = ~np.isfinite(batch)
+    if not bad.any():
+        return
+    where = lambda cols: ", ".join(map(str, np.flatnonzero(cols)[:10])) + (", ..." if cols.sum() > 10 else "")
+    if single:
+        raise ValueError(f"the observation is not finite at entries [{where(bad[0])}] (NaN or inf): check the "
+                         "sensor or the env that produced it; a policy acts on finite numbers only")
+    rows = np.flatnonzero(bad.any(1))
+    told = "; ".join(f"row {r}: entries [{where(bad[r])}]" for r in rows[:5]) + ("; ..." if len(rows) > 5 else "")
+    raise ValueError(f"{len(rows)} of {len(batch)} observations are not finite (NaN or inf): {told}; drop or "
+                     "repair those rows first; a policy acts on finite numbers only")
 
 
 def load_policy(name_or_path: str, seed: int = 0, allow_env_module: tuple[str, ...] = ()) -> FrozenPolicy:

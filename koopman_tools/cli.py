@@ -14,6 +14,7 @@ import tyro
 
 from kippo.errors import ConfigError
 from kippo.config import check_device, check_seed
+from kippo.evaluate import EVAL_SEED
 from koopman_tools.predictors import BASELINES
 from koopman_tools.report import inspect
 from koopman_tools.robustness import SIGMAS, check_sigmas
@@ -33,7 +34,9 @@ class InspectConfig:
     """episodes to roll out with the saved policy (episode i resets with seed + i)"""
     h_max: int = 20
     """longest prediction horizon"""
-    seed: int = 0
+    seed: int = EVAL_SEED
+    """env seed of the first episode (episode i resets with seed + i); `kippo eval`'s default, so the
+    noise-free returns here are the ones `kippo eval` and the zoo's index give"""
     stochastic: bool = False
     """sample actions instead of taking the policy mean"""
     train_frac: float = 0.7

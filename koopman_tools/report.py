@@ -18,6 +18,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from kippo.evaluate import EVAL_SEED
 from koopman_tools.control import BaselineLQRController, NotStabilisableError, lqr, run_controller
 from koopman_tools.figures import plot_control, plot_pca
 from koopman_tools.loading import NoLatentModelError, load
@@ -78,7 +79,7 @@ def _esc_console(text: str) -> str:
     return escape(str(text))
 
 
-def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: int = 0,
+def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: int = EVAL_SEED,
             deterministic: bool = True, train_frac: float = 0.7, baselines: Sequence[str] = DEFAULT_BASELINES,
             control_episodes: Optional[int] = None, design: Literal["action", "latent"] = "action",
             Q=None, R=None, device: str = "cpu", progress: bool = True, console=None,

@@ -60,6 +60,7 @@ from kippo import checkpoint as ckpt_mod
 from kippo.algo.metrics import cte, step_errors
 from kippo.config import check_seed
 from kippo.envs import OBS_CLIP
+from kippo.evaluate import EVAL_SEED
 from kippo.errors import ConfigError
 from kippo.experiments.stats import mean as stats_mean
 from kippo.experiments.stats import stratified_bootstrap_ci
@@ -223,7 +224,8 @@ def noisy_cte(model: LoadedModel, windows, sigma: float, seed: int) -> tuple[flo
     return cte(step_errors(x_hat, target, windows.mask)), per_episode
 
 
-def audit(checkpoint: Union[str, LoadedModel], sigmas: Sequence[float] = SIGMAS, episodes: int = 10, seed: int = 0,
+def audit(checkpoint: Union[str, LoadedModel], sigmas: Sequence[float] = SIGMAS, episodes: int = 10,
+          seed: int = EVAL_SEED,
           h_max: int = 20, max_steps: Optional[int] = None, label: Optional[str] = None, progress: bool = False,
           allow_env_module=()) -> dict:
     """The robustness audit of one checkpoint (file, run directory, zoo name or LoadedModel):

@@ -217,3 +217,36 @@ def test_kippo_evals_episode_depends_on_its_seed_only():
     together = evaluate("zoo:BipedalWalker-v3/ppo", episodes=3, seed=12345)
     alone = evaluate("zoo:BipedalWalker-v3/ppo", episodes=1, seed=12347)
     assert together[2] == alone[0]
+
+
+def test_predict_refuses_non_finite_observations_and_names_them():
+    """A controller fed NaN actions does something undefined: predict raises, naming the entries
+    (and, for a batch, the rows) that are NaN or infinite, and acts on the finite ones otherwise."""
+    policy = kippo.load_policy("zoo:Hopper-v4")
+    obs = _rollout_observations("zoo:Hopper-v4", n=6)
+    with pytest.raises(ValueError, match=r"not finite at entries \[0, 1, 2, 3, 4, 5, 6, 7, 8, 9, \.\.\.\]"):
+        policy.predict(np.full(11, np.nan))
+    one = obs[0].copy()
+    one[4] = np.inf
+    with pytest.raises(ValueError, match=r"not finite at entries \[4\]"):
+        policy.predict(one)
+    batch = obs.copy()
+    batch[1, 2] = np.nan
+    batch[4, [0, 7]] = -np.inf
+    with pytest.raises(ValueError, match=r"2 of 6 observations are not finite .*row 1: entries \[2\]; row 4: "
+                                         r"entries \[0, 7\]"):
+        policy.predict(batch)
+    assert np.isfinite(policy.predict(obs)[0]).all()
+
+
+def test_the_onnx_graph_on_non_finite_observations_does_what_the_readme_says(tmp_path):
+    """The graph cannot raise: the README says what it returns, and this holds it to that."""
+    path = str(tmp_path / "policy.onnx")
+    export_onnx("zoo:Hopper-v4", path)
+    obs = _rollout_observations("zoo:Hopper-v4", n=3).astype(np.float32)
+    obs[1, 4] = np.nan
+    obs[2, 4] = np.inf
+    actions = _session(path).run(["action"], {"obs": obs})[0]
+    assert np.isfinite(actions[0]).all()
+    assert np.isnan(actions[1]).all()  # NaN in, NaN out: every action entry of that row
+    assert np.isfinite(actions[2]).all()  # +-inf is clipped to +-10 by the normalisation's clip

@@ -490,3 +490,48 @@ def test_options_an_experiment_sets_itself_are_refused(tmp_path, capsys):
     assert "Box action space" in capsys.readouterr().err
     assert cli_main(["grid", "--env", ENV, "--out", str(tmp_path / "g"), "--at-step", "64"]) == 2
     assert "add --report-only" in capsys.readouterr().err
+
+
+def _free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_address_with_no_cluster_fails_fast_with_the_fix(tmp_path):
+    """`--address` where no Ray cluster listens: a one-line error of kippo's, naming the address
+    and the fix, within seconds (the test fails past 60 s: a hang check, not a speed test), before
+    any run directory is made. Ray alone would retry the address for minutes."""
+    import subprocess
+    import sys
+    port = _free_port()
+    out = tmp_path / "exp"
+    proc = subprocess.run([sys.executable, "-m", "kippo.cli", "compare", "--env", "InvertedPendulum-v4", "--seeds", "1",
+                           "--algos", "ppo", "--steps", "2048", "--out", str(out), "--address", f"127.0.0.1:{port}"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert f"--address 127.0.0.1:{port}: nothing is listening there" in proc.stderr
+    assert "ray start --head" in proc.stderr and "drop --address" in proc.stderr
+    assert not out.exists()
+
+
+def test_ray_addresses_are_checked_before_any_work(tmp_path, monkeypatch):
+    from kippo.errors import ConfigError
+    from kippo.experiments.sweep import SweepConfig, check_inputs
+    from kippo.run import cluster
+    port = _free_port()
+    with pytest.raises(ConfigError, match="nothing is listening"):
+        check_inputs(SweepConfig(envs=("InvertedPendulum-v4",), address=f"ray://127.0.0.1:{port}",
+                                 out=str(tmp_path / "sweep")))
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setattr(cluster, "RAY_CURRENT_CLUSTER", str(tmp_path / "none"))
+    with pytest.raises(ConfigError, match="no Ray cluster was started on this machine"):
+        cluster.check_ray_address("auto")
+    with pytest.raises(ConfigError, match="not a Ray address"):
+        cluster.check_ray_address("localhost")
+    import socket
+    with socket.socket() as s:  # something listening: accepted (Ray's own errors take over from here)
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        cluster.check_ray_address(f"127.0.0.1:{s.getsockname()[1]}")

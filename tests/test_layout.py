@@ -30,7 +30,7 @@ KIPPO_LAYERS = [
     ("kippo.training", "kippo.evaluate", "kippo.zoo.publish", "kippo.policy", "kippo.onnx_export"),
     # compare, ablate, grid, sweep, analyze; their jobs and the jobs' backends (local, Ray)
     ("kippo.experiments", "kippo.executors.jobs", "kippo.executors.local", "kippo.executors.ray_cluster"),
-    ("kippo.bench", "kippo.bench_one", "kippo.bench_policy", "kippo.experiments.bench", "kippo.cli"),  # the commands
+    ("kippo.bench", "kippo.bench_floor", "kippo.bench_one", "kippo.bench_policy", "kippo.experiments.bench", "kippo.cli"),  # the commands
 ]
 
 

@@ -8,6 +8,7 @@ import pytest
 
 from kippo import checkpoint as ckpt_mod
 from kippo import zoo
+from kippo.zoo import publish
 from kippo.cli import main as cli_main
 from kippo.errors import ConfigError
 from kippo.config import TrainConfig
@@ -56,14 +57,16 @@ def test_agents_ship_with_an_index(capsys):
     listed = capsys.readouterr().out
     for a in AGENTS:
         assert f"zoo:{a['env']}/{a['algo']}" in listed
+        assert f"{a['eval']['seed']}-{a['eval']['seed'] + a['eval']['episodes'] - 1}" in listed  # the eval seeds
         assert os.path.getsize(os.path.join(zoo.HERE, a["file"])) == a["bytes"] < 1024 * 1024
 
 
 @pytest.mark.parametrize("agent", AGENTS, ids=[f"{a['env']}/{a['algo']}" for a in AGENTS])
-def test_a_shipped_agent_loads_and_plays_its_indexed_return(agent):
-    """One deterministic episode with frozen statistics (the index's first seed) lands within
-    the episode-to-episode spread the index recorded (exactly equal on the machine that wrote it;
-    another CPU may round a chaotic env's trajectory differently)."""
+def test_a_shipped_agent_replays_all_its_indexed_eval_episodes(agent):
+    """All the index's episodes, as `kippo eval NAME --episodes N --seed S` plays them now (frozen
+    statistics, a fresh env per episode): every return equal to the index's (to its 3 decimals) on
+    the platform that wrote it; on another CPU or library version, where a chaotic env's
+    trajectory may round differently, the mean within the spread the index recorded."""
     import koopman_tools
 
     name = f"zoo:{agent['env']}/{agent['algo']}"
@@ -71,6 +74,11 @@ def test_a_shipped_agent_loads_and_plays_its_indexed_return(agent):
     assert model.env_id == agent["env"] and model.algo == agent["algo"]
     assert (model.K is not None) == (agent["algo"] in ("kippo", "kirpo"))
     ev = agent["eval"]
-    (r,) = evaluate(name, episodes=1, seed=ev["seed"])
-    tol = max(3 * ev["std"], 0.01 * abs(ev["mean"]), 1.0)
-    assert abs(r - ev["mean"]) <= tol, (r, ev)
+    rets = evaluate(name, episodes=ev["episodes"], seed=ev["seed"])
+    assert len(rets) == len(ev["returns"]) == ev["episodes"]
+    if ev.get("platform") == publish.platform():
+        assert [round(float(r), 3) for r in rets] == ev["returns"]
+        assert round(float(rets.mean()), 3) == ev["mean"] and round(float(rets.std()), 3) == ev["std"]
+    else:
+        tol = max(3 * ev["std"] / np.sqrt(ev["episodes"]), 0.01 * abs(ev["mean"]), 1.0)
+        assert abs(float(rets.mean()) - ev["mean"]) <= tol, (rets, ev)

@@ -15,6 +15,7 @@ import tyro
 
 from kippo.config import check_seed
 from kippo.errors import CheckpointError, ConfigError, EnvError
+from kippo.evaluate import EVAL_SEED
 from viz.net import exposure_warning, free_port, listen_urls
 
 
@@ -32,8 +33,8 @@ class ViewConfig:
     """address to bind (0.0.0.0 makes the viewer reachable from other machines)"""
     trajectories: Optional[str] = None
     """a saved koopman_tools Trajectories .npz to show instead of new rollouts"""
-    seed: int = 0
-    """seed of the first rollout episode (episode i resets with seed + i)"""
+    seed: int = EVAL_SEED
+    """seed of the first rollout episode (episode i resets with seed + i; `kippo eval`'s default)"""
     stochastic: bool = False
     """sample actions instead of taking the policy's mean"""
     horizon: Optional[int] = None

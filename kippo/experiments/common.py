@@ -19,6 +19,7 @@ from kippo.experiments.reporter import Reporter
 from kippo.experiments.runner import (CONTROLLED, BatchResult, ExperimentError, check_overrides, overrides_from_argv,
                                       read_batch)
 from kippo.run import locking, tracking
+from kippo.run.cluster import check_ray_address
 
 PASS_THROUGH = ("Any other `kippo train` option (e.g. --num-steps 64 --hidden-size 32) is passed "
                 "to every run.")
@@ -69,6 +70,8 @@ def validate_options(opts: ExperimentOptions, command: str, controlled=CONTROLLE
         raise ExperimentError(f"--at-step {opts.at_step}: must be a positive number of steps")
     check_overrides(opts.overrides, command, controlled, hint)
     tracking.check(bool(opts.overrides.get("track")))
+    if opts.address is not None and not opts.report_only:
+        check_ray_address(opts.address)  # seconds, not Ray's minutes of retries
     probe_envs(opts.env)
 
 

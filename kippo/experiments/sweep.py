@@ -47,6 +47,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from kippo.algorithms import KoopmanAlgoName, baseline_of
 from kippo.config import TRACKING
 from kippo.experiments.common import probe_envs
+from kippo.run.cluster import check_ray_address
 from kippo.experiments.runner import (CONTROLLED, ExperimentError, check_overrides, make_config, overrides_from_argv,
                                       run_batch, with_tracking_group)
 from kippo.experiments.space import load_space, sample, trial_id
@@ -175,6 +176,8 @@ def check_inputs(cfg: SweepConfig) -> dict:
         raise ExperimentError("give at least one environment (--envs)")
     if not cfg.seeds or len(set(cfg.seeds)) != len(cfg.seeds):
         raise ExperimentError(f"--seeds {list(cfg.seeds)}: give distinct seeds")
+    if cfg.address is not None:
+        check_ray_address(cfg.address)  # seconds, not Ray's minutes of retries
     space = load_space(cfg.space)
     check_overrides(cfg.overrides, "sweep", CONTROLLED | set(space),
                     {k: "a hyperparameter of the search space (set it there)" for k in space})

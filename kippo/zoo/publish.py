@@ -8,7 +8,7 @@ from typing import Optional
 
 from kippo import checkpoint as ckpt_mod
 from kippo.checkpoint.format import git_commit
-from kippo.evaluate import evaluate
+from kippo.evaluate import EVAL_SEED, evaluate
 from kippo.run.atomic import write_json
 from kippo.zoo import HERE, INDEX, file_name, index
 
@@ -22,7 +22,7 @@ def export_run(run: str, out: str, commit: Optional[str] = None, allow_env_modul
     return exp
 
 
-def add(runs: list[str], episodes: int = 10, seed: int = 12345) -> list[dict]:
+def add(runs: list[str], episodes: int = 10, seed: int = EVAL_SEED) -> list[dict]:
     """Export runs into the zoo (replacing an agent of the same env and algo), evaluate each with
     frozen statistics, and rewrite the index."""
     agents = {(a["env"], a["algo"]): a for a in index()}
@@ -33,15 +33,49 @@ def add(runs: list[str], episodes: int = 10, seed: int = 12345) -> list[dict]:
         name = file_name(env, algo)
         out = os.path.join(HERE, name)
         export_run(run, out)
-        rets = evaluate(out, episodes=episodes, seed=seed)
         ts = ck.get("train_state") or {}
         entry = {"env": env, "algo": algo, "seed": ck["config"]["seed"], "steps": int(ck["global_step"]),
                  "final_ewma": None if ts.get("ewma") is None else round(float(ts["ewma"]), 3),
-                 "eval": {"episodes": episodes, "seed": seed, "mean": round(float(rets.mean()), 3),
-                          "std": round(float(rets.std()), 3), "returns": [round(float(r), 3) for r in rets]},
-                 "commit": git_commit(), "file": name, "bytes": os.path.getsize(out)}
+                 "eval": evaluation(out, episodes, seed), "commit": git_commit(), "file": name,
+                 "bytes": os.path.getsize(out)}
         agents[(env, algo)] = entry
         added.append(entry)
-    ordered = sorted(agents.values(), key=lambda a: (a["env"], a["algo"]))
-    write_json(INDEX, {"about": "agents shipped with kippo; see kippo/zoo/__init__.py", "agents": ordered})
+    _write(agents.values())
     return added
+
+
+def reevaluate(episodes: Optional[int] = None, seed: Optional[int] = None) -> list[dict]:
+    """Every shipped agent's eval columns again, with today's `kippo eval` (its episodes and seed
+    kept unless given), the rest of the index as it was: after a change to how eval plays an
+    episode, the index must say what `kippo eval` now gives."""
+    agents = index()
+    for a in agents:
+        ev = a["eval"]
+        a["eval"] = evaluation(os.path.join(HERE, a["file"]), episodes or ev["episodes"],
+                               ev["seed"] if seed is None else seed)
+    _write(agents)
+    return agents
+
+
+def evaluation(path: str, episodes: int, seed: int) -> dict:
+    """The index's eval columns: `kippo eval PATH --episodes N --seed S` (episode i resets a fresh
+    env with seed + i), and the platform it ran on (a chaotic env's returns are exact only there)."""
+    rets = evaluate(path, episodes=episodes, seed=seed)
+    return {"episodes": episodes, "seed": seed, "mean": round(float(rets.mean()), 3),
+            "std": round(float(rets.std()), 3), "returns": [round(float(r), 3) for r in rets],
+            "commit": git_commit(), "platform": platform()}
+
+
+def platform() -> dict:
+    """What a float-exact replay depends on: the libraries and the CPU's instruction set."""
+    import gymnasium  # here, not at the top: only a maintainer's evaluation records the versions
+    import mujoco  # here, not at the top: only a maintainer's evaluation records the versions
+    import numpy  # here, not at the top: only a maintainer's evaluation records the versions
+    import torch  # here, not at the top: only a maintainer's evaluation records the versions
+    return {"torch": torch.__version__, "numpy": numpy.__version__, "gymnasium": gymnasium.__version__,
+            "mujoco": mujoco.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability()}
+
+
+def _write(agents) -> None:
+    ordered = sorted(agents, key=lambda a: (a["env"], a["algo"]))
+    write_json(INDEX, {"about": "agents shipped with kippo; see kippo/zoo/__init__.py", "agents": ordered})
