@@ -61,7 +61,7 @@ class JobPlan:
     in the batches' order), and what has come back of them. `rep` (the Reporter) hears of each
     batch as it completes."""
 
-    def __init__(self, rep, batches: list[tuple[TrainConfig, str, str]], jobs: int):
+    def __init__(self, rep, batches: list[tuple[TrainConfig, str, str]], jobs: int, cores_per_job: int = 1):
         for cfg, base_dir, _ in batches:  # a conflicting saved run fails here, before any job starts
             batch_state(cfg, base_dir)
         self.rep, self.batches = rep, batches
@@ -72,8 +72,10 @@ class JobPlan:
             groups = split_seeds(cfg.trial_seeds, self.n_jobs)
             self.expected.append(len(groups))
             for j, group in enumerate(groups):
-                # one process per job already: its share trains batched in it (no worker processes of its own)
-                share_cfg = dataclasses.replace(cfg, seeds=group, seed=group[0], workers=1)
+                # one process per job already: its share trains batched in it (no worker processes of its
+                # own), and with the spare core only where the job has a second core to itself
+                spare = "off" if cfg.spare_core == "auto" and cores_per_job < 2 else cfg.spare_core
+                share_cfg = dataclasses.replace(cfg, seeds=group, seed=group[0], workers=1, spare_core=spare)
                 self.work[j].append(Share(idx, j, share_cfg, base_dir, label))
         self.n_iter = [planned_iterations(cfg) for cfg, _, _ in batches]
         self.parts: dict[int, list[BatchResult]] = {i: [] for i in range(len(batches))}

@@ -17,12 +17,14 @@ from kippo.config import TrainConfig
 from kippo.executors.jobs import JobPlan, Share
 from kippo.executors.supervisor import Channel, Supervisor
 from kippo.experiments.runner import BatchResult, rows_progress, run_batch
+from kippo.run.procs import cores
 
 
 def run_parallel(rep, batches: list[tuple[TrainConfig, str, str]], jobs: int) -> list[BatchResult]:
     """Run (cfg, base_dir, label) batches on `jobs` processes; BatchResults in the batches' order.
     `rep` is the Reporter that shows the progress."""
-    plan = JobPlan(rep, batches, jobs)
+    n_jobs = min(jobs, max(len(cfg.trial_seeds) for cfg, _, _ in batches))  # as JobPlan counts them
+    plan = JobPlan(rep, batches, jobs, cores_per_job=cores() // n_jobs)
     current: dict[int, Share] = {}  # job -> the share it is in
 
     def on_message(j: int, kind: str, payload) -> None:

@@ -28,6 +28,7 @@ written by the workers, results.csv by the driver).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import logging
@@ -253,6 +254,8 @@ def run_trial_env(spec: dict, trial: dict, env_id: str) -> tuple[dict, bool]:
     trained = True
     try:
         tc = make_config(env_id, trial["algo"], spec["seeds"], spec["steps"], run_overrides(spec), **trial["params"])
+        if tc.spare_core == "auto":  # a Tune trial has one CPU: no second process forked inside Ray's worker
+            tc = dataclasses.replace(tc, spare_core="off")
         res = run_batch(tc, os.path.join(spec["sweep_dir"], "runs", trial["trial_id"], env_id.replace("/", "_")))
         (m, s), (cm, cs) = res.ewma, res.cte
         row.update(status="ok", error="", final_ewma_mean=m, final_ewma_std=s, cte_mean=cm, cte_std=cs,
