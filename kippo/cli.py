@@ -149,17 +149,21 @@ def _zoo(argv: list[str]) -> int:
     if cfg.reevaluate:
         publish.reevaluate()
     agents = zoo.index()
-    n = sorted({a["eval"]["episodes"] for a in agents})
-    table = Table(title=f"kippo zoo: shipped agents (EWMA: end of training; eval: `kippo eval NAME`, "
-                  f"{'/'.join(map(str, n))} deterministic episodes, frozen statistics, env seeds as shown)")
+    seeds = lambda ev: f"{ev['seed']}-{ev['seed'] + ev['episodes'] - 1}"  # episode i: env seed + i
+    shared = {(a["eval"]["episodes"], seeds(a["eval"])) for a in agents}
+    said = (f"{next(iter(shared))[0]} deterministic episodes, env seeds {next(iter(shared))[1]}" if len(shared) == 1
+            else "deterministic episodes, env seeds as shown")
+    table = Table(title=f"kippo zoo: shipped agents (EWMA: end of training; eval: `kippo eval NAME`, {said}, "
+                  "frozen statistics)")
     table.add_column("name", no_wrap=True)  # what the user types next: never cut
-    for col in ("steps", "EWMA", "eval return", "eval seeds", "kB"):
+    cols = ("steps", "EWMA", "eval return") + (("eval seeds",) if len(shared) > 1 else ()) + ("kB",)
+    for col in cols:
         table.add_column(col, justify="right", no_wrap=True, min_width=len(col) + 1)
     for a in agents:
         ev = a["eval"]
         table.add_row(f"zoo:{a['env']}/{a['algo']}", f"{a['steps']:,}",
                       "-" if a["final_ewma"] is None else f"{a['final_ewma']:.1f}",
-                      f"{ev['mean']:.1f} ± {ev['std']:.1f}", f"{ev['seed']}-{ev['seed'] + ev['episodes'] - 1}",
+                      f"{ev['mean']:.1f} ± {ev['std']:.1f}", *((seeds(ev),) if len(shared) > 1 else ()),
                       f"{a['bytes'] / 1024:.0f}")
     Console().print(table)
     print(f"files: {zoo.HERE}")

@@ -16,7 +16,7 @@ import koopman_tools as kt
 import kippo.cli
 from kippo import checkpoint as ckpt_mod
 from kippo.errors import ConfigError
-from kippo.evaluate import evaluate
+from kippo.evaluate import EVAL_SEED, evaluate
 from kippo.zoo import resolve
 from koopman_tools import robustness as rb
 from koopman_tools.report_templates import fmt
@@ -152,7 +152,7 @@ def test_inspect_robustness_writes_the_table_the_plot_and_the_numbers(capped, tm
     r = s["robustness"]
     assert [a["label"] for a in r["agents"]] == ["kippo", "ppo"] and r["sigmas"] == [0.0, 0.3]
     kip, ppo = r["agents"]
-    assert kip["obs"][0]["returns"] == evaluate(capped[LANDER], episodes=3, seed=0).tolist()
+    assert kip["obs"][0]["returns"] == evaluate(capped[LANDER], episodes=3, seed=EVAL_SEED).tolist()
     assert kip["obs"][1]["cte"] > 0 and ppo["obs"][1]["cte"] is None
     assert r["comparison"]["obs"][1]["sigma"] == 0.3 and len(r["comparison"]["action"]) == 2
     assert (out / "robustness.png").stat().st_size > 1000 and s["files"]["robustness_png"] == "robustness.png"

@@ -261,8 +261,8 @@ def test_bad_config_stops_before_work_with_a_clear_error(tmp_path, capsys, args,
 
 
 def test_nan_loss_stops_with_the_loss_named_and_keeps_the_last_checkpoint(tiny, monkeypatch):
-    import kippo.training.loop as trainer_mod
-    real = trainer_mod.koopman_losses_backward
+    import kippo.training.minibatch as minibatch_mod
+    real = minibatch_mod.koopman_losses_backward
     calls = {"n": 0}
 
     def poisoned(*a, **k):
@@ -272,7 +272,7 @@ def test_nan_loss_stops_with_the_loss_named_and_keeps_the_last_checkpoint(tiny, 
             out.pred_state = out.pred_state * float("nan")
         return out
 
-    monkeypatch.setattr(trainer_mod, "koopman_losses_backward", poisoned)
+    monkeypatch.setattr(minibatch_mod, "koopman_losses_backward", poisoned)
     cfg = tiny(total_timesteps=64 * 3)
     with pytest.raises(DivergenceError, match="state prediction loss of seed 1"):
         train(cfg)

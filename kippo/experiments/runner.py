@@ -36,7 +36,7 @@ CONTROLLED = frozenset({"env_id", "algo", "seed", "seeds", "run_dir", "resume", 
                         "runs_root", "progress", "batch_size", "minibatch_size", "num_iterations"})
 # Fields that may differ between a saved run and the plan without making it another run.
 _NOT_IDENTITY = frozenset({"seed", "seeds", "run_dir", "resume", "progress", "device", "torch_threads", "workers",
-                           "allow_env_module",
+                           "spare_core", "allow_env_module",
                            "track_tensorboard", "checkpoint_every", "runs_root", "total_timesteps",
                            "num_iterations", *TRACKING})
 
@@ -169,6 +169,7 @@ def _planned(cfg: TrainConfig, seed: int, run_dir: str) -> dict:
 
 
 def _check_same_run(saved: dict, planned: dict, run_dir: str) -> None:
+    saved = {"kernels": "reference", **saved}  # a run saved before --kernels had the reference arithmetic
     diff = [k for k in planned if k not in _NOT_IDENTITY and saved.get(k) != planned[k]]
     if diff:
         what = ", ".join(f"{k}={saved.get(k)!r} (planned {planned[k]!r})" for k in diff)

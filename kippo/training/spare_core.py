@@ -22,6 +22,7 @@ already fill the cores.
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing as mp
 import signal
 import sys
@@ -137,10 +138,20 @@ class SpareCore:
         self.conn.close()
 
 
+def _die_with_parent() -> None:
+    """Linux's PR_SET_PDEATHSIG: this process gets SIGKILL when the process that forked it dies."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # pragma: no cover - not glibc: the pipe's EOF still ends it
+        pass
+
+
 def _serve(state, shared: SpareCore, conn) -> None:
     """The helper: the representation's half of every minibatch, as kippo.training.loop.update
     runs it in-process (the same calls in the same order)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's; it ends this process
+    _die_with_parent()  # a SIGKILLed trainer must not leave a helper holding its run directory's lock
+    shared.conn.close()  # the parent's end: with it closed here, the parent's death is an EOF
     torch.set_num_threads(state.cfg.torch_threads)
     cfg, S, T, M = state.cfg, state.S, state.cfg.num_steps, state.cfg.minibatch_size
     batch = SimpleNamespace(windows=shared.windows)
