@@ -220,6 +220,10 @@ class TrainConfig:
         return cls(**d)
 
 
+# what a field meant in runs saved before the field existed (a resume and an experiment's identity
+# check read a saved config through it)
+SAVED_BEFORE = {"kernels": "reference"}
+
 # every field typed as a Literal: its choices (validate checks them for Python callers; tyro for the CLI)
 CHOICES: dict[str, tuple[str, ...]] = {
     name: typing.get_args(hint) for name, hint in typing.get_type_hints(TrainConfig).items()

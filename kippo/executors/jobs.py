@@ -61,11 +61,12 @@ class JobPlan:
     in the batches' order), and what has come back of them. `rep` (the Reporter) hears of each
     batch as it completes."""
 
-    def __init__(self, rep, batches: list[tuple[TrainConfig, str, str]], jobs: int, cores_per_job: int = 1):
+    def __init__(self, rep, batches: list[tuple[TrainConfig, str, str]], jobs: int, cores: Optional[int] = None):
         for cfg, base_dir, _ in batches:  # a conflicting saved run fails here, before any job starts
             batch_state(cfg, base_dir)
         self.rep, self.batches = rep, batches
         self.n_jobs = min(jobs, max(len(cfg.trial_seeds) for cfg, _, _ in batches))
+        cores_per_job = 1 if cores is None else cores // self.n_jobs  # None: one CPU per job (a Ray task)
         self.work: list[list[Share]] = [[] for _ in range(self.n_jobs)]
         self.expected: list[int] = []  # batch -> its number of shares
         for idx, (cfg, base_dir, label) in enumerate(batches):

@@ -23,8 +23,7 @@ from kippo.run.procs import cores
 def run_parallel(rep, batches: list[tuple[TrainConfig, str, str]], jobs: int) -> list[BatchResult]:
     """Run (cfg, base_dir, label) batches on `jobs` processes; BatchResults in the batches' order.
     `rep` is the Reporter that shows the progress."""
-    n_jobs = min(jobs, max(len(cfg.trial_seeds) for cfg, _, _ in batches))  # as JobPlan counts them
-    plan = JobPlan(rep, batches, jobs, cores_per_job=cores() // n_jobs)
+    plan = JobPlan(rep, batches, jobs, cores=cores())
     current: dict[int, Share] = {}  # job -> the share it is in
 
     def on_message(j: int, kind: str, payload) -> None:

@@ -18,7 +18,7 @@ import tyro
 
 from kippo import checkpoint as ckpt_mod
 from kippo.algo.metrics import ewma_readings
-from kippo.config import TRACKING, TrainConfig
+from kippo.config import SAVED_BEFORE, TRACKING, TrainConfig
 from kippo.envs import env_module
 from kippo.errors import ConfigError
 from kippo.run import locking
@@ -169,7 +169,7 @@ def _planned(cfg: TrainConfig, seed: int, run_dir: str) -> dict:
 
 
 def _check_same_run(saved: dict, planned: dict, run_dir: str) -> None:
-    saved = {"kernels": "reference", **saved}  # a run saved before --kernels had the reference arithmetic
+    saved = {**SAVED_BEFORE, **saved}
     diff = [k for k in planned if k not in _NOT_IDENTITY and saved.get(k) != planned[k]]
     if diff:
         what = ", ".join(f"{k}={saved.get(k)!r} (planned {planned[k]!r})" for k in diff)

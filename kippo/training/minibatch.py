@@ -81,12 +81,12 @@ def gather(batch: UpdateBatch, mb: torch.Tensor, epoch: int, start: int, windows
     rpo = batch.rpo_noise[:, epoch, start:start + M] if batch.rpo_noise is not None else None
     return Minibatch(batch.obs[ar, mb], batch.actions[ar, mb], batch.logprobs[ar, mb], batch.advantages[ar, mb],
                      batch.returns[ar, mb], batch.values[ar, mb], rpo,
-                     gather_windows(batch, mb) if windows and batch.windows is not None else None)
+                     gather_windows(batch, mb, ar) if windows and batch.windows is not None else None)
 
 
-def gather_windows(batch, mb: torch.Tensor) -> tuple:
+def gather_windows(batch, mb: torch.Tensor, ar: Optional[torch.Tensor] = None) -> tuple:
     """The representation's windows of rows mb [S, M]: states [S, M, H+1, d], acts, mask."""
-    ar = torch.arange(mb.shape[0], device=mb.device)[:, None]
+    ar = torch.arange(mb.shape[0], device=mb.device)[:, None] if ar is None else ar  # [S, 1]
     return tuple(w[ar, mb] for w in batch.windows)
 
 

@@ -38,11 +38,9 @@ RUNS = {
 
 
 def platform() -> dict:
-    """What bit-exactness depends on."""
-    import gymnasium
-    import mujoco
-    return {"torch": torch.__version__, "numpy": np.__version__, "gymnasium": gymnasium.__version__,
-            "mujoco": mujoco.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability()}
+    """What bit-exactness depends on (kippo.zoo.publish.platform, which the zoo's index records too)."""
+    from kippo.zoo.publish import platform as kippo_platform
+    return kippo_platform()
 
 
 def weights_hash(ckpt: dict) -> str:
