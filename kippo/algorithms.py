@@ -17,6 +17,10 @@ class Algorithm:
     rpo: bool  # RPO: the action mean is perturbed by U(-alpha, alpha) in the update
     baseline: str  # the method it is compared with (its own name for a baseline)
     description: str
+    # how the encoder phi_x, the actor-critic's input, learns (koopman algorithms only): "losses"
+    # (the representation losses, PPO's gradient stopped: KIPPO), "ppo" (PPO's gradient through it,
+    # no representation loss) or "frozen" (kept at its initialisation, no loss)
+    encoder: str = "losses"
 
 
 ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (
@@ -28,10 +32,20 @@ ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (
               description="PPO with the Koopman-inspired latent model (thesis Ch. 3)"),
     Algorithm("kirpo", "KIRPO", koopman=True, rpo=True, baseline="rpo",
               description="RPO with the Koopman-inspired latent model"),
+    # the controls of what carries KIPPO's gain (docs/results): its networks without its losses
+    Algorithm("ppo_encoder", "Architecture alone", koopman=True, rpo=False, baseline="ppo", encoder="ppo",
+              description="control: KIPPO's networks, no representation loss; PPO's gradient trains the "
+                          "encoder (a PPO whose input network is KIPPO's encoder)"),
+    Algorithm("ppo_random_encoder", "Random features", koopman=True, rpo=False, baseline="ppo", encoder="frozen",
+              description="control: KIPPO's networks, no representation loss; the encoder frozen at its "
+                          "initialisation (PPO on random tanh features)"),
 )}
 
 ALGO_NAMES: tuple[str, ...] = tuple(ALGORITHMS)
-KOOPMAN_ALGOS: tuple[str, ...] = tuple(n for n, a in ALGORITHMS.items() if a.koopman)
+# the methods that learn the representation's losses (what ablate, grid and sweep vary)
+KOOPMAN_ALGOS: tuple[str, ...] = tuple(n for n, a in ALGORITHMS.items() if a.koopman and a.encoder == "losses")
+# KIPPO's networks without its losses: the controls
+CONTROL_ALGOS: tuple[str, ...] = tuple(n for n, a in ALGORITHMS.items() if a.koopman and a.encoder != "losses")
 BASELINE_ALGOS: tuple[str, ...] = tuple(n for n, a in ALGORITHMS.items() if not a.koopman)
 
 # tyro reads the choices from these types (Literal over the table's names)

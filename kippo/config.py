@@ -184,6 +184,16 @@ class TrainConfig:
         return ALGORITHMS[self.algo].koopman
 
     @property
+    def encoder_learning(self) -> str:
+        """How phi_x learns: losses (KIPPO), ppo or frozen (the controls); kippo.algorithms."""
+        return ALGORITHMS[self.algo].encoder
+
+    @property
+    def learns_representation(self) -> bool:
+        """The representation's losses are trained (KIPPO, KIRPO; not PPO, not the controls)."""
+        return self.uses_koopman and self.encoder_learning == "losses"
+
+    @property
     def uses_rpo(self) -> bool:
         return ALGORITHMS[self.algo].rpo
 

@@ -433,9 +433,13 @@ def test_a_crashing_trial_is_recorded_with_its_error(tmp_path, monkeypatch):
 
 def test_plans_of_ablate_and_grid_follow_the_thesis():
     batches = ablate_plan(AblateConfig(env=(ENV,), seeds=(1, 2), steps=128, overrides=dict(TINY)))
-    assert [b.label for b in batches] == ["ppo", "kippo_rec", "kippo_rec_latent", "kippo_rec_latent_state"]
-    weights = [(b.cfg.w_rec, b.cfg.w_pred_latent, b.cfg.w_pred_state) for b in batches[1:]]
+    assert [b.label for b in batches] == ["ppo", "kippo_rec", "kippo_rec_latent", "kippo_rec_latent_state",
+                                          "ppo_encoder", "ppo_random_encoder"]
+    weights = [(b.cfg.w_rec, b.cfg.w_pred_latent, b.cfg.w_pred_state) for b in batches[1:4]]
     assert weights == [(0.75, 0.0, 0.0), (0.75, 0.1, 0.0), (0.75, 0.1, 0.5)]
+    assert [b.cfg.encoder_learning for b in batches[1:]] == ["losses"] * 3 + ["ppo", "frozen"]
+    no_controls = ablate_plan(AblateConfig(env=(ENV,), seeds=(1, 2), steps=128, overrides=dict(TINY), controls=False))
+    assert [b.label for b in no_controls] == [b.label for b in batches[:4]]
     # InvertedPendulum's defaults are latent 32, horizon 3 (Tables 4.5/4.6): its pair is trained once
     g = GridConfig(env=(ENV,), latent_dims=(16, 32, 48), horizons=(1, 3, 5, 10))
     assert pairs(g, ENV) == [(16, 3), (32, 3), (48, 3), (32, 1), (32, 5), (32, 10)]

@@ -369,3 +369,34 @@ def test_fast_tanh_error_over_the_float32_range():
     assert ref["max_ulps"] <= 1.0
     z = torch.linspace(-30, 30, 10001)
     assert torch.all(kernels.tanh(z, True).abs() <= 1.0)  # saturates, no overflow
+
+
+def test_the_architecture_control_trains_the_encoder_by_ppos_gradient_by_hand_as_autograd(tmp_path):
+    """Control ppo_encoder (kippo.algorithms): PPO's gradient through phi_x reaches the encoder
+    (and nothing else of the representation); the hand-written path equals autograd's, and the
+    encoder's gradient equals autograd's through encoder + PPO as one network."""
+    from kippo.training.minibatch import control_input, ppo_grad
+    got = {}
+    for grad in ("manual", "autograd"):
+        state, mb = _real_minibatch(tmp_path / grad, algo="ppo_encoder", grad=grad)
+        x, acts = control_input(state, mb)
+        assert (acts is None) == (grad == "autograd")
+        ppo_grad(state, x, mb, acts)
+        got[grad] = (state, state.opt_km.grad.clone(), state.opt_ac.grad.clone())
+    (st, k1, a1), (_, k2, a2) = got["manual"], got["autograd"]
+    torch.testing.assert_close(k1, k2, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(a1, a2, rtol=1e-4, atol=1e-6)
+    enc = {id(p) for p in st.km.encoder.parameters()}
+    for name, p in st.km.named_parameters():
+        moved = p.grad.abs().sum() > 0
+        assert moved == (id(p) in enc), f"{name}: {'a' if moved else 'no'} gradient"
+
+
+def test_the_random_features_control_leaves_the_representation_untouched(tmp_path):
+    from kippo.training.minibatch import control_input, ppo_grad
+    state, mb = _real_minibatch(tmp_path, algo="ppo_random_encoder")
+    state.opt_km.zero_grad()
+    x, acts = control_input(state, mb)
+    assert acts is None and not x.requires_grad
+    ppo_grad(state, x, mb, acts)
+    assert torch.all(state.opt_km.grad == 0) and (state.opt_ac.grad.abs().sum(1) > 0).all()

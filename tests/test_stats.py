@@ -373,3 +373,25 @@ def test_the_lead_of_the_best_of_equal_settings_has_its_hand_computed_tail():
         kw = dict(n_settings=6, n_seeds=4, sd=300.0, lead=1.0) | bad
         with pytest.raises(ValueError, match=match):
             st.null_lead_pvalue(**kw)
+
+
+def test_rank_correlation_hand_computed_and_its_paired_interval():
+    from kippo.experiments.stats import rank_correlation
+    # ranks x: 1 2 3 4, y: 2 1 4 3 -> d = (-1, 1, -1, 1), rho = 1 - 6 * 4 / (4 * 15) = 0.6
+    r = rank_correlation([0.1, 0.2, 0.3, 0.4], [20.0, 10.0, 40.0, 30.0], reps=2000)
+    assert r["rho"] == pytest.approx(0.6) and r["n"] == 4
+    assert -1.0 <= r["rho_ci"][0] <= 0.6 <= r["rho_ci"][1] <= 1.0
+    assert 0.0 < r["undefined"] < 0.2  # resamples of one repeated seed have no rho
+    # a perfect monotone relation, whatever its shape: rho = -1 in every defined resample
+    r = rank_correlation(np.arange(10.0), -np.exp(np.arange(10.0)), reps=500)
+    assert r["rho"] == pytest.approx(-1.0) and r["rho_ci"] == pytest.approx((-1.0, -1.0))
+    # pairs stay together: shuffling y against x breaks it
+    rng = np.random.default_rng(0)
+    r = rank_correlation(rng.normal(size=40), rng.normal(size=40), reps=2000)
+    assert r["rho_ci"][0] < 0 < r["rho_ci"][1]
+    # non-finite pairs are dropped (a diverged seed's CTE), too few pairs are an error
+    assert rank_correlation([1, 2, np.nan, 3], [1, 2, 5, 3], reps=100)["n"] == 3
+    with pytest.raises(ValueError, match="at least 3"):
+        rank_correlation([1, 2], [2, 1])
+    assert rank_correlation([1, 2, 3, 4], [1, 3, 2, 4], seed=5, reps=300) == \
+        rank_correlation([1, 2, 3, 4], [1, 3, 2, 4], seed=5, reps=300)

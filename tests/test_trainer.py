@@ -331,3 +331,22 @@ def test_spare_core_failure_is_reported_not_hung(tiny, monkeypatch):
     monkeypatch.setattr(spare_core, "representation_grad", broken)  # the forked helper inherits it
     with pytest.raises(RuntimeError, match="(?s)representation.s process.*broken on purpose"):
         train(tiny(spare_core="on"))
+
+
+@pytest.mark.parametrize("algo", ["ppo_encoder", "ppo_random_encoder"])
+def test_the_controls_train_kippos_networks_without_its_losses(tiny, algo):
+    """The controls of what carries KIPPO's gain: the representation's losses are neither
+    computed nor logged; the random-features encoder stays at its initialisation, the
+    architecture control's encoder (only) moves; the actor-critic learns on phi_x(x)."""
+    from kippo.algo.networks import KoopmanModel, trial_generators
+    cfg = tiny(algo=algo)
+    (res,) = train(cfg)
+    ck = ckpt_mod.load(res.run_dir)
+    r = cfg.resolve()
+    km0 = KoopmanModel(1, 4, 1, r.latent_dim, r.latent_action_dim, r.hidden_layers, r.hidden_size, trial_generators([1]))
+    for name, t in ck["model"]["koopman"].items():
+        same = torch.equal(t, km0.state_dict()[name][0])
+        assert same == (algo == "ppo_random_encoder" or not name.startswith("encoder.")), name
+    assert ck["optim"]["actor_critic"]["step"] > 0
+    assert all(np.isnan(float(row["rec_loss"])) for row in res.history)
+    assert np.isfinite(res.cte)  # the (untrained) model's prediction error is still measured

@@ -272,16 +272,29 @@ def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: tor
     return terms
 
 
+def encoder_forward(model: KoopmanModel, x: torch.Tensor, fast: bool = False) -> tuple[torch.Tensor, list]:
+    """phi_x(x) [S, N, L] of observations x [S, N, obs], and the activations `encoder_backward`
+    needs: the controls' policy input (kippo.algorithms: ppo_encoder, ppo_random_encoder)."""
+    return _mlp_forward(model.encoder, x, fast)
+
+
+@torch.no_grad()
+def encoder_backward(model: KoopmanModel, acts: list, d_y: torch.Tensor, fast: bool = False) -> None:
+    """The encoder's weight gradients for dL/d phi_x(x) = d_y [S, N, L], added to their .grad."""
+    _mlp_backward(model.encoder, acts, d_y, False, fast)
+
+
 @torch.no_grad()
 def ppo_loss_backward(ac: ActorCritic, x: torch.Tensor, actions: torch.Tensor, old_logprob: torch.Tensor,
                       advantages: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor, *, clip_coef: float,
                       ent_coef: float, vf_coef: float, norm_adv: bool = True, clip_vloss: bool = True,
-                      rpo_noise: Optional[torch.Tensor] = None) -> PPOTerms:
+                      rpo_noise: Optional[torch.Tensor] = None, need_input_grad: bool = False):
     """`ppo_loss` and the gradient of its total (pg - ent_coef entropy + vf_coef v_loss, summed
     over trials) added to the actor-critic's parameters' .grad, written by hand for the same
     reason as `koopman_losses_backward` (the minibatch is 64 rows of 64-wide layers: autograd's
     bookkeeping was most of the cost). Where autograd's subgradient has a choice it is followed:
-    torch.max splits the gradient evenly on ties, torch.clamp passes it strictly inside (min, max)."""
+    torch.max splits the gradient evenly on ties, torch.clamp passes it strictly inside (min, max).
+    need_input_grad: returns (terms, dL/dx [S, M, in]) for an input network that PPO trains."""
     S, M, _ = x.shape
     terms, f = ppo_forward(ac, x, actions, old_logprob, advantages, returns, old_values, clip_coef=clip_coef,
                            norm_adv=norm_adv, clip_vloss=clip_vloss, rpo_noise=rpo_noise)
@@ -307,6 +320,6 @@ def ppo_loss_backward(ac: ActorCritic, x: torch.Tensor, actions: torch.Tensor, o
     else:
         d_value = (vf_coef / M) * (newvalue - returns)
     ac.actor_logstd.grad.add_(d_logstd)
-    _mlp_backward(ac.actor_mean, actor_acts, d_mean, False)
-    _mlp_backward(ac.critic, critic_acts, d_value.unsqueeze(-1), False)
-    return terms
+    d_x_actor = _mlp_backward(ac.actor_mean, actor_acts, d_mean, need_input_grad)
+    d_x_critic = _mlp_backward(ac.critic, critic_acts, d_value.unsqueeze(-1), need_input_grad)
+    return (terms, d_x_actor + d_x_critic) if need_input_grad else terms

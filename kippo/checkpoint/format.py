@@ -8,7 +8,8 @@ checkpoint from elsewhere cannot run code. Layout (FORMAT_VERSION = 1):
     format_version    1
     created, versions {"kippo", "torch", "numpy", "gymnasium", "mujoco", "python"}
     config            TrainConfig as a dict (this trial's seed; `seeds` is None)
-    algo              "ppo" | "rpo" | "kippo" | "kirpo"
+    algo              a name of kippo.algorithms: "ppo" | "rpo" | "kippo" | "kirpo", or a control
+                      ("ppo_encoder", "ppo_random_encoder": KIPPO's model, untrained but phi_x)
     env               {"id", "kwargs", "obs_dim", "act_dim", "action_low", "action_high", "dt"}
     iteration, global_step
     obs_norm          {"mean" [d], "var" [d] (float64 for MuJoCo, float32 for float32 obs), "count", "epsilon", "clip"}: the policy sees

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from typing import Optional
 
 from kippo.algo.terms import TERMS
-from kippo.algorithms import BaselineAlgoName, KoopmanAlgoName, baseline_of
+from kippo.algorithms import CONTROL_ALGOS, BaselineAlgoName, KoopmanAlgoName, baseline_of, get
 from kippo.config import TrainConfig
 from kippo.experiments.common import (PASS_THROUGH, Batch, ExperimentOptions, experiment_lock, parse, run_plan,
                                       validate_options)
@@ -31,6 +31,10 @@ class AblateConfig(ExperimentOptions):
     """the Koopman-inspired method whose losses are ablated"""
     baseline: Optional[BaselineAlgoName] = None
     """the baseline of the first row (default: ppo for kippo, rpo for kirpo)"""
+    controls: bool = True
+    """also train the controls of kippo.algorithms (KIPPO's networks without its losses: the
+    encoder trained by PPO's gradient; the encoder frozen at its initialisation); --no-controls:
+    Table 4.7's rows only"""
     out: str = "runs/ablate"
     """output directory: ablate.csv / ablate.md (Table 4.7), runs/"""
 
@@ -52,6 +56,9 @@ def plan(cfg: AblateConfig) -> list[Batch]:
             weights = {k: (on[k] if k in included else 0.0) for k in LOSSES}
             tc = make_config(env_id, cfg.algo, cfg.seeds, cfg.steps, overrides, **weights)
             out.append(Batch(env_id, f"{cfg.algo}_{label}", tc, " + ".join(LOSS_NAMES[k] for k in included)))
+        for algo in (CONTROL_ALGOS if cfg.controls and cfg.algo == "kippo" else ()):
+            out.append(Batch(env_id, algo, make_config(env_id, algo, cfg.seeds, cfg.steps, overrides),
+                             get(algo).label.lower()))
     return out
 
 
@@ -65,7 +72,7 @@ def ablate(cfg: AblateConfig) -> dict:
               f"Final EWMA and CTE, mean and std over seeds {list(cfg.seeds)}; the baseline is the first row.\n\n")
 
         def marks(r: dict) -> list[str]:
-            if r["setting"] == "baseline":
+            if r["setting"] == "baseline" or r["algo"] in CONTROL_ALGOS:
                 return ["–", "–", "–"]
             return ["✓" if float(r[k]) > 0 else "–" for k in LOSSES]
 

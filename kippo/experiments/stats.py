@@ -19,6 +19,7 @@ order). Two methods may have different numbers of runs but need the same tasks.
     selection_effect(picked_on, fresh)    how much a best-of-N pick overstates its setting on new seeds
     null_overstatement(n, seeds, sd)      ... and how much it would if all N settings were equally good
     null_lead_pvalue(n, seeds, sd, lead)  how often noise alone puts the best of N `lead` above their mean
+    rank_correlation(x, y)                Spearman's rho of paired per-seed values, with a paired bootstrap interval
 
 Randomness is a numpy Generator (`seed`: an int, a Generator or None), so intervals are
 deterministic given a seed. The default is 10,000 resamples (rliable uses 50,000 for intervals):
@@ -317,6 +318,48 @@ def compare_methods(a: Scores, b: Scores, seed: Seed = 0, reps: int = DEFAULT_RE
     out["mean_diff"], out["mean_diff_ci"] = float(point), (float(ci[0]), float(ci[1]))
     out["reps"], out["size"] = int(reps), size
     return out
+
+
+# ---- association across seeds (the audit against the outcome) --------------------------------
+
+def _spearman_b(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Spearman's rho of each row pair [B, n] (ties: average ranks); NaN where a row is constant."""
+    rx = scipy.stats.rankdata(x, axis=1)
+    ry = scipy.stats.rankdata(y, axis=1)
+    rx = rx - rx.mean(1, keepdims=True)
+    ry = ry - ry.mean(1, keepdims=True)
+    den = np.sqrt((rx * rx).sum(1) * (ry * ry).sum(1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, (rx * ry).sum(1) / np.where(den > 0, den, 1.0), np.nan)
+
+
+def rank_correlation(x: ArrayLike, y: ArrayLike, seed: Seed = 0, reps: int = DEFAULT_REPS, size: float = 0.95) -> dict:
+    """Spearman's rank correlation of paired per-seed values (x[i], y[i] from seed i, e.g. final
+    CTE and final return), with a paired percentile bootstrap interval: each resample draws seeds
+    with replacement and keeps each seed's pair together. Resamples in which x or y is constant
+    (rho undefined) are left out, and their share is returned ("undefined"); with few seeds the
+    interval is wide, which is the point of giving it.
+
+    Returns {"rho", "rho_ci" (lower, upper), "n", "p" (scipy's two-sided test of rho = 0),
+    "undefined", "reps", "size"}."""
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    if x.shape != y.shape or x.ndim != 1:
+        raise ValueError(f"x and y must be paired vectors of one length, got shapes {x.shape} and {y.shape}")
+    ok = np.isfinite(x) & np.isfinite(y)
+    x, y = x[ok], y[ok]
+    n = len(x)
+    if n < 3:
+        raise ValueError(f"a rank correlation needs at least 3 finite pairs, got {n}")
+    rho = float(_spearman_b(x[None], y[None])[0])
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, n, size=(int(reps), n))  # [reps, n]: the seeds of each resample
+    dist = _spearman_b(x[idx], y[idx])
+    defined = dist[np.isfinite(dist)]
+    alpha = (1.0 - size) / 2.0
+    lo, hi = np.percentile(defined, [100.0 * alpha, 100.0 * (1.0 - alpha)]) if len(defined) else (np.nan, np.nan)
+    p = float(scipy.stats.spearmanr(x, y).pvalue) if np.isfinite(rho) else float("nan")
+    return {"rho": rho, "rho_ci": (float(lo), float(hi)), "n": n, "p": p,
+            "undefined": float(1.0 - len(defined) / len(dist)), "reps": int(reps), "size": size}
 
 
 # ---- selection (the winner's curse) -----------------------------------------------------------

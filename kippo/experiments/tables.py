@@ -9,6 +9,7 @@ import math
 import os
 from typing import Optional
 
+from kippo.algo.terms import TERMS
 from kippo.algorithms import label as method_name
 from kippo.experiments.runner import BatchResult, pct_diff
 from kippo.run.atomic import atomic_open
@@ -29,8 +30,8 @@ def summary_row(res: BatchResult, setting: str, baseline: Optional[BatchResult])
         "setting": setting or (f"latent={cfg.latent_dim} H={cfg.horizon}" if koop else ""), "algo": cfg.algo,
         "latent_dim": cfg.latent_dim if koop else "", "horizon": cfg.horizon if koop else "",
         "hidden_layers": cfg.hidden_layers if koop else "", "hidden_size": cfg.hidden_size if koop else "",
-        "w_rec": cfg.w_rec if koop else "", "w_pred_latent": cfg.w_pred_latent if koop else "",
-        "w_pred_state": cfg.w_pred_state if koop else "",
+        # the loss weights where losses are learned (not the controls, whose weights go unused)
+        **{t.weight: getattr(cfg, t.weight) if cfg.learns_representation else "" for t in TERMS},
         "final_ewma_mean": m, "final_ewma_std": s, "cte_mean": cm if koop else "", "cte_std": cs if koop else "",
         "pct_diff_mean": "", "pct_diff_std": "", "seeds": len(res.runs), "steps": cfg.total_timesteps,
         "wall_s": res.wall_s,

@@ -39,8 +39,8 @@ from kippo.run.logs import RunWriter
 from kippo.run.procs import memory_mb
 from kippo.run.progress import Progress
 from kippo.run.results import TrialResult
-from kippo.training.minibatch import (Minibatch, UpdateBatch, clip_and_step, gather, gather_windows,  # noqa: F401
-                                      ppo_grad, representation_grad, representation_windows, shuffle, update_batch)
+from kippo.training.minibatch import (Minibatch, UpdateBatch, clip_and_step, control_input, gather,  # noqa: F401
+                                      gather_windows, ppo_grad, representation_grad, representation_windows, shuffle, update_batch)
 from kippo.training.spare_core import SpareCore
 
 Callback = Callable[[int, list[dict]], None]
@@ -192,6 +192,7 @@ def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, r
     step, with the stop-gradient: PPO never updates the representation), then both steps. With
     `spare` the representation's half runs there, on the same numbers (kippo.training.spare_core)."""
     cfg, km, S, T = state.cfg, state.km, state.S, state.cfg.num_steps
+    learns = cfg.learns_representation  # False for the controls (kippo.algorithms: encoder ppo / frozen)
     batch = update_batch(state, storage, advantages, returns)
     sums = torch.zeros(len(_PPO_SUMMED), S, device=state.device)
     km_sums = torch.zeros(len(_KM_SUMMED), S, device=state.device)
@@ -204,24 +205,27 @@ def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, r
     for epoch in range(cfg.update_epochs):
         perm = perms[epoch] if perms is not None else shuffle(state)  # [S, T]
         for start in range(0, T, M):
-            mb = gather(batch, perm[:, start:start + M], epoch, start, windows=spare is None)
+            mb = gather(batch, perm[:, start:start + M], epoch, start, windows=spare is None and learns)
+            encoder_acts = None
             if km is None:
                 x = mb.obs
+            elif not learns:  # the controls: KIPPO's networks without its losses
+                x, encoder_acts = control_input(state, mb)
             elif spare is None:
                 x = representation_grad(state, mb.windows, km_sums)
             else:
                 x = spare.phi(n_mb)
-            pt = ppo_grad(state, x, mb)
-            clip_and_step(state, representation=spare is None)
+            pt = ppo_grad(state, x, mb, encoder_acts)
+            clip_and_step(state, representation=spare is None and cfg.encoder_learning != "frozen")
             sums += torch.stack([pt.clipfrac, pt.pg_loss, pt.v_loss])
             n_mb += 1
         if cfg.target_kl is not None and float(pt.approx_kl[0]) > cfg.target_kl:
             break  # as CleanRL: the policy moved far enough this iteration (one trial, S == 1)
     if spare is not None:
         km_sums = spare.finish()
-    km_sums = km_sums.cpu().numpy() if km is not None else np.full((len(_KM_SUMMED), S), np.nan)
+    km_sums = km_sums.cpu().numpy() if learns else np.full((len(_KM_SUMMED), S), np.nan)
     means = {k: v / n_mb for k, v in zip(_PPO_SUMMED + _KM_SUMMED, np.concatenate([sums.cpu().numpy(), km_sums]))}
-    bad = [(k, s) for k in ("pg_loss", "value_loss", *(_KM_SUMMED if km is not None else ())) for s in range(S)
+    bad = [(k, s) for k in ("pg_loss", "value_loss", *(_KM_SUMMED if learns else ())) for s in range(S)
            if not np.isfinite(means[k][s])]
     if bad:
         _diverged(state, bad)

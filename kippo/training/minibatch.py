@@ -12,7 +12,8 @@ import numpy as np
 import torch
 
 from kippo.algo import kernels
-from kippo.algo.losses import PPOTerms, koopman_losses, koopman_losses_backward, ppo_loss, ppo_loss_backward
+from kippo.algo.losses import (PPOTerms, encoder_backward, encoder_forward, koopman_losses, koopman_losses_backward,
+                               ppo_loss, ppo_loss_backward)
 from kippo.algo.optim import clip_grad_norm_joint_
 from kippo.algo.rollout import RolloutStorage, build_windows
 from kippo.algo.state import TrainState
@@ -109,15 +110,36 @@ def representation_grad(state: TrainState, windows: tuple, sums: torch.Tensor) -
     return kt.y0.detach()
 
 
-def ppo_grad(state: TrainState, x: torch.Tensor, mb: Minibatch) -> PPOTerms:
+def control_input(state: TrainState, mb: Minibatch) -> tuple[torch.Tensor, Optional[list]]:
+    """The controls' policy input phi_x(x) [S, M, L] of the minibatch's observations (no
+    representation loss): frozen, detached; ppo, with what PPO's gradient needs to reach the
+    encoder (its activations by hand; under --grad autograd, x carries the graph and None)."""
+    cfg = state.cfg
+    fast = cfg.kernels != "reference"
+    if cfg.encoder_learning == "frozen":
+        with torch.no_grad():
+            return encoder_forward(state.km, mb.obs, fast)[0], None
+    state.opt_km.zero_grad()
+    if cfg.grad == "manual":
+        with torch.no_grad():
+            return encoder_forward(state.km, mb.obs, fast)
+    return encoder_forward(state.km, mb.obs, fast)[0], None
+
+
+def ppo_grad(state: TrainState, x: torch.Tensor, mb: Minibatch, encoder_acts: Optional[list] = None) -> PPOTerms:
     """CleanRL's PPO loss on one minibatch (x [S, M, in]: observations, or phi_x(x)) and its
-    gradient in opt_ac's buffer (by hand, or with autograd under --grad autograd)."""
+    gradient in opt_ac's buffer (by hand, or with autograd under --grad autograd). encoder_acts
+    (control ppo_encoder, by hand): PPO's gradient continues through the encoder into opt_km's."""
     cfg = state.cfg
     args = (state.ac, x, mb.actions, mb.logprobs, mb.advantages, mb.returns, mb.values)
     kw = dict(clip_coef=cfg.clip_coef, norm_adv=cfg.norm_adv, clip_vloss=cfg.clip_vloss, rpo_noise=mb.rpo_noise)
     state.opt_ac.zero_grad()
     if cfg.grad == "manual":
-        return ppo_loss_backward(*args, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef, **kw)
+        if encoder_acts is None:
+            return ppo_loss_backward(*args, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef, **kw)
+        pt, d_x = ppo_loss_backward(*args, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef, need_input_grad=True, **kw)
+        encoder_backward(state.km, encoder_acts, d_x, cfg.kernels != "reference")
+        return pt
     pt = ppo_loss(*args, **kw)
     pt.total(cfg.ent_coef, cfg.vf_coef).sum().backward()
     return PPOTerms(*(v.detach() for v in (pt.pg_loss, pt.v_loss, pt.entropy, pt.old_approx_kl, pt.approx_kl,

@@ -41,8 +41,8 @@ from kippo.training.minibatch import gather_windows, representation_grad, repres
 
 def why_not(cfg: TrainConfig) -> Optional[str]:
     """Why this training cannot use the spare core (None: it can)."""
-    if not cfg.uses_koopman:
-        return f"--algo {cfg.algo} learns no representation"
+    if not cfg.learns_representation:
+        return f"--algo {cfg.algo} learns no representation loss"
     if cfg.grad_clip == "joint":
         return "--grad-clip joint clips both halves' gradients together"
     if cfg.target_kl is not None:
