@@ -17,7 +17,7 @@ def __getattr__(name: str):
         from kippo.training import train  # lazy (PEP 562): importing the package must not import the trainer
         return train
     if name in ("load_policy", "FrozenPolicy"):
-        from kippo import policy  # lazy (PEP 562): importing the package must not import torch
+        from kippo.agent import policy  # lazy (PEP 562): importing the package must not import torch
         return getattr(policy, name)
     if name == "TrainConfig":
         from kippo.config import TrainConfig  # lazy (PEP 562): as above

@@ -12,20 +12,14 @@ from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Optional
 
-import gymnasium  # noqa: F401 - its import puts a DeprecationWarning filter first: import it before ours
 import tyro
 from rich.console import Console
 from rich.table import Table
 
-from kippo import zoo
-from kippo.bench import main as bench_main
-from kippo.config import TrainConfig
 from kippo.errors import CheckpointError, ConfigError, DivergenceError, EnvError
-from kippo.evaluate import EvalConfig, evaluate
-from kippo.experiments.cli import COMMANDS
-from kippo.onnx_export import export_onnx
-from kippo.training import train
-from kippo.zoo import publish
+
+# `kippo --help` and `kippo <command> --help` answer without torch, onnx or the experiments: each
+# command imports what it runs when it runs (python -X importtime -m kippo.cli --help shows it)
 
 USAGE = """usage: kippo <command> [options]
 
@@ -47,6 +41,8 @@ commands:
 
 
 def _train(argv: list[str]) -> int:
+    from kippo.config import TrainConfig  # lazy: the command runs it (kippo --help stays light)
+    from kippo.training import train  # lazy: the command runs it (kippo --help stays light)
     cfg = tyro.cli(TrainConfig, args=argv, prog="kippo train")
     results = train(cfg)
     _print_summary(results)
@@ -80,6 +76,7 @@ def _print_summary(results) -> None:
 
 
 def _eval(argv: list[str]) -> int:
+    from kippo.agent.evaluate import EvalConfig, evaluate  # lazy: the command runs it (kippo --help stays light)
     cfg = tyro.cli(EvalConfig, args=argv, prog="kippo eval")
     rets = evaluate(cfg.checkpoint, cfg.episodes, cfg.seed, cfg.stochastic, cfg.device,
                     allow_env_module=cfg.allow_env_module)
@@ -108,6 +105,8 @@ class ExportConfig:
 
 def _export(argv: list[str]) -> int:
     cfg = tyro.cli(ExportConfig, args=argv, prog="kippo export")
+    from kippo.agent.onnx_export import export_onnx  # lazy: the command runs it (kippo --help stays light)
+    from kippo.agent import publish  # lazy: the command runs it (kippo --help stays light)
     if cfg.out is None and cfg.onnx is None:
         raise ConfigError("nothing to write: give --out FILE.pt (a checkpoint export) and/or --onnx FILE.onnx "
                           "(the policy as an ONNX graph)")
@@ -142,6 +141,8 @@ class ZooConfig:
 
 def _zoo(argv: list[str]) -> int:
     cfg = tyro.cli(ZooConfig, args=argv, prog="kippo zoo")
+    from kippo import zoo  # lazy: the command runs it (kippo --help stays light)
+    from kippo.agent import publish  # lazy: the command runs it (kippo --help stays light)
     if cfg.episodes < 1:
         raise ConfigError(f"--episodes {cfg.episodes}: evaluate at least 1 episode")
     if cfg.add:
@@ -172,12 +173,15 @@ def _zoo(argv: list[str]) -> int:
     return 0
 
 
-def _bench(argv: list[str]) -> int:
-    return bench_main(argv)
+def _experiment(name: str):
+    """`kippo compare` etc.: kippo.experiments.cli's command, imported when it is run."""
+    def run(argv: list[str]) -> int:
+        from kippo.experiments.cli import COMMANDS  # lazy: the command runs it (kippo --help stays light)
+        return COMMANDS[name](argv)
+    return run
 
 
-def _experiment_commands() -> dict:
-    return COMMANDS
+EXPERIMENTS = ("compare", "ablate", "grid", "sweep", "analyze")  # kippo.experiments.cli.COMMANDS' names
 
 
 # Warnings a user of the command line cannot act on (the library API leaves warnings alone):
@@ -203,11 +207,12 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(USAGE)
         return 0
+    import gymnasium  # noqa: F401 - its import puts a DeprecationWarning filter first: import it before ours
     quiet_third_party_warnings()
     cmd, rest = argv[0], argv[1:]
-    handlers = {"train": _train, "eval": _eval, "export": _export, "zoo": _zoo, "bench": _bench}
-    handlers.update(_experiment_commands())
-    for ep in entry_points(group="kippo.commands"):  # inspect (koopman_tools), view (viz)
+    handlers = {"train": _train, "eval": _eval, "export": _export, "zoo": _zoo}
+    handlers.update({name: _experiment(name) for name in EXPERIMENTS})
+    for ep in entry_points(group="kippo.commands"):  # inspect (koopman_tools), view (viz), bench (benchmarks)
         handlers.setdefault(ep.name, ep)
     if cmd not in handlers:
         print(f"kippo: unknown command {cmd!r}\n\n{USAGE}", file=sys.stderr)

@@ -14,7 +14,7 @@ import tyro
 
 from kippo.errors import ConfigError
 from kippo.config import check_device, check_seed
-from kippo.evaluate import EVAL_SEED
+from kippo.agent.evaluate import EVAL_SEED
 from koopman_tools.predictors import BASELINES
 from koopman_tools.report import inspect
 from koopman_tools.robustness import SIGMAS, check_sigmas

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from kippo import checkpoint as ckpt_mod
-from kippo.evaluate import Policy
+from kippo.agent.evaluate import Policy
 from kippo.errors import CheckpointError  # noqa: F401 - re-exported (koopman_tools.loading.CheckpointError)
 
 
@@ -117,13 +117,13 @@ class LoadedModel:
         return ckpt_mod.denormalize_observation(self.ckpt, x_norm)
 
     def policy(self, deterministic: bool = True, seed: int = 0):
-        """kippo.evaluate.Policy: the saved policy as a callable on raw observations (unclipped
+        """kippo.agent.evaluate.Policy: the saved policy as a callable on raw observations (unclipped
         action; `policy.clip(a)` applies the action box)."""
         return Policy(self.ckpt, self.device, stochastic=not deterministic, seed=seed)
 
     def act(self, raw_obs: np.ndarray, generator: Optional[torch.Generator] = None) -> np.ndarray:
         """The saved policy on a batch of raw observations [N, d] -> unclipped actions [N, A]:
-        kippo.evaluate.Policy's computation (normalise with the frozen statistics, phi_x for
+        kippo.agent.evaluate.Policy's computation (normalise with the frozen statistics, phi_x for
         KIPPO, the actor's mean; plus exp(logstd) * N(0, 1) drawn from `generator` when one is
         given), batched so a rollout of N episodes in lockstep costs one network call per step."""
         x = torch.as_tensor(self.normalize(np.asarray(raw_obs)), device=self.device).unsqueeze(0)

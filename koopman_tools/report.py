@@ -18,7 +18,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from kippo.evaluate import EVAL_SEED
+from kippo.agent.evaluate import EVAL_SEED
 from koopman_tools.control import BaselineLQRController, NotStabilisableError, lqr, run_controller
 from koopman_tools.figures import plot_control, plot_pca
 from koopman_tools.loading import NoLatentModelError, load

@@ -24,7 +24,7 @@ Reproducible: episode i draws its noise from its own generator, seeded with (see
 two calls give identical numbers and an episode's draws do not depend on when the others end.
 The draws z are the same for every sigma and for every agent on the same env (common random
 numbers: a pair's comparison is not blurred by different noise). One network call per step
-serves all running episodes and computes what kippo.evaluate.Policy computes for each, bit for bit
+serves all running episodes and computes what kippo.agent.evaluate.Policy computes for each, bit for bit
 (EpisodePolicy), so the sigma = 0 row is `kippo eval`'s returns. Each episode has a fresh env
 (kippo eval resets one env again and again, which for an env that does not reset cleanly, e.g.
 BipedalWalker-v3, makes an episode depend on those before it: there sigma = 0 equals
@@ -60,7 +60,7 @@ from kippo import checkpoint as ckpt_mod
 from kippo.algo.metrics import cte, step_errors
 from kippo.config import check_seed
 from kippo.envs import OBS_CLIP
-from kippo.evaluate import EVAL_SEED
+from kippo.agent.evaluate import EVAL_SEED
 from kippo.errors import ConfigError
 from kippo.experiments.stats import mean as stats_mean
 from kippo.experiments.stats import stratified_bootstrap_ci
@@ -124,7 +124,7 @@ def perturb_observation(x_norm: np.ndarray, sigma: float, z: np.ndarray) -> np.n
 class EpisodePolicy:
     """The deterministic policy for n episodes stepped side by side: the networks built with S = n
     copies of the checkpoint's trial (kippo.checkpoint.build_models(trials=n)), episode i its
-    slice i, so one call per step computes what n calls of kippo.evaluate.Policy compute, bit for
+    slice i, so one call per step computes what n calls of kippo.agent.evaluate.Policy compute, bit for
     bit (a batch along N instead rounds differently, and the dynamics amplify a 1e-7 change of an
     action into tens to hundreds of return). x_norm [n, d] normalised observations -> actions [n, A]."""
 
@@ -191,7 +191,7 @@ def retained(returns: np.ndarray, clean: np.ndarray) -> Optional[np.ndarray]:
 
 
 def episode_return(rewards) -> float:
-    """The rewards summed one by one in step order, as kippo.evaluate.evaluate sums them (numpy's
+    """The rewards summed one by one in step order, as kippo.agent.evaluate.evaluate sums them (numpy's
     pairwise sum differs in the last bit, and the sigma = 0 row is meant to be eval's numbers)."""
     total = 0.0
     for r in rewards:

@@ -45,7 +45,7 @@ print("checkpoint:", checkpoint.checkpoint_path(RUN_DIR))"""),
 `evaluate` replays the policy with the observation statistics saved in the checkpoint, frozen
 (rebuilding fresh statistics, as CleanRL's evaluation does, shows the policy differently scaled
 inputs). Deterministic: the mean action."""),
-    ("code", """from kippo.evaluate import evaluate
+    ("code", """from kippo.agent.evaluate import evaluate
 returns = evaluate(RUN_DIR, episodes=3, seed=0)
 print(f"evaluation return: mean {returns.mean():.1f}, std {returns.std():.1f}")"""),
     ("md", """## The policy in your own loop

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from kippo import bench
+from benchmarks import training as bench
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -25,7 +25,7 @@ def test_bench_one_measures_a_batched_training_on_this_layout():
 
 def test_the_floor_counts_the_representations_products_by_hand():
     """bench_floor's FLOP count on a tiny config, against the products written out by hand."""
-    from kippo import bench_floor
+    from benchmarks import floor as bench_floor
     from kippo.config import TrainConfig
     cfg = TrainConfig(env_id="Hopper-v4", num_steps=8, num_minibatches=2, hidden_size=4, hidden_layers=1,
                       latent_dim=2, horizon=2).resolve()  # M = 4, La = L = 2

@@ -15,12 +15,12 @@ import pytest
 
 import kippo
 from kippo import checkpoint as ckpt_mod
-from kippo import bench_policy
+from benchmarks import policy as bench_policy
 from kippo.cli import main as cli_main
 from kippo.errors import CheckpointError, ConfigError
-from kippo.evaluate import Policy, evaluate
-from kippo.onnx_export import METADATA_KEYS, export_onnx
-from kippo.policy import FrozenPolicy
+from kippo.agent.evaluate import Policy, evaluate
+from kippo.agent.onnx_export import METADATA_KEYS, export_onnx
+from kippo.agent.policy import FrozenPolicy
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # a KIPPO and a PPO agent, MuJoCo and Box2D
@@ -205,7 +205,7 @@ def test_the_policy_benchmark_measures_every_policy_and_writes_its_section(tmp_p
                                                            repeats=1, out=str(out)))
     rows = [r for r in body.splitlines() if r.startswith("| zoo:")]
     assert len(rows) == 2  # batch 1 and 1,000
-    assert "<!-- kippo.bench_policy: begin -->" in out.read_text()
+    assert "<!-- benchmarks.policy: begin -->" in out.read_text()
     for r in rows:
         cells = [c.strip() for c in r.strip("|").split("|")]
         assert float(cells[4].split()[0].replace(",", "")) > 0 and cells[7].endswith("x")

@@ -334,7 +334,7 @@ def test_a_ray_worker_that_dies_is_recorded_as_failed_and_the_sweep_goes_on(tmp_
 def test_jobs_split_the_seeds_over_processes_with_the_same_numbers(tmp_path):
     """--jobs 2 trains seeds [1, 2] and [3] of every method in two processes; the runs equal the
     one-process batch exactly (batched trials == separate runs) and a re-run with --jobs 1 trains nothing."""
-    from kippo.executors.jobs import split_seeds
+    from kippo.experiments.jobs import split_seeds
     assert split_seeds([1, 2, 3, 4], 2) == [[1, 2], [3, 4]] and split_seeds([1, 2, 3], 2) == [[1, 2], [3]]
     assert split_seeds([7], 4) == [[7]]
     kw = dict(env=(ENV,), seeds=(1, 2, 3), algos=("ppo", "kippo"), steps=128, progress=False, overrides=dict(TINY))
@@ -358,8 +358,8 @@ def test_jobs_keep_every_finished_run_and_report_every_failure(tmp_path, monkeyp
     batch is kept whole and the error lists both failures (job, batch, seed, error). No timing:
     each failing env blocks SIGINT (a stop request cannot pre-empt it) and fails only once both
     failing envs have arrived, which each job reaches only after its good seed finished."""
-    from kippo.executors.jobs import JobsFailed
-    from kippo.executors.local import run_parallel
+    from kippo.experiments.jobs import JobsFailed
+    from kippo.experiments.local import run_parallel
     from kippo.experiments.reporter import Reporter
     mod_dir = tmp_path / "mods"
     mod_dir.mkdir()
@@ -391,8 +391,8 @@ def test_when_one_job_fails_the_other_stops_at_once_and_keeps_its_checkpoint(tmp
     and only the real failure is reported. No timing: the env that steps first fails, but only
     after the other has finished iteration 1 and signalled it; the other then blocks until the
     stop request arrives (a KeyboardInterrupt inside its step)."""
-    from kippo.executors.jobs import JobsFailed
-    from kippo.executors.local import run_parallel
+    from kippo.experiments.jobs import JobsFailed
+    from kippo.experiments.local import run_parallel
     from kippo.experiments.reporter import Reporter
     mod_dir = tmp_path / "mods"
     mod_dir.mkdir()

@@ -15,23 +15,25 @@ import pathlib
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-PACKAGES = ("kippo", "koopman_tools", "viz")
+PACKAGES = ("kippo", "koopman_tools", "viz", "benchmarks")
 
-# kippo's layers, bottom first: a module may import its own layer and those below, never above
+# kippo's layers, bottom first, one folder each (the two top-level modules of the first layer and
+# the commands on top are files): a module may import its own layer and those below, never above
 KIPPO_LAYERS = [
     ("kippo.errors", "kippo.algorithms"),  # the error types, the algorithm table
     ("kippo.config",),  # TrainConfig: the CLI's options and the per-env defaults
     ("kippo.envs",),  # CleanRL's wrappers, per-trial normalisation, the linear test system
     ("kippo.algo",),  # the algorithm: networks, losses, terms, optimiser, inference, rollout, state, metrics
-    ("kippo.run", "kippo.zoo"),  # the run's plumbing (files, locks, logs, progress); the zoo's lookup
+    ("kippo.run",),  # the run's plumbing: files, locks, logs, progress, the process supervisor
+    ("kippo.zoo",),  # the shipped agents' lookup (zoo:ENV/ALGO names) and their files
     ("kippo.checkpoint",),  # the format, its paths, io, validation, snapshot/restore, models
-    ("kippo.executors",),  # worker processes (supervisor, train_workers); the loop is passed in
-    # the loop, train(), eval, the zoo's authoring, the policy outside kippo (load_policy, ONNX)
-    ("kippo.training", "kippo.evaluate", "kippo.zoo.publish", "kippo.policy", "kippo.onnx_export"),
-    # compare, ablate, grid, sweep, analyze; their jobs and the jobs' backends (local, Ray)
-    ("kippo.experiments", "kippo.executors.jobs", "kippo.executors.local", "kippo.executors.ray_cluster"),
-    ("kippo.bench", "kippo.bench_floor", "kippo.bench_one", "kippo.bench_policy", "kippo.experiments.bench", "kippo.cli"),  # the commands
+    ("kippo.training",),  # train(): the loop, its minibatch steps, resume, the spare core, the workers
+    ("kippo.agent",),  # a trained agent: eval, the policy (load_policy, predict), ONNX export, zoo publishing
+    ("kippo.experiments",),  # compare, ablate, grid, sweep, analyze; their jobs and backends (local, Ray)
+    ("kippo.cli",),  # the command line (each command imported when it runs)
 ]
+# a folder is one layer: no module of a folder sits in another layer than its folder
+FOLDERS = sorted(n.split(".")[1] for names in KIPPO_LAYERS for n in names if (ROOT / n.replace(".", "/")).is_dir())
 
 
 def _modules() -> dict[str, pathlib.Path]:
@@ -143,8 +145,9 @@ def test_no_import_cycle():
 # still sees these imports): `kippo view`'s entry answers --help and argument errors before torch
 # and viser load, and times those imports as the "imports" stage it prints; the package `kippo`
 # resolves its API (kippo.train, kippo.load_policy) on first use (PEP 562), so that importing any
-# kippo module does not import the trainer
-LATE_FIRST_PARTY = {"viz.cli", "kippo"}
+# kippo module does not import the trainer; `kippo`'s command line imports each command's modules
+# when that command runs, so that `kippo --help` imports neither torch nor onnx
+LATE_FIRST_PARTY = {"viz.cli", "kippo", "kippo.cli"}
 
 
 def test_no_first_party_import_inside_a_function():
@@ -180,8 +183,33 @@ def test_kippo_layers_import_only_downward(mod):
     assert not up, f"{mod} (layer {_layer(mod)}) imports layers above it: {up}"
 
 
+def test_each_folder_is_one_layer():
+    """A layer is a folder of kippo (or a top-level module): no module of a folder is placed in
+    another layer than its folder's, and every folder is placed."""
+    inside = [n for names in KIPPO_LAYERS for n in names
+              if n.count(".") != 1 or not ((ROOT / "kippo" / n.split(".")[1]).is_dir()
+                                           or (ROOT / "kippo" / n.split(".")[1]).with_suffix(".py").exists())]
+    assert not inside, f"layers that name a module inside a folder, or nothing: {inside}"
+    folders = sorted(p.name for p in (ROOT / "kippo").iterdir() if p.is_dir() and (p / "__init__.py").exists())
+    assert sorted(FOLDERS) == folders, f"folders without a layer: {sorted(set(folders) - set(FOLDERS))}"
+
+
 def test_kippo_never_imports_koopman_tools_or_viz_and_koopman_tools_never_viz():
     g = _edges()
     bad = [(m, t) for m in g for t in g[m]
-           if (m.startswith("kippo") and not t.startswith("kippo")) or (m.startswith("koopman_tools") and t.startswith("viz"))]
-    assert not bad, f"imports against the flow viz -> koopman_tools -> kippo: {bad}"
+           if (m.startswith("kippo") and not t.startswith("kippo")) or (m.startswith("koopman_tools") and t.startswith("viz"))
+           or (t.startswith("benchmarks") and not m.startswith("benchmarks"))]
+    assert not bad, f"imports against the flow benchmarks -> viz -> koopman_tools -> kippo: {bad}"
+
+
+def test_kippo_help_imports_neither_torch_nor_onnx():
+    """`kippo --help` answers from the command table alone (kippo/cli.py imports each command's
+    modules when it runs). A subprocess, so that this test run's own imports do not count."""
+    import subprocess
+    import sys
+    code = ("import sys\nfrom kippo.cli import main\nassert main(['--help']) == 0\n"
+            "print(sorted(m for m in ('torch', 'onnx', 'gymnasium', 'kippo.experiments', 'kippo.training') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert "usage: kippo <command>" in out.stdout and out.stdout.strip().endswith("[]"), out.stdout

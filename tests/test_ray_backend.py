@@ -1,4 +1,4 @@
-"""compare / ablate / grid on a Ray cluster (`--address`, kippo.executors.ray_cluster), against a
+"""compare / ablate / grid on a Ray cluster (`--address`, kippo.experiments.ray_cluster), against a
 real one started here: `ray start --head` in a process group of its own, with its own temp dir
 and ports, so the teardown stops this cluster and nothing else (`ray stop` would stop every Ray
 on the machine). What must hold: the same files, bit for bit, as local processes write; a worker

@@ -1,14 +1,15 @@
 """The generated sections of docs/results/README.md and README.md (the six-row summary, the
-statistics, the EWMA readings, the subsets, the grids, the selection effect, the switches) are what
-docs/results/make_summary.py writes from the committed per-seed CSVs: a landed run whose
-make_summary.py was not rerun, or a hand edit between the markers, fails here."""
+statistics, the EWMA readings, the subsets, the grids, the selection effect, the switches, the
+units of units.json) are what docs/results/make_summary.py writes from the committed per-seed CSVs
+and units.json: a landed run whose make_summary.py was not rerun, or a hand edit between the
+markers, fails here."""
 
 import importlib.util
 import os
 
 import pytest
 
-from kippo.bench import read_section, write_section
+from kippo.run.sections import read_section, write_section
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -149,3 +150,60 @@ def test_append_grid_setting_builds_a_grid_a_unit_at_a_time(tmp_path):
     assert md.count(app.NOTE) == 2 and "(16, 3), trained alone" in md and "PPO (the baseline), trained alone" in md
     with pytest.raises(SystemExit, match="already has its baseline"):
         app.main("BipedalWalker-v3", str(tmp_path / "p"), str(res))
+
+
+# the units of training work behind docs/results: docs/results/units.json, rendered by make_summary.py into
+# docs/results/README.md's "What is done and what continues" (`units` section)
+def test_units_json_records_are_complete():
+    import re
+
+    units = MOD.units()
+    assert units
+    names = [u["unit"] for u in units]
+    assert len(set(names)) == len(names), "two units.json records share a name"
+    for u in units:
+        missing = [f for f in MOD.UNIT_FIELDS if f not in u]
+        assert not missing, f"{u.get('unit')!r} lacks {missing}"
+        assert u["status"] in MOD.UNIT_STATUSES, f"{u['unit']!r}: status {u['status']!r}"
+        assert u["env"] in MOD.ENVS, f"{u['unit']!r}: env {u['env']!r}"
+        for f in MOD.UNIT_FIELDS:
+            if f != "command":
+                assert isinstance(u[f], str), f"{u['unit']!r}: {f} is not a string"
+        for f in ("command", "land"):
+            cmds = u.get(f, [])
+            assert isinstance(cmds, list) and all(isinstance(c, str) and c for c in cmds), f"{u['unit']!r}: {f}"
+        assert all(c.startswith("kippo ") for c in u["command"]), f"{u['unit']!r}: a command that is not kippo's"
+        assert u["command"] or u["status"] == "lost", f"{u['unit']!r} has no command"
+        for f in ("commit", "resumed_at"):
+            assert re.fullmatch(r"([0-9a-f]{7,40})?", u.get(f, "")), f"{u['unit']!r}: {f} {u.get(f)!r}"
+        if u["status"] == "done":
+            assert u["commit"] and u["wall"] and u["files"], f"done unit {u['unit']!r} lacks commit, wall or files"
+
+
+def test_units_section_is_what_units_json_renders():
+    section = read_section(MOD.RESULTS_README, "units")
+    assert section == MOD.units_table().strip(), (
+        "docs/results/README.md's units table is not what make_summary.py renders from units.json: edit "
+        "units.json, not the table, and run `uv run python docs/results/make_summary.py`")
+    rows = [r for r in section.splitlines() if r.startswith("| ")][1:]
+    assert len(rows) == len(MOD.units())
+    assert not any("--env" in r for r in rows), "commands belong in units.json (and the list below the table)"
+    assert "| unit | status | command | commit |" not in open(MOD.RESULTS_README, encoding="utf-8").read()
+
+
+def test_units_table_escapes_pipes(monkeypatch):
+    monkeypatch.setattr(MOD, "units", lambda: [dict(unit="a | b", env="Hopper-v4", item="x", command=["kippo train"],
+                                                    commit="", wall="", status="planned", files="", result="",
+                                                    notes="")])
+    row = MOD.units_table().splitlines()[2]
+    assert row == "| a \\| b | Hopper-v4 | x | planned | – | – | – |"
+
+
+def test_done_units_files_exist():
+    for u in MOD.units():
+        if u["status"] != "done":
+            continue
+        path = os.path.join(ROOT, "docs", "results", u["files"])
+        assert os.path.isdir(path), f"{u['unit']!r}: docs/results/{u['files']} does not exist"
+        assert {"compare_runs.csv", "grid_runs.csv"} & set(os.listdir(path)), (
+            f"{u['unit']!r}: docs/results/{u['files']} has no compare_runs.csv or grid_runs.csv")

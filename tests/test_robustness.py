@@ -16,7 +16,7 @@ import koopman_tools as kt
 import kippo.cli
 from kippo import checkpoint as ckpt_mod
 from kippo.errors import ConfigError
-from kippo.evaluate import EVAL_SEED, evaluate
+from kippo.agent.evaluate import EVAL_SEED, evaluate
 from kippo.zoo import resolve
 from koopman_tools import robustness as rb
 from koopman_tools.report_templates import fmt
@@ -46,7 +46,7 @@ def capped(tmp_path_factory):
 @pytest.mark.parametrize("name", ["zoo:Hopper-v4/kippo", LANDER_PPO])
 def test_sigma_zero_is_kippo_eval_bit_for_bit(name):
     """Hopper is chaotic (a 1e-7 change of one action moves a return by tens): only the same
-    arithmetic as kippo.evaluate gives the same numbers."""
+    arithmetic as kippo.agent.evaluate gives the same numbers."""
     a = rb.audit(name, sigmas=(0.0,), episodes=2, seed=12345)
     want = evaluate(name, episodes=2, seed=12345)
     assert a["obs"][0]["returns"] == want.tolist() and a["action"][0]["returns"] == want.tolist()

@@ -14,7 +14,7 @@ from kippo.run import latent_history
 from kippo.cli import main as cli_main
 from kippo.errors import ConfigError
 from kippo.errors import EnvError
-from kippo.evaluate import evaluate
+from kippo.agent.evaluate import evaluate
 from kippo.errors import DivergenceError
 from kippo.training import train
 

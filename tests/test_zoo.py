@@ -8,11 +8,11 @@ import pytest
 
 from kippo import checkpoint as ckpt_mod
 from kippo import zoo
-from kippo.zoo import publish
+from kippo.agent import publish
 from kippo.cli import main as cli_main
 from kippo.errors import ConfigError
 from kippo.config import TrainConfig
-from kippo.evaluate import evaluate
+from kippo.agent.evaluate import evaluate
 from kippo.training import train
 
 

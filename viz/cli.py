@@ -15,7 +15,7 @@ import tyro
 
 from kippo.config import check_seed
 from kippo.errors import CheckpointError, ConfigError, EnvError
-from kippo.evaluate import EVAL_SEED
+from kippo.agent.evaluate import EVAL_SEED
 from viz.net import exposure_warning, free_port, listen_urls
 
 

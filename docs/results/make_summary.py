@@ -2,13 +2,15 @@
 and published_results.csv, into docs/results/README.md and the top-level README.md (between the
 `summary: begin/end` markers), and the statistics over every seed we have (seeds 1-4 of
 compare_runs.csv plus the fresh seeds of fresh_seeds/compare_runs.csv, where they landed) into
-docs/results/README.md (`stats: begin/end`), and their performance profiles into profiles.png.
-Run after an environment's runs land:
+docs/results/README.md (`stats: begin/end`), and their performance profiles into profiles.png; and the
+table of units (what trained, from which commit, where its files are) from units.json (`units: begin/end`).
+Run after an environment's runs land, or a unit's record in units.json changes:
 
     uv run python docs/results/make_summary.py
 """
 
 import csv
+import json
 import os
 
 import numpy as np
@@ -514,6 +516,41 @@ def ewma_table() -> str:
     return "\n".join(rows)
 
 
+UNITS_JSON = os.path.join(HERE, "units.json")
+UNIT_FIELDS = ("unit", "env", "item", "command", "commit", "wall", "status", "files", "result", "notes")
+UNIT_STATUSES = ("done", "running", "planned", "lost")
+
+
+def units() -> list[dict]:
+    """The records of units.json: one per unit of training work (its commands, commit, wall time,
+    status, files under docs/results, result and notes: the lab log, as data)."""
+    with open(UNITS_JSON, encoding="utf-8") as f:
+        return json.load(f)["units"]
+
+
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|") if text else "–"
+
+
+def units_table() -> str:
+    """The short table of units.json (one row per unit, no commands in the cells), and below it a
+    collapsed list of each unit's commands; the rest of each record (result, notes) stays in the
+    JSON."""
+    rows = ["| unit | env | item | status | wall | commit | files |", "|---|---|---|---|---|---|---|"]
+    cmds = []
+    for u in units():
+        commit = u["commit"] + (f" (resumed at {u['resumed_at']})" if u.get("resumed_at") else "")
+        files = f"`{u['files']}`" if u["files"] else "–"
+        rows.append(f"| {_cell(u['unit'])} | {u['env']} | {_cell(u['item'])} | {u['status']} | {_cell(u['wall'])} | "
+                    f"{_cell(commit)} | {files} |")
+        line = "; ".join(f"`{c}`" for c in u["command"]) or "(not recorded)"
+        if u.get("land"):
+            line += "; read / landed with " + "; ".join(f"`{c}`" for c in u["land"])
+        cmds.append(f"- {u['unit']} ({u['env']}): {line}")
+    return "\n".join(rows + ["", "<details><summary>Each unit's commands (what trains, in order; then how its runs "
+                              "were read or landed)</summary>", ""] + cmds + ["", "</details>"])
+
+
 # every generated section: (markdown file, section name) -> the function that writes its body;
 # tests/test_results_docs.py checks the committed files against these
 RESULTS_README = os.path.join(HERE, "README.md")
@@ -522,12 +559,12 @@ SECTIONS = {
     (RESULTS_README, "stats"): stats_table, (RESULTS_README, "ewma"): ewma_table,
     (RESULTS_README, "subsets"): subsets_table, (RESULTS_README, "grid"): grid_table,
     (RESULTS_README, "selection"): selection_table, (RESULTS_README, "switches"): switches_table,
-    (RESULTS_README, "thesis_selection"): thesis_selection_table,
+    (RESULTS_README, "thesis_selection"): thesis_selection_table, (RESULTS_README, "units"): units_table,
 }
 
 
 if __name__ == "__main__":
-    from kippo.bench import write_section
+    from kippo.run.sections import write_section
 
     bodies: dict = {}
     for (path, name), make in SECTIONS.items():

@@ -28,7 +28,7 @@ import time
 import numpy as np
 import torch
 
-from kippo.bench import write_section
+from kippo.run.sections import write_section
 from kippo.evaluate import evaluate
 from kippo.run.atomic import write_text
 from kippo.zoo import index

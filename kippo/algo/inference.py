@@ -25,7 +25,7 @@ from kippo.algo.networks import BMLP, LOG_SQRT_2PI, ActorCritic, KoopmanModel
 
 def mlp_weights(mlp: BMLP) -> list[tuple[np.ndarray, np.ndarray, bool]]:
     """(W^T [S, in, out] or the head's row [S, 1, in], b [S, 1, out], is_head_of_one) per layer:
-    the weights as mlp_forward reads them (also kippo.policy's, once, at load)."""
+    the weights as mlp_forward reads them (also kippo.agent.policy's, once, at load)."""
     out = []
     for layer in mlp.layers:
         w = layer.weight.detach().cpu().numpy()  # [S, out, in]

@@ -7,7 +7,7 @@ from __future__ import annotations
 import sys
 
 from kippo.experiments import ablate, analysis, compare, grid, sweep
-from kippo.executors.jobs import JobsFailed
+from kippo.experiments.jobs import JobsFailed
 
 
 def _interruptible(main):

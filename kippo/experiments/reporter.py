@@ -1,7 +1,7 @@
 """Progress of an experiment's batches (rich): one bar over the batches, one over the current
 batch's iterations (or one per job with --jobs). Runs them sequentially (runner.run_batch), on
-worker processes (executors.local) or as Ray tasks (executors.ray_cluster): imports flow
-runner <- executors <- reporter."""
+worker processes (experiments.local) or as Ray tasks (experiments.ray_cluster): imports flow
+runner <- jobs, local, ray_cluster <- reporter."""
 
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from kippo.config import TrainConfig
-from kippo.executors.local import run_parallel
-from kippo.executors.ray_cluster import run_on_ray
+from kippo.experiments.local import run_parallel
+from kippo.experiments.ray_cluster import run_on_ray
 from kippo.experiments.runner import BatchResult, batch_state, planned_iterations, rows_progress, run_batch
 
 
@@ -83,9 +83,9 @@ class Reporter:
 
     def run_all(self, batches: list[tuple[TrainConfig, str, str]], jobs: int = 1,
                 address: Optional[str] = None) -> list[BatchResult]:
-        """(cfg, base_dir, label) batches in order: here, on `jobs` processes (kippo.executors.local),
+        """(cfg, base_dir, label) batches in order: here, on `jobs` processes (kippo.experiments.local),
         or with `address` as Ray tasks on that cluster, each batch's seeds split over `jobs` tasks
-        (kippo.executors.ray_cluster)."""
+        (kippo.experiments.ray_cluster)."""
         if address is not None:
             return run_on_ray(self, batches, jobs, address)
         if jobs <= 1:

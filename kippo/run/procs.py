@@ -1,6 +1,6 @@
 """What a training's processes share: the cores this process may use, how seeds are split over
 processes, and each process's memory as a share of pages. The processes themselves are
-kippo.executors' (`kippo train --workers`, the experiments' `--jobs`)."""
+kippo.run.supervisor's users (`kippo train --workers`, the experiments' `--jobs`)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Training: `train(cfg)` prepares and checks the run directories (kippo.training.resume), locks
 them (kippo.run.locking: one writer per run directory; forked workers inherit the lock), then
 trains the seeds batched in this process (kippo.training.loop.train_group) or splits them over
-worker processes (kippo.executors.train_workers, one per core by default)."""
+worker processes (kippo.training.workers, one per core by default)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from typing import Optional
 from kippo.config import TrainConfig, check_device
 from kippo.envs import check_env_id
 from kippo.errors import ConfigError
-from kippo.executors.train_workers import train_on_workers
+from kippo.training.workers import train_on_workers
 from kippo.run import locking, tracking
 from kippo.run.procs import cores
 from kippo.run.results import TrialResult
@@ -39,7 +39,7 @@ def train(cfg: Optional[TrainConfig] = None, callback: Optional[Callback] = None
     with locking.hold(run_dirs, "run directory"):
         ckpts = check_run_dirs(cfg, run_dirs, resume)
         if workers > 1:
-            return train_on_workers(train_group, cfg, run_dirs, resume, workers, callback)
+            return train_on_workers(cfg, run_dirs, resume, workers, callback)
         return train_group(cfg, run_dirs, ckpts, callback)
 
 

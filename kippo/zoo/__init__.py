@@ -7,7 +7,7 @@ A user audits or watches a real model seconds after cloning: `kippo view zoo:Hop
 final EWMA, the return `kippo eval` gives with the index's episodes and seed, the commit.
 
 Looking agents up is here; adding them (`kippo zoo --add RUN_DIR ...`, maintainers: export and
-evaluate) is kippo.zoo.publish.
+evaluate) is kippo.agent.publish.
 """
 
 from __future__ import annotations

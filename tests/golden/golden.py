@@ -38,8 +38,8 @@ RUNS = {
 
 
 def platform() -> dict:
-    """What bit-exactness depends on (kippo.zoo.publish.platform, which the zoo's index records too)."""
-    from kippo.zoo.publish import platform as kippo_platform
+    """What bit-exactness depends on (kippo.agent.publish.platform, which the zoo's index records too)."""
+    from kippo.agent.publish import platform as kippo_platform
     return kippo_platform()
 
 

@@ -1,7 +1,7 @@
 """`kippo export RUN --onnx FILE`: a checkpoint's deterministic policy as one ONNX graph, to run
 where kippo is not installed (onnxruntime alone, any language it has bindings for).
 
-The graph is what kippo.policy.FrozenPolicy computes, node for node:
+The graph is what kippo.agent.policy.FrozenPolicy computes, node for node:
 
     obs [N, d] float32
       -> (x - mean) / sqrt(var + eps), clipped to [-clip, clip]   the frozen statistics (in float64 when

@@ -4,11 +4,11 @@ from its summary.json, for the defaults (persistence and affine DMDc: no pykoopm
 `--baselines all` (the EDMDc fits import pykoopman), written into its own section of
 docs/benchmarks.md.
 
-    uv run python -m koopman_tools.bench CHECKPOINT [CHECKPOINT ...]
+    uv run python -m benchmarks inspect [CHECKPOINT ...]
 
 Without a checkpoint it trains a short InvertedPendulum-v4 KIPPO run first (not timed; an
 untrained pendulum falls within tens of steps, so pass a trained checkpoint to time a full
-10,000-step audit). The section is replaced between its markers (kippo.bench.write_section), so
+10,000-step audit). The section is replaced between its markers (benchmarks.report.write_section), so
 `kippo bench` and this one share the file. Each configuration runs without and with Python's
 bytecode cache: with PYTHONDONTWRITEBYTECODE=1 every import is compiled from source in every
 process, which costs seconds for torch, scipy and python-control alone.
@@ -24,7 +24,11 @@ import sys
 import tempfile
 import time
 
-from kippo.bench import write_section
+from dataclasses import dataclass
+
+import tyro
+
+from benchmarks.report import command, parse, write_section
 from kippo.config import TrainConfig
 from kippo.training import train
 
@@ -50,11 +54,21 @@ def time_inspect(checkpoint: str, out: str, extra: list, env: dict) -> tuple[flo
         return wall, json.load(fh)
 
 
+@dataclass
+class InspectBenchConfig:
+    """Time `kippo inspect` on checkpoints, as fresh processes, stage by stage."""
+
+    checkpoints: tyro.conf.Positional[tuple[str, ...]] = ()
+    """checkpoints to audit (default: a short InvertedPendulum-v4 KIPPO run, trained first)"""
+    out: str = "docs/benchmarks.md"
+    """where to write the report ('' to skip)"""
+
+
 def main(argv: list[str]) -> int:
-    out_md = "docs/benchmarks.md"
+    cfg = parse(InspectBenchConfig, argv, "inspect")
     base = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     parts = ["## kippo inspect", "",
-             f"Written by `python -m koopman_tools.bench{' ' + ' '.join(argv) if argv else ''}` on "
+             f"Written by `{command('inspect', cfg)}` on "
              f"{time.strftime('%Y-%m-%d %H:%M')}: `kippo inspect CHECKPOINT` (10 episodes, H_max 20) as a fresh "
              f"process; {os.cpu_count()} cores, Python {platform.python_version()}. Two conditions: without a "
              "bytecode cache (PYTHONDONTWRITEBYTECODE=1, as on the machine this ran on: every import is compiled "
@@ -65,7 +79,7 @@ def main(argv: list[str]) -> int:
         cached = {k: v for k, v in base.items() if k != "PYTHONDONTWRITEBYTECODE"}
         cached["PYTHONPYCACHEPREFIX"] = os.path.join(tmp, "pycache")
         conditions = (("no bytecode cache", {**base, "PYTHONDONTWRITEBYTECODE": "1"}), ("bytecode cache", cached))
-        for ckpt in argv or [_checkpoint(tmp)]:
+        for ckpt in cfg.checkpoints or [_checkpoint(tmp)]:
             results = []
             for cond, env in conditions:
                 if cond == "bytecode cache":  # warm-up: fills the cache (not timed)
@@ -87,10 +101,8 @@ def main(argv: list[str]) -> int:
             parts.append("| **wall time** | " + " | ".join(f"**{wall:.1f}**" for _, wall, _ in results) + " |")
             parts.append("")
     section = "\n".join(parts)
-    write_section(out_md, "koopman_tools.bench", section)
+    if cfg.out:
+        write_section(cfg.out, "benchmarks.inspect", section)
     print(section)
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))

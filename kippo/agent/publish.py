@@ -8,7 +8,7 @@ from typing import Optional
 
 from kippo import checkpoint as ckpt_mod
 from kippo.checkpoint.format import git_commit
-from kippo.evaluate import EVAL_SEED, evaluate
+from kippo.agent.evaluate import EVAL_SEED, evaluate
 from kippo.run.atomic import write_json
 from kippo.zoo import HERE, INDEX, file_name, index
 

@@ -1,4 +1,4 @@
-"""`kippo bench`: steps per second, measured in one run on one machine, printed as ratios and
+"""`kippo bench` (`python -m benchmarks training`): steps per second, measured in one run on one machine, printed as ratios and
 written to docs/benchmarks.md. A benchmark, not a test: the machines are shared and noisy, so
 only ratios measured side by side mean anything.
 
@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -25,17 +24,15 @@ from typing import Optional
 
 import gymnasium as gym
 import numpy as np
-import torch
-import tyro
 from rich.console import Console
 
-from kippo import bench_floor
+from benchmarks import floor as bench_floor
+from benchmarks.report import command, machine, parse, read_section, write_section  # noqa: F401 - read_section: the docs' tests
 from kippo.envs import TrialEnvs, check_env_id
 from kippo.errors import ConfigError
-from kippo.run.atomic import write_text
 
 # the measuring code of one training, run as a script on either checkout's packages (PYTHONPATH)
-ONE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "bench_one.py")
+ONE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "training_one.py")
 
 
 @dataclass
@@ -141,50 +138,6 @@ def cleanrl(script: str, env_id: str, iterations: int) -> float:
         raise RuntimeError(f"CleanRL script failed or printed no SPS:\n{out.stderr[-2000:]}")
     elapsed = [2048 * (i + 1) / v for i, v in enumerate(sps)]
     return 2048 * (len(sps) - 1) / (elapsed[-1] - elapsed[0])
-
-
-def machine() -> str:
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return (f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, torch {torch.__version__} "
-            f"({torch.backends.cpu.get_cpu_capability()}), torch threads {torch.get_num_threads()} default / 1 used")
-
-
-def _markers(name: str) -> tuple[str, str]:
-    return f"<!-- {name}: begin -->", f"<!-- {name}: end -->"
-
-
-def read_section(path: str, name: str) -> Optional[str]:
-    """The body of section `name` of a markdown file as write_section wrote it (stripped), None
-    if the file lacks its markers: tests/test_results_docs.py compares the READMEs' sections with
-    what docs/results/make_summary.py would write now."""
-    begin, end = _markers(name)
-    with open(path, encoding="utf-8") as f:
-        text = f.read()
-    if begin not in text or end not in text:
-        return None
-    return text[text.index(begin) + len(begin):text.index(end)].strip()
-
-
-def write_section(path: str, name: str, body: str) -> None:
-    """Replace the section `name` of a markdown file (between its `<!-- name: begin/end -->`
-    markers), keeping the rest: each bench owns one section of docs/benchmarks.md, and
-    docs/results/make_summary.py the summary table of the READMEs."""
-    begin, end = _markers(name)
-    section = f"{begin}\n{body.strip()}\n{end}"
-    text = "# Benchmarks\n"
-    if os.path.exists(path):
-        with open(path, encoding="utf-8") as f:
-            text = f.read()
-    if begin in text and end in text:
-        text = text[:text.index(begin)] + section + text[text.index(end) + len(end):]
-    else:
-        text = text.rstrip("\n") + "\n\n" + section + "\n"
-    write_text(path, text)
 
 
 # issue 35's targets: (figure, target text, value from the results, unit); r_by_env: env -> results
@@ -293,7 +246,7 @@ def run(cfg: BenchConfig) -> str:
             block = _targets_block(by_env, sides, cleanrl_sps, cfg.seeds)
             console.print("\n".join(block))
             lines += block
-    argv = " ".join(["kippo bench"] + sys.argv[2:]) if sys.argv[1:2] == ["bench"] else "kippo bench"
+    argv = command("training", cfg)
     report = "\n".join([
         "## Training throughput", "",
         f"Written by `{argv}` on {started}.", "",
@@ -306,7 +259,7 @@ def run(cfg: BenchConfig) -> str:
            else ""), "",
     ] + lines)
     if cfg.out:
-        write_section(cfg.out, "kippo.bench", report)
+        write_section(cfg.out, "benchmarks.training", report)
         console.print(f"wrote {cfg.out}")
     return report
 
@@ -377,14 +330,9 @@ def _targets_block(by_env: dict, sides: list, cleanrl_sps: Optional[float], seed
 
 
 def main(argv: list[str]) -> int:
-    cfg = tyro.cli(BenchConfig, args=argv, prog="kippo bench")
+    cfg = parse(BenchConfig, argv, "training")
     for env_id in cfg.envs:  # a clear one-line error for an unknown id, before any measurement
         check_env_id(env_id).close()
     run(cfg)
     return 0
 
-
-if __name__ == "__main__":
-    if sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
-        sys.path.pop(0)  # run as a file (bench --against): kippo's modules are not top-level modules
-    sys.exit(main(sys.argv[1:]))

@@ -4,7 +4,7 @@ One process steps its trials' envs and runs their networks on one core, so a sec
 idle however the work inside a process is arranged. Here the seeds are split into contiguous
 groups ([1, 2, 3, 4] on 2 workers: [1, 2] and [3, 4]), each group trained batched by
 `kippo.training.loop.train_group` (passed in as `loop`: this module imports nothing of the
-training, which calls it) in a worker process (executors.supervisor); the parent shows one
+training, which calls it) in a worker process (kippo.run.supervisor); the parent shows one
 progress bar (steps/s summed over the workers) and calls the user's callback once per iteration
 with every seed's row. On Linux the workers are forked: they share the parent's imported torch
 (~570 MB resident per process here, most of it the same pages) instead of loading their own.
@@ -25,17 +25,15 @@ import dataclasses
 import multiprocessing as mp
 import sys
 import time
-from typing import Callable, Optional
+from typing import Optional
 
 from kippo import checkpoint as ckpt_mod
 from kippo.config import TrainConfig
-from kippo.executors.supervisor import Channel, Failure, Supervisor
+from kippo.run.supervisor import Channel, Failure, Supervisor
 from kippo.run.procs import memory_mb, split
 from kippo.run.progress import Progress
 from kippo.run.results import TrialResult
-
-Callback = Callable[[int, list[dict]], None]  # as kippo.training.loop's
-Loop = Callable[..., list[TrialResult]]  # kippo.training.loop.train_group
+from kippo.training.loop import Callback, train_group
 
 try:
     from threadpoolctl import threadpool_limits
@@ -43,13 +41,13 @@ except ImportError:  # pragma: no cover - scikit-learn's dependency, so normally
     threadpool_limits = None
 
 
-def train_on_workers(loop: Loop, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]], workers: int,
+def train_on_workers(cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]], workers: int,
                      callback: Optional[Callback] = None) -> list[TrialResult]:
-    """Train cfg.trial_seeds (resolved cfg) on `workers` processes, each running
-    `loop(cfg, run_dirs, ckpts, callback)` on its group; TrialResults in seed order."""
+    """Train cfg.trial_seeds (resolved cfg) on `workers` processes, each running train_group on
+    its group; TrialResults in seed order."""
     seeds = cfg.trial_seeds
     groups = split(list(range(len(seeds))), workers)
-    targets = [(_train_group, (loop, dataclasses.replace(cfg, seeds=[seeds[i] for i in g] if len(g) > 1 else None,
+    targets = [(_train_group, (dataclasses.replace(cfg, seeds=[seeds[i] for i in g] if len(g) > 1 else None,
                                                    seed=seeds[g[0]], progress=False, workers=1),
                                [run_dirs[i] for i in g], [resume[i] for i in g] if resume else None,
                                callback is not None))
@@ -118,7 +116,7 @@ class _Lockstep:
             self.progress.close()
 
 
-def _train_group(channel: Channel, loop: Loop, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]],
+def _train_group(channel: Channel, cfg: TrainConfig, run_dirs: list[str], resume: Optional[list[str]],
                  in_step: bool) -> tuple[list[TrialResult], float]:
     """A worker: its group of seeds, batched; its results and its memory at the end."""
     if threadpool_limits is not None:
@@ -130,4 +128,4 @@ def _train_group(channel: Channel, loop: Loop, cfg: TrainConfig, run_dirs: list[
         if in_step and channel.recv() == "stop":  # in step with the parent's callback
             channel.stop()
 
-    return loop(cfg, run_dirs, ckpts, callback=report), memory_mb()
+    return train_group(cfg, run_dirs, ckpts, callback=report), memory_mb()

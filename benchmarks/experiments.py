@@ -1,17 +1,16 @@
-"""`python -m kippo.experiments.bench`: wall time of one `kippo compare` with --jobs 1 and with
+"""`python -m benchmarks experiments`: wall time of one `kippo compare` with --jobs 1 and with
 --jobs N, in one run on one machine, written to its section of docs/benchmarks.md. A benchmark,
 not a test: only the ratio measured side by side means anything on a shared machine."""
 
 from __future__ import annotations
 
-import sys
 import tempfile
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from kippo.bench import machine, write_section
+from benchmarks.report import command, machine, parse, write_section
 from kippo.experiments.compare import CompareConfig, compare
 
 
@@ -44,8 +43,7 @@ def run(cfg: JobsBenchConfig) -> str:
     same = bool(np.allclose(e1, en, rtol=1e-5))
     report = "\n".join([
         "## Experiments on several cores (`--jobs`)", "",
-        f"Written by `python -m kippo.experiments.bench{' ' + ' '.join(sys.argv[1:]) if sys.argv[1:] else ''}` "
-        f"on {started}.", "",
+        f"Written by `{command('experiments', cfg)}` on {started}.", "",
         f"Machine: {machine()}.", "",
         f"`kippo compare --env {cfg.env} --seeds 1 2 3 4 --algos ppo kippo --steps {cfg.steps}`, run back to "
         "back in one process (fresh output folders; the spawned jobs' start-up is included):", "",
@@ -59,11 +57,11 @@ def run(cfg: JobsBenchConfig) -> str:
     ])
     print(report)
     if cfg.out:
-        write_section(cfg.out, "kippo.experiments.bench", report)
+        write_section(cfg.out, "benchmarks.experiments", report)
         print(f"wrote {cfg.out}")
     return report
 
 
-if __name__ == "__main__":
-    import tyro
-    run(tyro.cli(JobsBenchConfig, prog="python -m kippo.experiments.bench"))
+def main(argv: list[str]) -> int:
+    run(parse(JobsBenchConfig, argv, "experiments"))
+    return 0

@@ -1,6 +1,6 @@
 """`--address`: an experiment's jobs as Ray tasks on an existing cluster, instead of processes here.
 
-Each share (one batch on one job's seeds, executors.jobs) is one Ray task of one CPU, all
+Each share (one batch on one job's seeds, experiments.jobs) is one Ray task of one CPU, all
 submitted at once; the cluster runs as many as it has CPUs for. A task trains its share as a job
 would (runner.run_batch) and writes the runs itself, into the run directories under --out made
 absolute: that path must name the same directory on every node (a shared filesystem, mounted at
@@ -25,7 +25,7 @@ import warnings
 
 from kippo.config import TrainConfig
 from kippo.errors import first_line
-from kippo.executors.jobs import JobPlan, Share
+from kippo.experiments.jobs import JobPlan, Share
 from kippo.experiments.runner import BatchResult, run_batch
 
 MAX_RETRIES = 3  # per task, for worker deaths only (an exception is not retried)

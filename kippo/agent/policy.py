@@ -7,7 +7,7 @@ What it computes is what the agent was trained to see: the checkpoint's observat
 frozen (normalise, clip to [-10, 10]), then the state encoder (KIPPO), then the actor's mean;
 nothing of the decoder, action encoder, K, B or critic. The forward pass is kippo's numpy one
 (kippo.algo.inference, the rollout's), with the weights copied once at load. The ONNX export
-(kippo.onnx_export) is the same graph, written out.
+(kippo.agent.onnx_export) is the same graph, written out.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""`python -m kippo.bench_policy`: actions per second of an exported policy on one core,
+"""`python -m benchmarks policy`: actions per second of an exported policy on one core,
 onnxruntime beside kippo's numpy policy (kippo.load_policy) and kippo eval's torch policy, in one
 run, written to its section of docs/benchmarks.md. A benchmark, not a test: only the ratios taken
 side by side mean anything on a shared machine.
@@ -24,14 +24,13 @@ import gymnasium as gym
 import numpy as np
 import onnxruntime as ort
 import torch
-import tyro
 
 from kippo import checkpoint as ckpt_mod
-from kippo.bench import machine, write_section
+from benchmarks.report import command, machine, parse, write_section
 from kippo.errors import ConfigError
-from kippo.evaluate import Policy
-from kippo.onnx_export import export_onnx
-from kippo.policy import load_policy
+from kippo.agent.evaluate import Policy
+from kippo.agent.onnx_export import export_onnx
+from kippo.agent.policy import load_policy
 
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
@@ -113,7 +112,7 @@ def _child(cfg: PolicyBenchConfig) -> None:
 
 def run(cfg: PolicyBenchConfig) -> str:
     load = os.getloadavg()[0]
-    argv = [sys.executable, "-m", "kippo.bench_policy", "--child", "--seconds", str(cfg.seconds), "--repeats",
+    argv = [sys.executable, "-m", "benchmarks", "policy", "--child", "--seconds", str(cfg.seconds), "--repeats",
             str(cfg.repeats), "--agents", *cfg.agents]
     out = subprocess.run(argv, env={**os.environ, **ONE_THREAD}, capture_output=True, text=True, check=False)
     if out.returncode != 0:
@@ -121,7 +120,7 @@ def run(cfg: PolicyBenchConfig) -> str:
     results = json.loads(out.stdout.strip().splitlines()[-1])
     lines = [
         "## Exported policy: actions per second, one core", "",
-        f"Written by `python -m kippo.bench_policy {' '.join(cfg.agents)}` on {time.strftime('%Y-%m-%d %H:%M')}: "
+        f"Written by `{command('policy', cfg)}` on {time.strftime('%Y-%m-%d %H:%M')}: "
         f"one CPU (affinity), one thread per library; {machine()}; load average {load:.1f} at the start. Median of {cfg.repeats} interleaved repeats "
         f"of {cfg.seconds} s (min-max in brackets). `numpy` is `kippo.load_policy(...).predict`, `torch` kippo "
         "eval's policy (one observation at a time), `onnxruntime` the graph of `kippo export --onnx` "
@@ -142,12 +141,12 @@ def run(cfg: PolicyBenchConfig) -> str:
     body = "\n".join(lines) + "\n"
     print(body)
     if cfg.out:
-        write_section(cfg.out, "kippo.bench_policy", body)
+        write_section(cfg.out, "benchmarks.policy", body)
     return body
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = tyro.cli(PolicyBenchConfig, args=argv, prog="python -m kippo.bench_policy")
+    cfg = parse(PolicyBenchConfig, argv, "policy")
     if cfg.seconds <= 0 or cfg.repeats < 1:
         raise ConfigError("--seconds must be > 0 and --repeats >= 1")
     if cfg.child:

@@ -2,21 +2,20 @@
 user runs it, to the first frame rendered in a headless Chromium, split into its stages, written
 into its own section of docs/benchmarks.md.
 
-    uv run python -m viz.bench [CHECKPOINT] [--episodes 3] [--repeats 3]
+    uv run python -m benchmarks viewer [CHECKPOINT] [--episodes 3] [--repeats 3]
 
 Stages: the command prints its own ("ready in ... (imports, load, rollout, scene, first
 frame)": viz.cli), `interpreter and CLI` is the time from the process' start to that point
 (Python, tyro, the `kippo` dispatcher), and `browser` is from the URL being printed to a
 non-blank 3D canvas in the page (page load, viser's client, the scene's meshes, the first WebGL
 draw by SwiftShader). Without a checkpoint a short InvertedPendulum-v4 KIPPO run is trained
-first (not timed). Each repeat is a new process; the table has the median. As koopman_tools.bench,
+first (not timed). Each repeat is a new process; the table has the median. As benchmarks.inspect_stages,
 two conditions: without a bytecode cache (PYTHONDONTWRITEBYTECODE=1: every import compiled from
 source) and with Python's usual cache, warmed by one run first.
 """
 
 from __future__ import annotations
 
-import argparse
 import io
 import os
 import platform
@@ -34,7 +33,11 @@ import numpy as np
 from PIL import Image
 
 import koopman_tools
-from kippo.bench import write_section
+from dataclasses import dataclass
+
+import tyro
+
+from benchmarks.report import command, parse, write_section
 from kippo.config import TrainConfig
 from kippo.training import train
 
@@ -135,13 +138,21 @@ def _browser():
 ROWS = ("interpreter and CLI", "imports", "load", "rollout", "scene", "first frame", "browser")
 
 
+@dataclass
+class ViewerBenchConfig:
+    """Time `kippo view` from process start to the first frame rendered in a headless Chromium."""
+
+    checkpoint: tyro.conf.Positional[Optional[str]] = None
+    """the checkpoint to view (default: a short InvertedPendulum-v4 KIPPO run, trained first)"""
+    episodes: int = 3
+    repeats: int = 3
+    """fresh processes per condition (the table has the median)"""
+    out: str = "docs/benchmarks.md"
+    """where to write the report ('' to skip)"""
+
+
 def main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="python -m viz.bench", description=__doc__.split("\n\n")[0])
-    ap.add_argument("checkpoint", nargs="?")
-    ap.add_argument("--episodes", type=int, default=3)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--out", default="docs/benchmarks.md", help="file whose viz.bench section is rewritten ('' = none)")
-    args = ap.parse_args(argv)
+    args = parse(ViewerBenchConfig, argv, "viewer")
     base = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     pw, browser = _browser()
     try:
@@ -160,7 +171,7 @@ def main(argv: list[str]) -> int:
         m = koopman_tools.load(ckpt)
         first = "first frame in the browser" if browser is not None else "url"
         parts = ["## kippo view start-up", "",
-                 f"Written by `python -m viz.bench{' ' + ' '.join(argv) if argv else ''}` on "
+                 f"Written by `{command('viewer', args)}` on "
                  f"{time.strftime('%Y-%m-%d %H:%M')}: `kippo view CHECKPOINT --episodes {args.episodes}` as a fresh "
                  f"process, median of {args.repeats}, on {m.env_id} at step {m.ckpt['global_step']}; "
                  f"{os.cpu_count()} cores, Python {platform.python_version()}"
@@ -175,7 +186,7 @@ def main(argv: list[str]) -> int:
                      + " | ".join(f"**{r[first]:.1f}**" for _, r in columns) + " |")
         section = "\n".join(parts) + "\n"
         if args.out:
-            write_section(args.out, "viz.bench", section)
+            write_section(args.out, "benchmarks.viewer", section)
         print(section)
     finally:
         if browser is not None:
@@ -183,6 +194,3 @@ def main(argv: list[str]) -> int:
             pw.stop()
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))

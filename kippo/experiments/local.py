@@ -1,5 +1,5 @@
 """`--jobs N` on this machine: each job a spawned process (a clean interpreter: no forked torch or
-rich state) run by executors.supervisor, training its shares (executors.jobs) in order.
+rich state) run by kippo.run.supervisor, training its shares (experiments.jobs) in order.
 
 A job tells the parent where it is ("start" a share, "progress" per iteration, "done" with the
 share's BatchResult), which the Reporter shows as one bar per job. When a job fails (its training
@@ -14,8 +14,8 @@ from __future__ import annotations
 import multiprocessing as mp
 
 from kippo.config import TrainConfig
-from kippo.executors.jobs import JobPlan, Share
-from kippo.executors.supervisor import Channel, Supervisor
+from kippo.experiments.jobs import JobPlan, Share
+from kippo.run.supervisor import Channel, Supervisor
 from kippo.experiments.runner import BatchResult, rows_progress, run_batch
 from kippo.run.procs import cores
 

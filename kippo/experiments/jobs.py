@@ -7,7 +7,7 @@ runs, so the numbers do not depend on N (to float rounding) and a re-run with an
 the same runs. Splitting the seeds, rather than handing whole batches to jobs, keeps the jobs
 equally long when one method is slower than another (KIPPO's update costs several PPO updates).
 
-A backend (executors.local: processes here; executors.ray_cluster: Ray tasks) runs the shares
+A backend (experiments.local: processes here; experiments.ray_cluster: Ray tasks) runs the shares
 and hands each finished one to `JobPlan.done`, which puts a batch together once all its shares are
 in, and each failure to `JobPlan.fail`; `JobPlan.results` then raises JobsFailed listing every one.
 """
