@@ -28,9 +28,8 @@ import torch
 from kippo import checkpoint as ckpt_mod
 from benchmarks.report import command, machine, parse, write_section
 from kippo.errors import ConfigError
-from kippo.agent.evaluate import Policy
 from kippo.agent.onnx_export import export_onnx
-from kippo.agent.policy import load_policy
+from kippo.agent.policy import FrozenPolicy, load_policy
 
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
@@ -88,7 +87,7 @@ def measure(name: str, seconds: float, repeats: int) -> dict:
     obs = rollout_observations(name)
     obs32 = obs.astype(np.float32)
     numpy_policy = load_policy(name)
-    torch_policy = Policy(ckpt_mod.load(name))
+    torch_policy = FrozenPolicy(ckpt_mod.load(name), "torch")
     fns = {
         ("onnxruntime", 1): lambda: sess.run(["action"], {"obs": obs32[:1]}),
         ("numpy", 1): lambda: numpy_policy.predict(obs[0]),

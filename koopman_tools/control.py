@@ -241,10 +241,11 @@ class ControllerReport:
                 "lqr": None if self.lqr is None else self.lqr.to_dict()}
 
 
-def _run_episodes(model: LoadedModel, act, episodes: int, seed: int, target: np.ndarray, max_steps: Optional[int]):
+def _run_episodes(model: LoadedModel, act, episodes: int, seed: int, target: np.ndarray, max_steps: Optional[int],
+                  indexed: bool = False):
     """Returns, lengths and |x_raw - target| per step (initial state included) of `episodes`
     episodes run side by side (koopman_tools.trajectories.run_lockstep)."""
-    recs = run_lockstep(model, act, episodes, seed, max_steps)
+    recs = run_lockstep(model, act, episodes, seed, max_steps, indexed=indexed)
     rets = np.asarray([float(np.sum(r["rewards"])) for r in recs])
     lens = np.asarray([len(r["rewards"]) for r in recs])
     states = [np.concatenate([np.asarray(r["obs_raw"][:1]), np.asarray(r["next_obs_raw"])]) for r in recs]
@@ -282,5 +283,6 @@ def run_controller(model: LoadedModel, episodes: int = 10, seed: int = 0, Q=None
           and pt.meta.get("deterministic", False)):
         p_ret, p_len, p_nrm, p_x = policy_runs(pt, target)
     else:
-        p_ret, p_len, p_nrm, p_x = _run_episodes(model, model.act, episodes, seed, target, max_steps)
+        policy = model.policy(episodes)  # the deterministic policy, episode i in slice i (as collect runs it)
+        p_ret, p_len, p_nrm, p_x = _run_episodes(model, policy.act, episodes, seed, target, max_steps, indexed=True)
     return ControllerReport(c_ret, c_len, p_ret, p_len, c_nrm, p_nrm, ctrl.lqr, design, seed, c_x, p_x, target)

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from kippo import checkpoint as ckpt_mod
-from kippo.agent.evaluate import Policy
+from kippo.agent.policy import FrozenPolicy
 from kippo.errors import CheckpointError  # noqa: F401 - re-exported (koopman_tools.loading.CheckpointError)
 
 
@@ -116,24 +116,13 @@ class LoadedModel:
         """Normalised observations [..., d] -> raw units (float64; clipped values stay clipped)."""
         return ckpt_mod.denormalize_observation(self.ckpt, x_norm)
 
-    def policy(self, deterministic: bool = True, seed: int = 0):
-        """kippo.agent.evaluate.Policy: the saved policy as a callable on raw observations (unclipped
-        action; `policy.clip(a)` applies the action box)."""
-        return Policy(self.ckpt, self.device, stochastic=not deterministic, seed=seed)
-
-    def act(self, raw_obs: np.ndarray, generator: Optional[torch.Generator] = None) -> np.ndarray:
-        """The saved policy on a batch of raw observations [N, d] -> unclipped actions [N, A]:
-        kippo.agent.evaluate.Policy's computation (normalise with the frozen statistics, phi_x for
-        KIPPO, the actor's mean; plus exp(logstd) * N(0, 1) drawn from `generator` when one is
-        given), batched so a rollout of N episodes in lockstep costs one network call per step."""
-        x = torch.as_tensor(self.normalize(np.asarray(raw_obs)), device=self.device).unsqueeze(0)
-        with torch.no_grad():
-            y = self.koopman.encode(x) if self.koopman is not None else x
-            mean, logstd = self.actor_critic.dist_params(y)
-            a = mean
-            if generator is not None:
-                a = mean + logstd.exp() * torch.randn(mean.shape, generator=generator).to(self.device)
-        return a[0].cpu().numpy()
+    def policy(self, episodes: int = 1, seed: int = 0) -> FrozenPolicy:
+        """kippo.agent.policy.FrozenPolicy (torch): the saved policy on raw observations, as kippo
+        eval computes it, for `episodes` episodes side by side (row i of a call in trial slice i:
+        each episode's actions are those of the same episode alone); `act(raw [m, d], rows,
+        deterministic)` -> unclipped actions, `clip(a)` the action box; sampled actions draw from
+        a generator seeded with `seed`."""
+        return FrozenPolicy(self.ckpt, "torch", self.device, episodes=episodes, seed=seed)
 
     def clip_action(self, u: np.ndarray) -> np.ndarray:
         return np.clip(np.asarray(u, dtype=np.float32), self.action_low, self.action_high)

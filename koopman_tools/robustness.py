@@ -25,7 +25,7 @@ two calls give identical numbers and an episode's draws do not depend on when th
 The draws z are the same for every sigma and for every agent on the same env (common random
 numbers: a pair's comparison is not blurred by different noise). One network call per step
 serves all running episodes and computes what kippo.agent.evaluate.Policy computes for each, bit for bit
-(EpisodePolicy), so the sigma = 0 row is `kippo eval`'s returns. Each episode has a fresh env
+(kippo.agent.policy.FrozenPolicy's torch backend), so the sigma = 0 row is `kippo eval`'s returns. Each episode has a fresh env
 (kippo eval resets one env again and again, which for an env that does not reset cleanly, e.g.
 BipedalWalker-v3, makes an episode depend on those before it: there sigma = 0 equals
 `kippo eval` of each episode alone).
@@ -54,9 +54,7 @@ import time
 from typing import Optional, Sequence, Union
 
 import numpy as np
-import torch
 
-from kippo import checkpoint as ckpt_mod
 from kippo.algo.metrics import cte, step_errors
 from kippo.config import check_seed
 from kippo.envs import OBS_CLIP
@@ -121,32 +119,13 @@ def perturb_observation(x_norm: np.ndarray, sigma: float, z: np.ndarray) -> np.n
     return np.clip(np.asarray(x_norm, dtype=np.float64) + sigma * z, -OBS_CLIP, OBS_CLIP).astype(np.float32)
 
 
-class EpisodePolicy:
-    """The deterministic policy for n episodes stepped side by side: the networks built with S = n
-    copies of the checkpoint's trial (kippo.checkpoint.build_models(trials=n)), episode i its
-    slice i, so one call per step computes what n calls of kippo.agent.evaluate.Policy compute, bit for
-    bit (a batch along N instead rounds differently, and the dynamics amplify a 1e-7 change of an
-    action into tens to hundreds of return). x_norm [n, d] normalised observations -> actions [n, A]."""
-
-    def __init__(self, model: LoadedModel, n: int):
-        self.n = n
-        self.ac, self.km = ckpt_mod.build_models(model.ckpt, model.device, trials=n)
-        self.device = model.device
-
-    @torch.no_grad()
-    def __call__(self, x_norm: np.ndarray) -> np.ndarray:
-        x = torch.from_numpy(np.ascontiguousarray(x_norm, dtype=np.float32)).to(self.device).view(self.n, 1, -1)
-        y = self.km.encode(x) if self.km is not None else x
-        return self.ac.dist_params(y)[0].view(self.n, -1).cpu().numpy()
-
-
 def noisy_actor(model: LoadedModel, kind: str, sigma: float, episodes: int, seed: int):
     """act(raw_obs [m, d], episode indices [m]) -> unclipped actions [m, A] for run_lockstep
-    (indexed=True): the deterministic policy (EpisodePolicy, the running episodes' slices) with
+    (indexed=True): the deterministic policy (model.policy(episodes): the running episodes' slices) with
     the noise of `kind` drawn from each episode's own generator."""
     if kind not in KINDS:
         raise ValueError(f"kind={kind!r}: choose from {', '.join(KINDS)}")
-    policy = EpisodePolicy(model, episodes)
+    policy = model.policy(episodes)  # episode i in trial slice i: sigma = 0 is kippo eval, bit for bit
     rngs = [noise_rng(seed, kind, i) for i in range(episodes)]
     scale = sigma * action_half_width(model)
     draw = lambda active, dim: np.stack([rngs[i].standard_normal(dim) for i in active])  # noqa: E731
@@ -155,9 +134,7 @@ def noisy_actor(model: LoadedModel, kind: str, sigma: float, episodes: int, seed
         x = model.normalize(raw_obs)  # elementwise: row i is what Policy normalises
         if kind == "obs" and sigma > 0:
             x = perturb_observation(x, sigma, draw(active, x.shape[1]))
-        full = np.zeros((episodes, x.shape[1]), dtype=np.float32)  # ended episodes' slices idle
-        full[active] = x
-        a = policy(full)[active].astype(np.float64)
+        a = policy.mean_action(x, active).astype(np.float64)  # ended episodes' slices idle
         if kind == "action" and sigma > 0:
             a = a + scale * draw(active, a.shape[1])
         return a

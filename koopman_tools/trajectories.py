@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import numpy as np
-import torch
 from rich.progress import Progress
 
 from koopman_tools.loading import LoadedModel
@@ -152,9 +151,9 @@ def collect(model: LoadedModel, episodes: int = 10, seed: int = 0, deterministic
     truncated)."""
     if episodes < 1:
         raise ValueError(f"episodes={episodes}: collect at least one episode")
-    gen = None if deterministic else torch.Generator().manual_seed(seed)
-    recs = run_lockstep(model, lambda o: model.act(o, gen), episodes, seed, max_steps, record_state=True,
-                        progress=progress)
+    policy = model.policy(episodes, seed)  # episode i in trial slice i: its actions are kippo eval's
+    recs = run_lockstep(model, lambda o, rows: policy.act(o, rows, deterministic), episodes, seed, max_steps,
+                        record_state=True, progress=progress, indexed=True)
     return to_trajectories(model, recs, seed, deterministic)
 
 

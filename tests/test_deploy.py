@@ -18,7 +18,7 @@ from kippo import checkpoint as ckpt_mod
 from benchmarks import policy as bench_policy
 from kippo.cli import main as cli_main
 from kippo.errors import CheckpointError, ConfigError
-from kippo.agent.evaluate import Policy, evaluate
+from kippo.agent.evaluate import evaluate
 from kippo.agent.onnx_export import METADATA_KEYS, export_onnx
 from kippo.agent.policy import FrozenPolicy
 
@@ -42,7 +42,7 @@ def test_onnx_actions_equal_kippos_policy_on_a_real_rollout(name, tmp_path):
     obs = _rollout_observations(name)  # [1000, d], float64 for MuJoCo
     onnx_actions = _session(path).run(["action"], {"obs": obs.astype(np.float32)})[0]
     # kippo eval's policy (torch), one observation at a time, clipped as the env's ClipAction clips
-    torch_policy = Policy(ckpt_mod.load(name))
+    torch_policy = FrozenPolicy(ckpt_mod.load(name), "torch")
     eval_actions = np.stack([torch_policy.clip(torch_policy(o)) for o in obs])
     numpy_actions = kippo.load_policy(name).predict(obs)[0]  # the batch at once
     assert onnx_actions.shape == eval_actions.shape == (1000, ckpt_mod.load(name)["env"]["act_dim"])
@@ -151,7 +151,7 @@ def test_load_policy_predicts_one_observation_or_a_batch_with_frozen_statistics(
     np.testing.assert_array_equal(policy.obs_mean, mean_before)  # predicting never updates the statistics
     np.testing.assert_array_equal(policy.predict(obs)[0], batch)  # deterministic
     # equal to kippo eval's policy (torch), clipped to the box
-    torch_policy = Policy(ckpt_mod.load("zoo:Hopper-v4"))
+    torch_policy = FrozenPolicy(ckpt_mod.load("zoo:Hopper-v4"), "torch")
     np.testing.assert_allclose(batch, np.stack([torch_policy.clip(torch_policy(o)) for o in obs]), atol=1e-5)
     assert (np.abs(batch) <= 1.0).all()
 

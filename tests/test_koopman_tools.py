@@ -704,3 +704,19 @@ def test_inspect_groups_spectra_by_the_protocol(affine_ckpts, tmp_path):
     assert s["baseline_spectra"]["dmdc"]["spectral_radius"] == pytest.approx(float(np.abs(d.eigenvalues).max()))
     assert "learned" not in s["headline"]["best_baseline"]  # ranked among the baselines only
     assert m.has_latent_model and "learned (latent space)" in s["prediction"]["table"]
+
+
+def test_the_audits_rollouts_are_kippo_evals_episodes():
+    """One policy from a checkpoint to an action (kippo.agent.policy.FrozenPolicy): the audit's
+    side-by-side episodes (koopman_tools.collect, episode i in trial slice i) take the actions
+    kippo eval takes one episode at a time, so their returns are eval's (summed in another order:
+    1e-12), and the numpy backend (load_policy) agrees with the torch one to float32 rounding."""
+    from kippo.agent.evaluate import EVAL_SEED, evaluate
+    from kippo.agent.policy import load_policy
+    m = kt.load("zoo:Hopper-v4/ppo")
+    traj = kt.collect(m, episodes=3, seed=EVAL_SEED, progress=False)
+    np.testing.assert_allclose(traj.episode_returns, evaluate("zoo:Hopper-v4/ppo", 3, EVAL_SEED), rtol=1e-12)
+    obs = traj.obs_raw[:200]
+    torch_actions = m.policy(episodes=len(obs)).act(obs)
+    np.testing.assert_allclose(load_policy("zoo:Hopper-v4/ppo").act(obs), torch_actions, atol=1e-5)
+    np.testing.assert_array_equal(m.policy().act(obs[:1]), torch_actions[:1])  # a row's slice is a lone row

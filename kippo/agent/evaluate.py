@@ -8,10 +8,10 @@ from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
-import torch
 import tyro
 
 from kippo import checkpoint as ckpt_mod
+from kippo.agent.policy import FrozenPolicy
 from kippo.config import check_device, check_seed
 from kippo.errors import ConfigError
 
@@ -38,34 +38,6 @@ class EvalConfig:
     its code; refused unless named here)"""
 
 
-class Policy:
-    """The saved policy as a callable on raw observations: normalise with the frozen statistics,
-    encode (KIPPO), act."""
-
-    def __init__(self, ckpt: dict, device: str = "cpu", stochastic: bool = False, seed: int = 0):
-        self.ckpt = ckpt
-        self.ac, self.km = ckpt_mod.build_models(ckpt, device)
-        self.device = device
-        self.stochastic = stochastic
-        self.gen = torch.Generator().manual_seed(seed)
-        self.low = np.asarray(ckpt["env"]["action_low"], dtype=np.float32)
-        self.high = np.asarray(ckpt["env"]["action_high"], dtype=np.float32)
-
-    @torch.no_grad()
-    def __call__(self, raw_obs: np.ndarray) -> np.ndarray:
-        """Unclipped action for one raw observation [d] (the env's ClipAction semantics: clip later)."""
-        x = torch.from_numpy(ckpt_mod.normalize_observation(self.ckpt, raw_obs)).to(self.device).view(1, 1, -1)
-        y = self.km.encode(x) if self.km is not None else x
-        mean, logstd = self.ac.dist_params(y)
-        a = mean
-        if self.stochastic:
-            a = mean + logstd.exp() * torch.randn(mean.shape, generator=self.gen).to(self.device)
-        return a.view(-1).cpu().numpy()
-
-    def clip(self, a: np.ndarray) -> np.ndarray:
-        return np.clip(a, self.low, self.high)
-
-
 def evaluate(checkpoint: str, episodes: int = 10, seed: int = EVAL_SEED, stochastic: bool = False,
              device: str = "cpu", ckpt: Optional[dict] = None, allow_env_module=()) -> np.ndarray:
     """Raw episodic returns of `episodes` episodes (episode i: a fresh env reset with seed + i)."""
@@ -74,7 +46,7 @@ def evaluate(checkpoint: str, episodes: int = 10, seed: int = EVAL_SEED, stochas
     check_seed(seed)
     check_device(device)
     ckpt = ckpt if ckpt is not None else ckpt_mod.load(checkpoint, allow_env_module=allow_env_module)
-    policy = Policy(ckpt, device, stochastic, seed)
+    policy = FrozenPolicy(ckpt, "torch", device, seed=seed)
     returns = []
     for i in range(episodes):
         # a fresh env per episode: a reused Box2D world keeps state that reset(seed) does not clear
@@ -84,7 +56,7 @@ def evaluate(checkpoint: str, episodes: int = 10, seed: int = EVAL_SEED, stochas
         obs, _ = env.reset(seed=seed + i)
         total, done = 0.0, False
         while not done:
-            obs, r, term, trunc, _ = env.step(policy.clip(policy(obs)))
+            obs, r, term, trunc, _ = env.step(policy.clip(policy(obs, deterministic=not stochastic)))
             total += float(r)
             done = term or trunc
         env.close()
