@@ -24,7 +24,7 @@ Reproducible: episode i draws its noise from its own generator, seeded with (see
 two calls give identical numbers and an episode's draws do not depend on when the others end.
 The draws z are the same for every sigma and for every agent on the same env (common random
 numbers: a pair's comparison is not blurred by different noise). One network call per step
-serves all running episodes and computes what kippo.agent.evaluate.Policy computes for each, bit for bit
+serves all running episodes and computes what kippo eval computes for each, bit for bit
 (kippo.agent.policy.FrozenPolicy's torch backend), so the sigma = 0 row is `kippo eval`'s returns. Each episode has a fresh env
 (kippo eval resets one env again and again, which for an env that does not reset cleanly, e.g.
 BipedalWalker-v3, makes an episode depend on those before it: there sigma = 0 equals

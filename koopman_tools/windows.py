@@ -45,9 +45,8 @@ def make_windows(traj: Trajectories, h_max: int) -> Windows:
     if h_max < 1:
         raise ValueError(f"h_max={h_max}: the horizon must be >= 1")
     t = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64)).unsqueeze(0)  # noqa: E731
-    states, acts, mask = build_windows(t(traj.obs), t(traj.next_obs), t(traj.actions),
-                                       t(traj.done.astype(np.float64)), h_max)
-    return Windows(states[0].numpy(), acts[0].numpy(), mask[0].numpy(), traj.episode.copy(), traj.step.copy())
+    w = build_windows(t(traj.obs), t(traj.next_obs), t(traj.actions), t(traj.done.astype(np.float64)), h_max)
+    return Windows(w.states[0].numpy(), w.acts[0].numpy(), w.mask[0].numpy(), traj.episode.copy(), traj.step.copy())
 
 
 def split_episodes(n_episodes: int, train_frac: float = 0.7) -> tuple[list[int], list[int]]:

@@ -58,7 +58,8 @@ def test_build_windows_known_done_pattern():
     next_obs = 100 + torch.arange(T, dtype=torch.float32).view(1, T, 1)  # "real next obs" of step t
     actions = 10 + torch.arange(T, dtype=torch.float32).view(1, T, 1)
     ended = torch.tensor([[0, 1, 0, 0, 0, 0]], dtype=torch.float32)  # transition 1 ends an episode
-    states, acts, mask = build_windows(obs, next_obs, actions, ended, H)
+    w = build_windows(obs, next_obs, actions, ended, H)
+    states, acts, mask = w.states, w.acts, w.mask
     assert states.shape == (1, T, H + 1, 1) and acts.shape == (1, T, H, 1) and mask.shape == (1, T, H)
     expected = [[1, 1, 0], [1, 0, 0], [1, 1, 1], [1, 1, 1], [1, 1, 0], [1, 0, 0]]
     assert mask[0].tolist() == expected
@@ -137,7 +138,7 @@ def _real_minibatch(tmp_path, env_id: str = "Hopper-v4", seeds=(1, 2), **kw):
     from kippo.algo.inference import NumpyPolicy
     from kippo.algo.rollout import RolloutStorage, compute_gae
     from kippo.algo.state import build_state
-    from kippo.training.loop import collect_rollout, gather, update_batch
+    from kippo.training.loop import collect_rollout, update_batch
     cfg = TrainConfig(**{**dict(env_id=env_id, algo="kippo", seeds=list(seeds), num_steps=64, num_minibatches=4,
                                 update_epochs=1, hidden_size=32, progress=False, track_tensorboard=False), **kw}).resolve()
     probe = check_env_id(env_id)
@@ -151,7 +152,7 @@ def _real_minibatch(tmp_path, env_id: str = "Hopper-v4", seeds=(1, 2), **kw):
                             state.next_done, cfg.gamma, cfg.gae_lambda)
     batch = update_batch(state, storage, adv, rets)
     perm = torch.stack([torch.randperm(cfg.num_steps, generator=torch.Generator().manual_seed(0))] * state.S)
-    return state, gather(batch, perm[:, :cfg.minibatch_size], 0, 0)
+    return state, batch.rows(perm[:, :cfg.minibatch_size], 0, 0)
 
 
 @pytest.mark.parametrize("grad", ["manual", "autograd"])

@@ -32,8 +32,8 @@ def test_terminal_target_masked_drops_the_transition_into_the_terminal_state():
     obs = torch.arange(4.0).reshape(1, 4, 1)
     ended = torch.tensor([[0.0, 1.0, 0.0, 0.0]])
     acts = torch.zeros(1, 4, 1)
-    _, _, kept = build_windows(obs, obs + 1, acts, ended, 2)
-    _, _, masked = build_windows(obs, obs + 1, acts, ended, 2, keep_terminal=False)
+    kept = build_windows(obs, obs + 1, acts, ended, 2).mask
+    masked = build_windows(obs, obs + 1, acts, ended, 2, keep_terminal=False).mask
     assert kept[0].tolist() == [[1, 1], [1, 0], [1, 1], [1, 0]]
     assert masked[0].tolist() == [[1, 0], [0, 0], [1, 1], [1, 0]]
 
@@ -51,7 +51,7 @@ def storage_with_actions_outside_the_box() -> RolloutStorage:
 def test_km_actions_picks_the_actions_the_representation_learns_from(which):
     st = storage_with_actions_outside_the_box()
     cfg = TrainConfig(km_actions=which, horizon=2, env_id="kippo/LinearSystem-v0").resolve()
-    _, acts, _ = representation_windows(cfg, st, "cpu")  # [S, T, H, A]
+    acts = representation_windows(cfg, st, "cpu").acts  # [S, T, H, A]
     want = st.applied if which == "applied" else st.actions
     assert acts[0, :, 0, 0].tolist() == pytest.approx(want[0, :, 0].tolist())  # u_t of each window
     assert acts[0, :3, 1, 0].tolist() == pytest.approx(want[0, 1:, 0].tolist())  # u_{t+1}

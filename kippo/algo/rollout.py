@@ -7,6 +7,9 @@ is the done flag of transition t itself, used for the windows.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Optional
+
 import numpy as np
 import torch
 
@@ -45,8 +48,25 @@ def compute_gae(rewards: np.ndarray, values: np.ndarray, dones: np.ndarray, next
     return adv, adv + values
 
 
+@dataclass
+class HorizonWindows:
+    """The representation's H-step windows, one per step t (build_windows): what its losses read."""
+    states: torch.Tensor  # [S, N, H+1, d] x_t, x_{t+1}, ..., x_{t+H}
+    acts: torch.Tensor  # [S, N, H, A] u_t .. u_{t+H-1}
+    mask: torch.Tensor  # [S, N, H] 1 where x_{t+h} is a target (in x_t's episode, inside the rollout)
+
+    def rows(self, mb: torch.Tensor, ar: Optional[torch.Tensor] = None) -> "HorizonWindows":
+        """Rows mb [S, M] of each trial (trial s's rows mb[s]): [S, M, ...]."""
+        ar = torch.arange(mb.shape[0], device=mb.device)[:, None] if ar is None else ar  # [S, 1]
+        return HorizonWindows(self.states[ar, mb], self.acts[ar, mb], self.mask[ar, mb])
+
+    def copy_(self, other: "HorizonWindows") -> None:
+        for name in ("states", "acts", "mask"):
+            getattr(self, name).copy_(getattr(other, name))
+
+
 def build_windows(obs: torch.Tensor, next_obs: torch.Tensor, actions: torch.Tensor, ended: torch.Tensor,
-                  horizon: int, keep_terminal: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                  horizon: int, keep_terminal: bool = True) -> HorizonWindows:
     """Forward windows of H+1 consecutive states and H actions starting at each step t.
 
     obs, next_obs [S, T, d]; actions [S, T, A]; ended [S, T] (1 where transition t ended an episode).
@@ -73,4 +93,4 @@ def build_windows(obs: torch.Tensor, next_obs: torch.Tensor, actions: torch.Tens
     else:  # alive[h-1] = prod_{j <= h-1} (1 - ended[t+j])
         alive = torch.cumprod(cont, -1)
     mask = exists * alive
-    return states, acts, mask
+    return HorizonWindows(states, acts, mask)

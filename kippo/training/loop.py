@@ -3,7 +3,8 @@
 
 `train_group` is the loop: collect a rollout, compute advantages, update, write the metrics rows,
 checkpoint. Each step is a plain function of one TrainState (kippo.algo.state), defined below it
-in the order the loop calls them. `kippo.training.train` prepares and locks the run directories
+in the order the loop calls them; what the training writes, and when (logs, snapshots, the save
+on Ctrl-C), is kippo.training.recorder.RunRecorder's. `kippo.training.train` prepares and locks the run directories
 (kippo.training.resume checks them), then runs this loop here or on worker processes.
 
 Every trial is independent (its own env, weights, Adam state, RNG streams, statistics) and every
@@ -14,9 +15,9 @@ numbers bit for bit alone, batched with others, or in another worker process
 
 from __future__ import annotations
 
-import os
 import time
 import warnings
+from contextlib import closing, nullcontext
 from dataclasses import dataclass
 from typing import Callable, Optional
 
@@ -26,21 +27,16 @@ import torch
 from kippo import checkpoint as ckpt_mod
 from kippo.algo.inference import NumpyPolicy, draw_action_noise
 from kippo.algo.metrics import cte, explained_variance, step_errors
-from kippo.algo.rollout import RolloutStorage, compute_gae
+from kippo.algo.rollout import HorizonWindows, RolloutStorage, compute_gae
 from kippo.algo.state import TrainState, build_state
 from kippo.algo.terms import TERMS
 from kippo.config import TrainConfig
 from kippo.envs import check_env_id, control_dt
 from kippo.errors import CheckpointError, DivergenceError, first_line
-from kippo.run import tracking
-from kippo.run.atomic import write_json
-from kippo.run.latent_history import HistoryWriter
-from kippo.run.logs import RunWriter
-from kippo.run.procs import memory_mb
-from kippo.run.progress import Progress
 from kippo.run.results import TrialResult
-from kippo.training.minibatch import (Minibatch, UpdateBatch, clip_and_step, control_input, gather,  # noqa: F401
-                                      gather_windows, ppo_grad, representation_grad, representation_windows, shuffle, update_batch)
+from kippo.training.minibatch import (Batch, clip_and_step, control_input, ppo_grad,  # noqa: F401
+                                      representation_grad, representation_windows, shuffle, update_batch)
+from kippo.training.recorder import RunRecorder
 from kippo.training.spare_core import SpareCore
 
 Callback = Callable[[int, list[dict]], None]
@@ -53,35 +49,12 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
                 callback: Optional[Callback] = None) -> list[TrialResult]:
     """Train cfg.trial_seeds batched in this process (cfg resolved; ckpts: resume from these)."""
     torch.set_num_threads(cfg.torch_threads)
-    probe = check_env_id(cfg.env_id)
-    state = build_state(cfg, run_dirs, control_dt(probe))
-    probe.close()
-    if ckpts:
-        try:
-            ckpt_mod.restore(state, ckpts)
-        except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as e:
-            state.envs.close()
-            raise CheckpointError(
-                f"{run_dirs[0]!r}: its checkpoint does not fit a {cfg.env_id} training ({type(e).__name__}: "
-                f"{first_line(e, 150)}); it was edited or made with another env version: retrain") from None
-    # forked before the writers start their threads; it shares the representation's weights
-    spare = SpareCore(state) if cfg.spare_core == "on" and state.km is not None else None
-    configs = [ckpt_mod.snapshot_config(state, s) for s in range(state.S)]
-    for d, c in zip(run_dirs, configs):
-        os.makedirs(os.path.join(d, "checkpoints"), exist_ok=True)
-        write_json(os.path.join(d, "config.json"), c)
-    writers = [RunWriter(d, cfg.track_tensorboard, resume_iteration=state.iteration,
-                         wandb=tracking.start(cfg, d, c, resumed=state.iteration > 0) if cfg.track else None)
-               for d, c in zip(run_dirs, configs)]
-    latent = [HistoryWriter(d, resume_iteration=state.iteration) for d in run_dirs]  # latent_history.npz
+    state = start_state(cfg, run_dirs, ckpts)
+    # forked before the recorder's writers start their threads; it shares the representation's weights
+    spare = SpareCore(state) if cfg.spare_core == "on" and cfg.learns_representation else None
     storage = RolloutStorage(state.S, cfg.num_steps, state.envs.obs_dim, state.envs.act_dim)
     policy = NumpyPolicy(state.ac, state.km)
-    history: list[list[dict]] = [[] for _ in run_dirs]
-    snapshots = [ckpt_mod.snapshot(state, s) for s in range(state.S)] if state.iteration > 0 else None
-    snap_cte = list(state.last_cte)  # the CTE of the iteration the snapshots hold (the summary's)
-    progress = Progress(cfg, state.S, state.iteration) if cfg.progress else None
-    interrupted, completed, ended = False, 0, False
-    try:
+    with closing(state.envs), spare or nullcontext(), RunRecorder(state) as recorder:
         while state.iteration < cfg.num_iterations:
             t0 = time.time()
             lr = anneal_lr(state)
@@ -96,44 +69,27 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
             timing = {"sps": cfg.num_steps * state.S / (time.time() - t0), "rollout_s": t_rollout,
                       "update_s": time.time() - t0 - t_rollout, "learning_rate": lr}
             rows = metric_rows(state, storage, returns, episodes, stats, timing)
-            Ks = state.km.K.detach().cpu().numpy() if state.km is not None else [None] * state.S
-            for s, row in enumerate(rows):
-                row.update(latent[s].record(row, Ks[s]))  # + spectral_radius, unstable_eigenvalues (TensorBoard)
-                history[s].append(row)
-                writers[s].write(row, episodes[s])
-            snapshots = [ckpt_mod.snapshot(state, s) for s in range(state.S)]
-            snap_cte = list(state.last_cte)
-            if state.iteration % cfg.checkpoint_every == 0 or state.iteration == cfg.num_iterations:
-                save_checkpoints(state, snapshots, latent)
-            completed += 1
-            if progress is not None:
-                progress.update(state.global_step, rows)
+            recorder.record(rows, episodes)  # logs, snapshot, checkpoint when due, progress
             if callback is not None:
                 callback(state.iteration, rows)
-        ended = True
-    except KeyboardInterrupt:
-        interrupted = ended = True
-        if snapshots is not None:
-            save_checkpoints(state, snapshots, latent)  # the last completed iteration: resumes exactly
-    except DivergenceError as e:
-        if snapshots is not None:
-            save_checkpoints(state, snapshots, latent)
-        kept = ("the checkpoint of the last completed iteration is kept" if snapshots is not None
-                else "no iteration had completed, so there is no checkpoint")
-        raise DivergenceError(f"{e}; {kept}. Lower --learning-rate or the loss weights and retry.") from None
-    finally:
-        if spare is not None:
-            spare.close()
-        if progress is not None:
-            progress.close()
-        if not ended:  # an error: the logs end without a summary (a W&B run as failed)
-            for w in writers:
-                w.close()
-        state.envs.close()
-    out = results(state, snapshots, history, completed, interrupted, snap_cte)
-    for w, r in zip(writers, out):
-        w.close(r)  # W&B: the run's final summary
-    return out
+    return recorder.results()
+
+
+def start_state(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict]]) -> TrainState:
+    """A fresh TrainState, or one restored from the trials' checkpoints (a clear error if they do
+    not fit this training)."""
+    probe = check_env_id(cfg.env_id)
+    state = build_state(cfg, run_dirs, control_dt(probe))
+    probe.close()
+    if ckpts:
+        try:
+            ckpt_mod.restore(state, ckpts)
+        except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as e:
+            state.envs.close()
+            raise CheckpointError(
+                f"{run_dirs[0]!r}: its checkpoint does not fit a {cfg.env_id} training ({type(e).__name__}: "
+                f"{first_line(e, 150)}); it was edited or made with another env version: retrain") from None
+    return state
 
 
 def anneal_lr(state: TrainState) -> float:
@@ -205,7 +161,7 @@ def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, r
     for epoch in range(cfg.update_epochs):
         perm = perms[epoch] if perms is not None else shuffle(state)  # [S, T]
         for start in range(0, T, M):
-            mb = gather(batch, perm[:, start:start + M], epoch, start, windows=spare is None and learns)
+            mb = batch.rows(perm[:, start:start + M], epoch, start, windows=spare is None and learns)
             encoder_acts = None
             if km is None:
                 x = mb.obs
@@ -233,14 +189,15 @@ def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, r
             ("entropy", pt.entropy), ("old_approx_kl", pt.old_approx_kl), ("approx_kl", pt.approx_kl))}
     if km is not None:
         with torch.inference_mode():
-            state.last_cte = rollout_cte(km, *batch.windows)
+            state.last_cte = rollout_cte(km, batch.windows)
     return UpdateStats(last, means)
 
 
-def rollout_cte(km, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor) -> list[float]:
+def rollout_cte(km, w: HorizonWindows) -> list[float]:
     """CTE (Eq. 4.2) on the normalised observations over this rollout's windows, per trial."""
+    states, mask = w.states, w.mask
     S, T, H1, d = states.shape
-    y_hat = km.predict_latent(km.encode(states[:, :, 0]), acts)
+    y_hat = km.predict_latent(km.encode(states[:, :, 0]), w.acts)
     x_hat = km.decode(y_hat.reshape(S, T * (H1 - 1), -1)).reshape(S, T, H1 - 1, d)  # [S, T, H, d]
     out = []
     for s in range(S):
@@ -274,29 +231,6 @@ def metric_rows(state: TrainState, storage: RolloutStorage, returns: np.ndarray,
             "cte": state.last_cte[s] if koop else nan,
         })
     return rows
-
-
-def save_checkpoints(state: TrainState, snapshots: list[dict], latent: list[HistoryWriter]) -> None:
-    """Each trial's latent history up to the snapshot's iteration, then its checkpoint: a reader
-    that sees a new checkpoint finds the history already reaching it."""
-    for s, d in enumerate(state.run_dirs):
-        latent[s].save(snapshots[s]["iteration"])
-        ckpt_mod.save(snapshots[s], ckpt_mod.checkpoint_path(d))
-
-
-def results(state: TrainState, snapshots: Optional[list[dict]], history: list[list[dict]], completed: int,
-            interrupted: bool, ctes: Optional[list] = None) -> list[TrialResult]:
-    """One TrialResult per trial, every number from the last completed iteration (what the
-    checkpoint holds), never from an iteration a Ctrl-C cut short."""
-    wall = time.time() - state.t_start
-    sps = completed * state.cfg.num_steps * state.S / wall if wall > 0 else float("nan")
-    mem = memory_mb()
-    return [TrialResult(memory_mb=mem, seed=state.seeds[s], run_dir=d, checkpoint=ckpt_mod.checkpoint_path(d),
-                        global_step=snapshots[s]["global_step"] if snapshots else 0,
-                        final_ewma=snapshots[s]["train_state"]["ewma"] if snapshots else None,
-                        cte=(ctes if ctes is not None else state.last_cte)[s], episodes=snapshots[s]["train_state"]["episodes"] if snapshots else 0,
-                        wall_s=wall, sps=sps, interrupted=interrupted, history=history[s])
-            for s, d in enumerate(state.run_dirs)]
 
 
 def _diverged(state: TrainState, bad: list[tuple[str, int]]) -> None:

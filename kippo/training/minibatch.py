@@ -1,5 +1,5 @@
 """One iteration's update data and one minibatch's steps, as plain functions of the TrainState:
-the iteration's tensors (`update_batch`), its shuffles, a minibatch gathered from them, the
+the iteration's tensors (`update_batch`, a Batch), its shuffles, a minibatch of it (Batch.rows), the
 representation's gradient and step, PPO's gradient and step. kippo.training.loop.update runs
 them in order; kippo.training.spare_core runs the representation's half on the spare core."""
 
@@ -15,39 +15,37 @@ from kippo.algo import kernels
 from kippo.algo.losses import (PPOTerms, encoder_backward, encoder_forward, koopman_losses, koopman_losses_backward,
                                ppo_loss, ppo_loss_backward)
 from kippo.algo.optim import clip_grad_norm_joint_
-from kippo.algo.rollout import RolloutStorage, build_windows
+from kippo.algo.rollout import HorizonWindows, RolloutStorage, build_windows
 from kippo.algo.state import TrainState
 from kippo.algo.terms import TERMS
 from kippo.config import TrainConfig
 
 
 @dataclass
-class UpdateBatch:
-    """An iteration's rollout as the update reads it, [S, T, ...] tensors (trial first)."""
+class Batch:
+    """An iteration's rollout as the update reads it, trial first ([S, T, ...]), and a minibatch
+    of it (`rows`: the same type, [S, M, ...])."""
     obs: torch.Tensor  # [S, T, obs]
     actions: torch.Tensor  # [S, T, A] the policy's samples (the PPO ratio's)
     logprobs: torch.Tensor  # [S, T]
     advantages: torch.Tensor  # [S, T]
     returns: torch.Tensor  # [S, T]
     values: torch.Tensor  # [S, T]
-    rpo_noise: Optional[torch.Tensor]  # [S, epochs, T, A] (RPO)
-    windows: Optional[tuple]  # the representation's: states [S, T, H+1, d], acts [S, T, H, A], mask [S, T, H]
+    rpo_noise: Optional[torch.Tensor]  # RPO: the iteration's [S, epochs, T, A]; a minibatch's [S, M, A]
+    windows: Optional[HorizonWindows]  # the representation's (KIPPO); a minibatch's: its rows, or None
+
+    def rows(self, mb: torch.Tensor, epoch: int, start: int, windows: bool = True) -> "Batch":
+        """Rows mb [S, M] of each trial (trial s's rows mb[s]); the RPO noise of this epoch's slice.
+        windows=False leaves the representation's windows out (the spare core gathers them)."""
+        S, M = mb.shape
+        ar = torch.arange(S, device=mb.device)[:, None]  # [S, 1]: x[ar, mb] -> [S, M, ...]
+        rpo = self.rpo_noise[:, epoch, start:start + M] if self.rpo_noise is not None else None
+        return Batch(self.obs[ar, mb], self.actions[ar, mb], self.logprobs[ar, mb], self.advantages[ar, mb],
+                     self.returns[ar, mb], self.values[ar, mb], rpo,
+                     self.windows.rows(mb, ar) if windows and self.windows is not None else None)
 
 
-@dataclass
-class Minibatch:
-    """One minibatch of every trial, gathered from an UpdateBatch: the same fields, [S, M, ...]."""
-    obs: torch.Tensor
-    actions: torch.Tensor
-    logprobs: torch.Tensor
-    advantages: torch.Tensor
-    returns: torch.Tensor
-    values: torch.Tensor
-    rpo_noise: Optional[torch.Tensor]
-    windows: Optional[tuple]
-
-
-def update_batch(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, returns: np.ndarray) -> UpdateBatch:
+def update_batch(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, returns: np.ndarray) -> Batch:
     cfg, dev, T = state.cfg, state.device, state.cfg.num_steps
     t = lambda a: torch.from_numpy(a).to(dev)
     rpo = None
@@ -55,14 +53,14 @@ def update_batch(state: TrainState, storage: RolloutStorage, advantages: np.ndar
         rpo = torch.stack([torch.empty(cfg.update_epochs, T, state.envs.act_dim).uniform_(
             -cfg.rpo_alpha, cfg.rpo_alpha, generator=g) for g in state.gens]).to(dev)
     windows = representation_windows(cfg, storage, dev) if state.km is not None else None
-    return UpdateBatch(t(storage.obs), t(storage.actions), t(storage.logprobs), t(advantages), t(returns),
-                       t(storage.values), rpo, windows)
+    return Batch(t(storage.obs), t(storage.actions), t(storage.logprobs), t(advantages), t(returns),
+                 t(storage.values), rpo, windows)
 
 
-def representation_windows(cfg: TrainConfig, storage: RolloutStorage, device) -> tuple:
-    """The representation's H-step windows (states, acts, mask) of this rollout. Its actions are by
-    default those the env executed (clipped to the box), --km-actions sampled the policy's; its
-    mask keeps the transition into a terminal state unless --terminal-target masked."""
+def representation_windows(cfg: TrainConfig, storage: RolloutStorage, device) -> HorizonWindows:
+    """The representation's H-step windows of this rollout. Its actions are by default those the
+    env executed (clipped to the box), --km-actions sampled the policy's; its mask keeps the
+    transition into a terminal state unless --terminal-target masked."""
     t = lambda a: torch.from_numpy(a).to(device)
     acts = storage.applied if cfg.km_actions == "applied" else storage.actions
     return build_windows(t(storage.obs), t(storage.next_obs), t(acts), t(storage.ended), cfg.horizon,
@@ -74,24 +72,7 @@ def shuffle(state: TrainState) -> torch.Tensor:
     return torch.from_numpy(np.stack([r.permutation(state.cfg.num_steps) for r in state.np_rngs])).to(state.device)
 
 
-def gather(batch: UpdateBatch, mb: torch.Tensor, epoch: int, start: int, windows: bool = True) -> Minibatch:
-    """Rows mb [S, M] of each trial (trial s's rows mb[s]); the RPO noise of this epoch's slice.
-    windows=False leaves the representation's windows out (the spare core gathers them)."""
-    S, M = mb.shape
-    ar = torch.arange(S, device=mb.device)[:, None]  # [S, 1]: x[ar, mb] -> [S, M, ...]
-    rpo = batch.rpo_noise[:, epoch, start:start + M] if batch.rpo_noise is not None else None
-    return Minibatch(batch.obs[ar, mb], batch.actions[ar, mb], batch.logprobs[ar, mb], batch.advantages[ar, mb],
-                     batch.returns[ar, mb], batch.values[ar, mb], rpo,
-                     gather_windows(batch, mb, ar) if windows and batch.windows is not None else None)
-
-
-def gather_windows(batch, mb: torch.Tensor, ar: Optional[torch.Tensor] = None) -> tuple:
-    """The representation's windows of rows mb [S, M]: states [S, M, H+1, d], acts, mask."""
-    ar = torch.arange(mb.shape[0], device=mb.device)[:, None] if ar is None else ar  # [S, 1]
-    return tuple(w[ar, mb] for w in batch.windows)
-
-
-def representation_grad(state: TrainState, windows: tuple, sums: torch.Tensor) -> torch.Tensor:
+def representation_grad(state: TrainState, w: HorizonWindows, sums: torch.Tensor) -> torch.Tensor:
     """The representation's losses on one minibatch's windows and their gradient in opt_km's buffer
     (by hand, or with autograd under --grad autograd); adds the terms to `sums` [len(TERMS), S]
     and returns phi_x(x_t) of the window starts [S, M, L], detached: the actor-critic's input."""
@@ -101,16 +82,16 @@ def representation_grad(state: TrainState, windows: tuple, sums: torch.Tensor) -
     state.opt_km.zero_grad()
     if cfg.grad == "manual":
         backward = kernels.compiled(koopman_losses_backward) if cfg.kernels == "compiled" else koopman_losses_backward
-        kt = backward(state.km, *windows, *weights, fast=fast)
+        kt = backward(state.km, w.states, w.acts, w.mask, *weights, fast=fast)
     else:
-        kt = koopman_losses(state.km, *windows, need_latent=cfg.w_pred_latent > 0, need_state=cfg.w_pred_state > 0,
+        kt = koopman_losses(state.km, w.states, w.acts, w.mask, need_latent=cfg.w_pred_latent > 0, need_state=cfg.w_pred_state > 0,
                             fast=fast)
         kt.total(*weights).sum().backward()  # trials are independent: the sum's gradient is each one's
     sums += torch.stack([getattr(kt, term.name).detach() for term in TERMS])
     return kt.y0.detach()
 
 
-def control_input(state: TrainState, mb: Minibatch) -> tuple[torch.Tensor, Optional[list]]:
+def control_input(state: TrainState, mb: Batch) -> tuple[torch.Tensor, Optional[list]]:
     """The controls' policy input phi_x(x) [S, M, L] of the minibatch's observations (no
     representation loss): frozen, detached; ppo, with what PPO's gradient needs to reach the
     encoder (its activations by hand; under --grad autograd, x carries the graph and None)."""
@@ -126,7 +107,7 @@ def control_input(state: TrainState, mb: Minibatch) -> tuple[torch.Tensor, Optio
     return encoder_forward(state.km, mb.obs, fast)[0], None
 
 
-def ppo_grad(state: TrainState, x: torch.Tensor, mb: Minibatch, encoder_acts: Optional[list] = None) -> PPOTerms:
+def ppo_grad(state: TrainState, x: torch.Tensor, mb: Batch, encoder_acts: Optional[list] = None) -> PPOTerms:
     """CleanRL's PPO loss on one minibatch (x [S, M, in]: observations, or phi_x(x)) and its
     gradient in opt_ac's buffer (by hand, or with autograd under --grad autograd). encoder_acts
     (control ppo_encoder, by hand): PPO's gradient continues through the encoder into opt_km's."""

@@ -27,7 +27,6 @@ import multiprocessing as mp
 import signal
 import sys
 import traceback
-from types import SimpleNamespace
 from typing import Optional
 
 import torch
@@ -36,7 +35,8 @@ from kippo.algo.terms import TERMS
 from kippo.config import TrainConfig
 from kippo.errors import ConfigError
 from kippo.run.procs import cores
-from kippo.training.minibatch import gather_windows, representation_grad, representation_step
+from kippo.algo.rollout import HorizonWindows
+from kippo.training.minibatch import representation_grad, representation_step
 
 
 def why_not(cfg: TrainConfig) -> Optional[str]:
@@ -80,7 +80,7 @@ class SpareCore:
         E, M = cfg.update_epochs, cfg.minibatch_size
         shared = lambda *shape, dtype=torch.float32: torch.zeros(*shape, dtype=dtype).share_memory_()
         state.opt_km.share_memory_()  # the weights, gradients and Adam moments: read here, written there
-        self.windows = (shared(S, T, H + 1, d), shared(S, T, H, A), shared(S, T, H))  # as update_batch's
+        self.windows = HorizonWindows(shared(S, T, H + 1, d), shared(S, T, H, A), shared(S, T, H))  # update_batch's
         self.perms = shared(E, S, T, dtype=torch.long)  # every epoch's shuffle, drawn here
         self.y0 = shared(E * (T // M), S, M, L)  # phi_x(x_t) of minibatch k's window starts
         self.sums = shared(len(TERMS), S)
@@ -91,9 +91,8 @@ class SpareCore:
         self.proc.start()
         child.close()
 
-    def start(self, windows: tuple, perms: torch.Tensor, lr: float) -> None:
-        for dst, src in zip(self.windows, windows):
-            dst.copy_(src)
+    def start(self, windows: HorizonWindows, perms: torch.Tensor, lr: float) -> None:
+        self.windows.copy_(windows)
         self.perms.copy_(perms)
         try:
             self.conn.send(lr)
@@ -126,6 +125,12 @@ class SpareCore:
         if kind == "error":
             raise RuntimeError(f"the representation's process (--spare-core) failed:\n{info}")
 
+    def __enter__(self) -> "SpareCore":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def close(self) -> None:
         try:
             self.conn.send(None)
@@ -154,7 +159,6 @@ def _serve(state, shared: SpareCore, conn) -> None:
     shared.conn.close()  # the parent's end: with it closed here, the parent's death is an EOF
     torch.set_num_threads(state.cfg.torch_threads)
     cfg, S, T, M = state.cfg, state.S, state.cfg.num_steps, state.cfg.minibatch_size
-    batch = SimpleNamespace(windows=shared.windows)
     while True:
         try:
             lr = conn.recv()
@@ -168,7 +172,7 @@ def _serve(state, shared: SpareCore, conn) -> None:
             k = 0
             for epoch in range(cfg.update_epochs):
                 for start in range(0, T, M):
-                    windows = gather_windows(batch, shared.perms[epoch, :, start:start + M])
+                    windows = shared.windows.rows(shared.perms[epoch, :, start:start + M])
                     shared.y0[k].copy_(representation_grad(state, windows, sums))
                     shared.ready.release()
                     representation_step(state)
