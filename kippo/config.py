@@ -15,6 +15,7 @@ import tyro
 
 from kippo.algorithms import ALGO_NAMES, ALGORITHMS, AlgoName
 from kippo.errors import ConfigError, first_line  # noqa: F401 - raised and used by config's readers
+from kippo.terms import TERMS, WEIGHTS
 
 # Best latent dimension / horizon per environment (thesis Tables 4.5 and 4.6).
 ENV_DEFAULTS: dict[str, dict[str, int]] = {
@@ -143,12 +144,13 @@ class TrainConfig:
     """hidden layers of the encoder, decoder and action encoder (0: linear maps)"""
     hidden_size: int = 128
     """neurons per layer of the encoder, decoder and action encoder"""
-    w_rec: float = 0.75
-    """w1: weight of the reconstruction loss (0 turns it off)"""
-    w_pred_latent: float = 0.1
-    """w2: weight of the latent-space prediction loss"""
-    w_pred_state: float = 0.5
-    """w3: weight of the state-space prediction loss"""
+    # the representation's loss weights (thesis Eq. 3.7): one field per term of kippo.terms.TERMS,
+    # --w-rec, --w-pred-latent, --w-pred-state (a new term's weight is its entry there)
+    for _t in TERMS:
+        __annotations__[_t.weight] = Annotated[float, tyro.conf.arg(
+            help=f"{_t.symbol}: weight of the {_t.what} (0 turns it off)")]
+        locals()[_t.weight] = _t.default
+    del _t
     koopman_lr: Optional[float] = None
     """Adam learning rate of the representation (default: learning_rate, annealed the same way)"""
     koopman_max_grad_norm: float = 0.5
@@ -264,7 +266,7 @@ def validate(cfg: TrainConfig) -> None:
             bad(f.name, v, "must be a finite number")
     if cfg.horizon is not None and cfg.horizon < 1:
         bad("horizon", cfg.horizon, "the prediction horizon must be >= 1")
-    for name in ("w_rec", "w_pred_latent", "w_pred_state", "ent_coef", "vf_coef", "rpo_alpha"):
+    for name in (*WEIGHTS, "ent_coef", "vf_coef", "rpo_alpha"):
         v = getattr(cfg, name)
         if v < 0:
             bad(name, v, "must be >= 0 (0 turns the term off)")

@@ -20,10 +20,10 @@ PACKAGES = ("kippo", "koopman_tools", "viz", "benchmarks")
 # kippo's layers, bottom first, one folder each (the two top-level modules of the first layer and
 # the commands on top are files): a module may import its own layer and those below, never above
 KIPPO_LAYERS = [
-    ("kippo.errors", "kippo.algorithms"),  # the error types, the algorithm table
+    ("kippo.errors", "kippo.algorithms", "kippo.terms"),  # the error types; the tables of algorithms and loss terms
     ("kippo.config",),  # TrainConfig: the CLI's options and the per-env defaults
     ("kippo.envs",),  # CleanRL's wrappers, per-trial normalisation, the linear test system
-    ("kippo.algo",),  # the algorithm: networks, losses, terms, optimiser, inference, rollout, state, metrics
+    ("kippo.algo",),  # the algorithm: networks, losses, kernels, optimiser, inference, rollout, state, metrics
     ("kippo.run",),  # the run's plumbing: files, locks, logs, progress, the process supervisor
     ("kippo.zoo",),  # the shipped agents' lookup (zoo:ENV/ALGO names) and their files
     ("kippo.checkpoint",),  # the format, its paths, io, validation, snapshot/restore, models

@@ -37,10 +37,10 @@ def test_koopman_losses_hand_computed():
     km = linear_model()
     s, a, m = window([[1.0, 2.0, 3.0]], [[1.0, -1.0]], [[1.0, 1.0]])
     t = koopman_losses(km, s, a, m)
-    assert t.rec.item() == pytest.approx((0.5 - 1.0) ** 2)
-    assert t.pred_latent.item() == pytest.approx(((2 - 4) ** 2 + (0 - 6) ** 2) / 2)
-    assert t.pred_state.item() == pytest.approx(((0.5 - 2) ** 2 + (0 - 3) ** 2) / 2)
-    assert t.total(0.75, 0.1, 0.5).item() == pytest.approx(0.75 * 0.25 + 0.1 * 20 + 0.5 * 5.625)
+    assert t["rec"].item() == pytest.approx((0.5 - 1.0) ** 2)
+    assert t["pred_latent"].item() == pytest.approx(((2 - 4) ** 2 + (0 - 6) ** 2) / 2)
+    assert t["pred_state"].item() == pytest.approx(((0.5 - 2) ** 2 + (0 - 3) ** 2) / 2)
+    assert t.total({"rec": 0.75, "pred_latent": 0.1, "pred_state": 0.5}).item() == pytest.approx(0.75 * 0.25 + 0.1 * 20 + 0.5 * 5.625)
 
 
 def test_masked_steps_contribute_nothing_and_batch_mean_divides_by_batch():
@@ -48,8 +48,8 @@ def test_masked_steps_contribute_nothing_and_batch_mean_divides_by_batch():
     # second window: its episode ended after the first step; x2 is garbage that must not count
     s, a, m = window([[1.0, 2.0, 3.0], [1.0, 2.0, 1e6]], [[1.0, -1.0], [1.0, 123.0]], [[1, 1], [1, 0]])
     t = koopman_losses(km, s, a, m)
-    assert t.pred_latent.item() == pytest.approx((20 + (2 - 4) ** 2 / 2) / 2)
-    assert t.pred_state.item() == pytest.approx((5.625 + (0.5 - 2) ** 2 / 2) / 2)
+    assert t["pred_latent"].item() == pytest.approx((20 + (2 - 4) ** 2 / 2) / 2)
+    assert t["pred_state"].item() == pytest.approx((5.625 + (0.5 - 2) ** 2 / 2) / 2)
 
 
 def test_build_windows_known_done_pattern():
@@ -280,14 +280,16 @@ def test_hand_written_koopman_gradients_equal_autograd(hidden_layers, horizon, w
     states = torch.randn(S, M, horizon + 1, obs_dim, generator=g)
     acts = torch.randn(S, M, horizon, A, generator=g)
     mask = (torch.rand(S, M, horizon, generator=g) > 0.3).float()
-    w1, w2, w3 = weights
-    t_ref = koopman_losses(ref, states, acts, mask, need_latent=w2 > 0, need_state=w3 > 0)
-    t_ref.total(w1, w2, w3).sum().backward()
+    from kippo.terms import needed
+    weights = dict(zip(("rec", "pred_latent", "pred_state"), weights))
+    t_ref = koopman_losses(ref, states, acts, mask, needed(weights))
+    t_ref.total(weights).sum().backward()
     for p in ours.parameters():
         p.grad = torch.zeros_like(p)
-    t_ours = koopman_losses_backward(ours, states, acts, mask, w1, w2, w3)
-    for name in ("rec", "pred_latent", "pred_state", "y0"):
-        torch.testing.assert_close(getattr(t_ours, name), getattr(t_ref, name).detach(), rtol=1e-5, atol=1e-6)
+    t_ours = koopman_losses_backward(ours, states, acts, mask, weights)
+    for name in ("rec", "pred_latent", "pred_state"):
+        torch.testing.assert_close(t_ours[name], t_ref[name].detach(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(t_ours.y0, t_ref.y0.detach(), rtol=1e-5, atol=1e-6)
     for (name, p_ref), p in zip(ref.named_parameters(), ours.parameters()):
         expected = p_ref.grad if p_ref.grad is not None else torch.zeros_like(p)  # unused: no gradient
         torch.testing.assert_close(p.grad, expected, rtol=1e-4, atol=1e-6, msg=name)

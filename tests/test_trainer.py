@@ -269,7 +269,7 @@ def test_nan_loss_stops_with_the_loss_named_and_keeps_the_last_checkpoint(tiny, 
         out = real(*a, **k)
         calls["n"] += 1
         if calls["n"] > 8:  # iteration 1 has 2 epochs x 4 minibatches
-            out.pred_state = out.pred_state * float("nan")
+            out.values["pred_state"] = out["pred_state"] * float("nan")
         return out
 
     monkeypatch.setattr(minibatch_mod, "koopman_losses_backward", poisoned)

@@ -10,7 +10,7 @@ import torch
 
 from kippo.algo import kernels
 from kippo.algo.networks import ActorCritic, KoopmanModel
-from kippo.algo.terms import TERMS  # noqa: F401 - the terms koopman_forward computes, named once
+from kippo.terms import TERMS, needed
 
 
 @dataclass
@@ -128,13 +128,17 @@ def ppo_loss(ac: ActorCritic, x: torch.Tensor, actions: torch.Tensor, old_logpro
 
 @dataclass
 class KoopmanTerms:
-    rec: torch.Tensor  # [S]
-    pred_latent: torch.Tensor  # [S]
-    pred_state: torch.Tensor  # [S]
+    values: dict  # {term name (kippo.terms.TERMS): [S]}; a term not computed (weight 0) is 0
     y0: torch.Tensor  # [S, M, L]: phi_x(x_t) of the window starts (for the policy, detached there)
 
-    def total(self, w_rec: float, w_pred_latent: float, w_pred_state: float) -> torch.Tensor:
-        return w_rec * self.rec + w_pred_latent * self.pred_latent + w_pred_state * self.pred_state
+    def __getitem__(self, name: str) -> torch.Tensor:
+        return self.values[name]
+
+    def total(self, weights: dict) -> torch.Tensor:  # [S]: sum over the terms of weight * value, in TERMS order
+        out = 0.0
+        for t in TERMS:
+            out = out + weights[t.name] * self.values[t.name]
+        return out
 
 
 @dataclass
@@ -154,8 +158,7 @@ class KoopmanForward:
 
 
 def koopman_forward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor,
-                    need_latent: bool = True, need_state: bool = True,
-                    fast: bool = False) -> tuple[KoopmanTerms, KoopmanForward]:
+                    need: Optional[dict] = None, fast: bool = False) -> tuple[KoopmanTerms, KoopmanForward]:
     """Thesis Eq. 3.3-3.6 for windows states [S, M, H+1, d], acts [S, M, H, A], mask [S, M, H]: the
     one forward both gradients use (autograd's through `koopman_losses`, and
     `koopman_losses_backward`'s by hand).
@@ -164,9 +167,11 @@ def koopman_forward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tenso
     L_pred-ls = mean over batch of (1/H) sum_h m_h * mean_features (y_hat_h - phi_x(x_{t+h}))^2
     L_pred-ss = mean over batch of (1/H) sum_h m_h * mean_features (phi_x^-1(y_hat_h) - x_{t+h})^2
     Masked terms count as zero and the batch mean divides by |B| (Algorithm 3, lines 11-16). A
-    term whose weight is 0 (need_latent / need_state False) is not computed: it is 0. fast: the
-    networks' arithmetic of --kernels fast (kippo.algo.kernels), else the reference's.
+    term whose weight is 0 (need[name] False: kippo.terms.needed) is not computed: it is 0. fast:
+    the networks' arithmetic of --kernels fast (kippo.algo.kernels), else the reference's.
     """
+    need = {t.name: True for t in TERMS} if need is None else need
+    need_latent, need_state = need["pred_latent"], need["pred_state"]
     S, M, H1, d = states.shape
     H = H1 - 1
     zero = states.new_zeros(S)
@@ -201,14 +206,14 @@ def koopman_forward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tenso
         y_tgt = y_enc.view(S, M, H1, L)[:, :, 1:]
         r_lat = y_hat - y_tgt  # [S, M, H, L]
         pred_latent = ((r_lat ** 2).mean(-1) * mask).sum(-1).div(H).mean(1)
-    return (KoopmanTerms(rec, pred_latent, pred_state, y0),
+    return (KoopmanTerms({"rec": rec, "pred_latent": pred_latent, "pred_state": pred_state}, y0),
             KoopmanForward(y_enc, enc_acts, ys, y_hat, v, aenc_acts, x_dec, dec_acts, r_rec, r_state, r_lat))
 
 
 def koopman_losses(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor,
-                   need_latent: bool = True, need_state: bool = True, fast: bool = False) -> KoopmanTerms:
+                   need: Optional[dict] = None, fast: bool = False) -> KoopmanTerms:
     """`koopman_forward`'s terms, for autograd (--grad autograd, and the tests' reference)."""
-    return koopman_forward(model, states, acts, mask, need_latent, need_state, fast)[0]
+    return koopman_forward(model, states, acts, mask, need, fast)[0]
 
 
 # ---- the representation's losses with hand-written gradients -------------------------------------
@@ -222,17 +227,19 @@ def koopman_losses(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor
 
 @torch.no_grad()
 def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor,
-                            w_rec: float, w_pred_latent: float, w_pred_state: float, fast: bool = False) -> KoopmanTerms:
-    """`koopman_losses` and the gradient of w_rec L_rec + w_pred_latent L_pred-ls + w_pred_state
-    L_pred-ss (per trial, summed over trials), added to the model's parameters' .grad.
+                            weights: dict, fast: bool = False) -> KoopmanTerms:
+    """`koopman_losses` and the gradient of sum_term weights[term] L_term (per trial, summed over
+    trials), added to the model's parameters' .grad; weights {term name: weight} (kippo.terms).
 
     states [S, M, H+1, d], acts [S, M, H, A], mask [S, M, H]. Returns the terms, as koopman_losses.
     """
     S, M, H1, d = states.shape
     H = H1 - 1
     L = model.K.shape[-1]
-    need_latent, need_state = w_pred_latent > 0, w_pred_state > 0
-    terms, f = koopman_forward(model, states, acts, mask, need_latent, need_state, fast)
+    need = needed(weights)
+    need_latent, need_state = need["pred_latent"], need["pred_state"]
+    w_rec, w_pred_latent, w_pred_state = weights["rec"], weights["pred_latent"], weights["pred_state"]
+    terms, f = koopman_forward(model, states, acts, mask, need, fast)
     y_enc, enc_acts, ys, y_hat, v, aenc_acts = f.y_enc, f.enc_acts, f.ys, f.y_hat, f.v, f.aenc_acts
     x_dec, dec_acts, r_rec, r_state, r_lat = f.x_dec, f.dec_acts, f.r_rec, f.r_state, f.r_lat
     # ---- backward: dL/d(everything) for L = sum over trials of the weighted terms ----

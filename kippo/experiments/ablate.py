@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional
 
-from kippo.algo.terms import TERMS
+from kippo.terms import TERMS, WEIGHTS
 from kippo.algorithms import CONTROL_ALGOS, BaselineAlgoName, KoopmanAlgoName, baseline_of, get
 from kippo.config import TrainConfig
 from kippo.experiments.common import (PASS_THROUGH, Batch, ExperimentOptions, experiment_lock, parse, run_plan,
@@ -15,13 +15,11 @@ from kippo.experiments.common import (PASS_THROUGH, Batch, ExperimentOptions, ex
 from kippo.experiments.runner import make_config, with_tracking_group
 from kippo.experiments.tables import ewma_cte_markdown, summary_row, write_outputs
 
-# (label, losses included) in the order of Table 4.7
-SUBSETS = [
-    ("rec", ("w_rec",)),
-    ("rec_latent", ("w_rec", "w_pred_latent")),
-    ("rec_latent_state", ("w_rec", "w_pred_latent", "w_pred_state")),
-]
-LOSSES = tuple(t.weight for t in TERMS)
+# (label, weights included): Table 4.7's rows, the terms added one at a time in TERMS order
+# (rec; rec_latent; rec_latent_state: all of them)
+SUBSETS = [("_".join(t.name.split("_")[-1] for t in TERMS[:i + 1]), tuple(t.weight for t in TERMS[:i + 1]))
+           for i in range(len(TERMS))]
+LOSSES = WEIGHTS
 LOSS_NAMES = {t.weight: t.label for t in TERMS}
 
 
@@ -73,7 +71,7 @@ def ablate(cfg: AblateConfig) -> dict:
 
         def marks(r: dict) -> list[str]:
             if r["setting"] == "baseline" or r["algo"] in CONTROL_ALGOS:
-                return ["–", "–", "–"]
+                return ["–"] * len(LOSSES)
             return ["✓" if float(r[k]) > 0 else "–" for k in LOSSES]
 
         md += ewma_cte_markdown(rows, [LOSS_NAMES[k] for k in LOSSES], marks)

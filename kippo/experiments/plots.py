@@ -10,6 +10,7 @@ matplotlib's object API only (no pyplot): plotting never changes a notebook's ba
 
 from __future__ import annotations
 
+import itertools
 import warnings
 
 import matplotlib
@@ -19,6 +20,7 @@ from matplotlib.colors import TwoSlopeNorm
 from matplotlib.figure import Figure
 
 from kippo.experiments.stats import performance_profile
+from kippo.terms import TERMS, WEIGHTS
 
 MEAN_CMAP = "RdBu"    # red (worse) - white - blue (better)
 STD_CMAP = "PRGn_r"   # green (< 1, lower variability) - white - purple (> 1)
@@ -26,17 +28,14 @@ METRICS = {"z_mean": ("Mean (standardised)", MEAN_CMAP, 0.0),
            "z_std": ("Std. (standardised)", STD_CMAP, 1.0)}
 
 LABELS = {"latent_dim": "Latent Dim.", "horizon": "Pred. Horizon H", "hidden_layers": "Num. Layers",
-          "hidden_size": "Neurons per Layer", "w_rec": "ω1 (L_rec)", "w_pred_latent": "ω2 (L_pred-ls)",
-          "w_pred_state": "ω3 (L_pred-ss)"}
+          "hidden_size": "Neurons per Layer", **{t.weight: f"ω{t.symbol[1:]} ({t.label})" for t in TERMS}}
 
 
 # the order of the thesis' box plots (Figures 4.4-4.10); other names follow alphabetically
-ORDER = ["w_rec", "w_pred_latent", "w_pred_state", "latent_dim", "horizon", "hidden_layers", "hidden_size"]
+ORDER = [*WEIGHTS, "latent_dim", "horizon", "hidden_layers", "hidden_size"]
 # the pairs of the thesis' contour plots (Figures 4.11-4.23)
-THESIS_PAIRS = [("w_rec", "w_pred_latent"), ("w_rec", "w_pred_state"), ("w_pred_latent", "w_pred_state"),
-                ("w_rec", "latent_dim"), ("w_pred_latent", "latent_dim"), ("w_pred_state", "latent_dim"),
-                ("w_rec", "horizon"), ("w_pred_latent", "horizon"), ("w_pred_state", "horizon"),
-                ("hidden_layers", "horizon"), ("hidden_size", "horizon"), ("horizon", "latent_dim"),
+THESIS_PAIRS = [*itertools.combinations(WEIGHTS, 2), *((w, "latent_dim") for w in WEIGHTS),
+                *((w, "horizon") for w in WEIGHTS), ("hidden_layers", "horizon"), ("hidden_size", "horizon"), ("horizon", "latent_dim"),
                 ("hidden_layers", "hidden_size")]
 
 

@@ -21,6 +21,7 @@ import numpy as np
 import yaml
 
 from kippo.config import TRACKING, TrainConfig
+from kippo.terms import TERMS
 from kippo.errors import first_line
 from kippo.experiments.runner import CONTROLLED, ExperimentError
 
@@ -30,11 +31,9 @@ THESIS_SPACE: dict = {
     "horizon": [1, 3, 5, 10],
     "hidden_layers": [1, 2, 3],
     "hidden_size": [64, 128, 192, 256],
-    "w_rec": {"low": 0.0, "high": 1.0, "step": 0.05},
-    "w_pred_latent": {"low": 0.0, "high": 1.0, "step": 0.05},
-    "w_pred_state": {"low": 0.0, "high": 1.0, "step": 0.05},
+    **{t.weight: dict(zip(("low", "high", "step"), t.sweep)) for t in TERMS},  # the loss weights (kippo.terms)
 }
-ALIASES = {"w1": "w_rec", "w2": "w_pred_latent", "w3": "w_pred_state", "layers": "hidden_layers",
+ALIASES = {**{t.symbol: t.weight for t in TERMS}, "layers": "hidden_layers",
            "neurons": "hidden_size", "latent": "latent_dim", "latent_dimension": "latent_dim"}
 # TrainConfig fields that are not hyperparameters of a trial
 NOT_TUNABLE = CONTROLLED | {"device", "track_tensorboard", "checkpoint_every", "torch_threads", *TRACKING}

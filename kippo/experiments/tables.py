@@ -9,13 +9,13 @@ import math
 import os
 from typing import Optional
 
-from kippo.algo.terms import TERMS
+from kippo.terms import TERMS, WEIGHTS
 from kippo.algorithms import label as method_name
 from kippo.experiments.runner import BatchResult, pct_diff
 from kippo.run.atomic import atomic_open
 
 SUMMARY_FIELDS = ["env", "method", "setting", "algo", "latent_dim", "horizon", "hidden_layers", "hidden_size",
-                  "w_rec", "w_pred_latent", "w_pred_state", "final_ewma_mean", "final_ewma_std", "cte_mean",
+                  *WEIGHTS, "final_ewma_mean", "final_ewma_std", "cte_mean",
                   "cte_std", "pct_diff_mean", "pct_diff_std", "seeds", "steps", "wall_s"]
 RUN_FIELDS = ["env", "label", "algo", "seed", "final_ewma", "final_ewma_eq41", "cte", "wall_s", "status", "run_dir"]
 

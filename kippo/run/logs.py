@@ -10,7 +10,7 @@ import os
 from typing import Optional
 
 
-from kippo.algo.terms import TERMS
+from kippo.terms import TERMS
 from kippo.run.atomic import atomic_open
 from kippo.run.results import TrialResult
 from kippo.run.tracking import EPISODE_TAGS, WandbRun

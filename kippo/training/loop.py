@@ -29,7 +29,7 @@ from kippo.algo.inference import NumpyPolicy, draw_action_noise
 from kippo.algo.metrics import cte, explained_variance, step_errors
 from kippo.algo.rollout import HorizonWindows, RolloutStorage, compute_gae
 from kippo.algo.state import TrainState, build_state
-from kippo.algo.terms import TERMS
+from kippo.terms import TERMS
 from kippo.config import TrainConfig
 from kippo.envs import check_env_id, control_dt
 from kippo.errors import CheckpointError, DivergenceError, first_line

@@ -17,7 +17,7 @@ from kippo.algo.losses import (PPOTerms, encoder_backward, encoder_forward, koop
 from kippo.algo.optim import clip_grad_norm_joint_
 from kippo.algo.rollout import HorizonWindows, RolloutStorage, build_windows
 from kippo.algo.state import TrainState
-from kippo.algo.terms import TERMS
+from kippo.terms import TERMS, needed, weights_of
 from kippo.config import TrainConfig
 
 
@@ -77,17 +77,16 @@ def representation_grad(state: TrainState, w: HorizonWindows, sums: torch.Tensor
     (by hand, or with autograd under --grad autograd); adds the terms to `sums` [len(TERMS), S]
     and returns phi_x(x_t) of the window starts [S, M, L], detached: the actor-critic's input."""
     cfg = state.cfg
-    weights = [getattr(cfg, term.weight) for term in TERMS]
+    weights = weights_of(cfg)  # {term name: weight}
     fast = cfg.kernels != "reference"
     state.opt_km.zero_grad()
     if cfg.grad == "manual":
         backward = kernels.compiled(koopman_losses_backward) if cfg.kernels == "compiled" else koopman_losses_backward
-        kt = backward(state.km, w.states, w.acts, w.mask, *weights, fast=fast)
+        kt = backward(state.km, w.states, w.acts, w.mask, weights, fast=fast)
     else:
-        kt = koopman_losses(state.km, w.states, w.acts, w.mask, need_latent=cfg.w_pred_latent > 0, need_state=cfg.w_pred_state > 0,
-                            fast=fast)
-        kt.total(*weights).sum().backward()  # trials are independent: the sum's gradient is each one's
-    sums += torch.stack([getattr(kt, term.name).detach() for term in TERMS])
+        kt = koopman_losses(state.km, w.states, w.acts, w.mask, needed(weights), fast=fast)
+        kt.total(weights).sum().backward()  # trials are independent: the sum's gradient is each one's
+    sums += torch.stack([kt[term.name].detach() for term in TERMS])
     return kt.y0.detach()
 
 

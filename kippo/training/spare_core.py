@@ -31,7 +31,7 @@ from typing import Optional
 
 import torch
 
-from kippo.algo.terms import TERMS
+from kippo.terms import TERMS
 from kippo.config import TrainConfig
 from kippo.errors import ConfigError
 from kippo.run.procs import cores
