@@ -1,6 +1,6 @@
 """Rebuild the six-row summary (thesis Table 4.3 vs this repo) from docs/results/<env>/compare_runs.csv
 and published_results.csv, into docs/results/README.md and the top-level README.md (between the
-`summary: begin/end` markers), and the statistics over every seed we have (seeds 1-4 of
+`summary: begin/end` markers; the top-level README gets the short `headline` table), and the statistics over every seed we have (seeds 1-4 of
 compare_runs.csv plus the fresh seeds of fresh_seeds/compare_runs.csv, where they landed) into
 docs/results/README.md (`stats: begin/end`), and their performance profiles into profiles.png; and the
 table of units (what trained, from which commit, where its files are) from units.json (`units: begin/end`).
@@ -185,6 +185,24 @@ def stats_table() -> str:
                     f"{st['mean_b']:.2f} (normalised mean) | {st['mean_a']:.2f} (normalised mean) | "
                     f"{_ci(st['iqm_b'], st['iqm_b_ci'], '.2f')} | "
                     f"{_ci(st['iqm_a'], st['iqm_a_ci'], '.2f')} | {_ci(st['p_a_gt_b'], st['p_a_gt_b_ci'], '.2f')} | |")
+    return "\n".join(rows)
+
+
+def headline_table() -> str:
+    """The top-level README's small table: per environment, P(KIPPO > PPO) with its interval over
+    every seed both methods have (stats_table's numbers), and how many seeds that is."""
+    from kippo.experiments.stats import compare_methods
+
+    rows = ["| environment | P(KIPPO > PPO) [95 % CI] | seeds per method |", "|---|---:|---:|"]
+    for env in ENVS:
+        per = all_seeds(env)
+        seeds = sorted(set(per.get("ppo", {})) & set(per.get("kippo", {})))
+        if len(seeds) < 2:
+            continue
+        p = np.array([float(per["ppo"][s]["final_ewma"]) for s in seeds])
+        k = np.array([float(per["kippo"][s]["final_ewma"]) for s in seeds])
+        st = compare_methods(k, p, seed=0)
+        rows.append(f"| {env} | {_ci(st['p_a_gt_b'], st['p_a_gt_b_ci'], '.2f')} | {len(seeds)} |")
     return "\n".join(rows)
 
 
@@ -555,7 +573,7 @@ def units_table() -> str:
 # tests/test_results_docs.py checks the committed files against these
 RESULTS_README = os.path.join(HERE, "README.md")
 SECTIONS = {
-    (RESULTS_README, "summary"): table, (os.path.join(ROOT, "README.md"), "summary"): table,
+    (RESULTS_README, "summary"): table, (os.path.join(ROOT, "README.md"), "headline"): headline_table,
     (RESULTS_README, "stats"): stats_table, (RESULTS_README, "ewma"): ewma_table,
     (RESULTS_README, "subsets"): subsets_table, (RESULTS_README, "grid"): grid_table,
     (RESULTS_README, "selection"): selection_table, (RESULTS_README, "switches"): switches_table,
