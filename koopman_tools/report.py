@@ -29,7 +29,7 @@ from koopman_tools.report_templates import fmt, write_html
 from koopman_tools.robustness import SIGMAS, audit, check_pair, check_sigmas, compare, plot_robustness
 from koopman_tools.spectrum import plot_spectrum, spectrum
 from koopman_tools.trajectories import collect
-from koopman_tools.verdicts import control_verdicts, prediction_verdicts, stability_verdicts
+from koopman_tools.verdicts import control_verdicts, outcome_verdict, prediction_verdicts, stability_verdicts
 
 REFERENCE_CONTROL_BASELINE = "dmdc"
 
@@ -169,6 +169,8 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
             summary["mode_match"] = match.to_dict()
             verdicts += stability_verdicts(spec, modes, dmdc_modes, summary["baseline_spectra"]["dmdc"]["spectral_radius"])
     verdicts += prediction_verdicts(pred)
+    if model.has_latent_model:
+        verdicts.append(outcome_verdict(model.env_id))
 
     with timer("control"):
         n_ctrl = episodes if control_episodes is None else control_episodes

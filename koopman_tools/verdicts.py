@@ -10,6 +10,8 @@ is the model's, and the sentence says how many.
 
 from __future__ import annotations
 
+import json
+import os
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -24,6 +26,7 @@ FIG_ERRORS = "prediction_errors.png"
 TAB_PREDICTION = "table: prediction errors"
 TAB_CONTROL = "table: closed loop"
 FIG_CONTROL = "control.png"
+CITE_OUTCOME = "kippo's results: docs/results/README.md, \"Does the audit go with the outcome?\""
 
 
 @dataclass
@@ -125,6 +128,42 @@ def stability_verdicts(spec, modes, dmdc_modes=None, dmdc_radius: Optional[float
                            {"n_unstable": n_unst, "n_model": rest, "n_unsupported": unsupported, "n_within_residual": weak,
                             "n_unmatched": unmatched, "dmdc_spectral_radius": dmdc_radius}))
     return out
+
+
+OUTCOME_LINKS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "outcome_links.json")
+MIN_SEEDS_FOR_A_LINK = 8  # a rank correlation's bootstrap over fewer seeds is mostly ties and repeats
+
+
+def outcome_verdict(env_id: str, links: Optional[dict] = None) -> Verdict:
+    """What the CTE does and does not tell about the agent, with kippo's own evidence: across our
+    KIPPO seeds of this environment (docs/results/README.md, "Does the audit go with the outcome?";
+    outcome_links.json, written by docs/results/make_summary.py), whether the final CTE went with
+    the final return (Spearman's rho, paired bootstrap 95 % interval)."""
+    if links is None:
+        with open(OUTCOME_LINKS) as f:
+            links = json.load(f)
+    plain = ("The CTE measures how well the latent model predicts the states this policy visits; it is not a "
+             "measure of the policy.")
+    link = links.get(env_id)
+    if link is None:
+        return Verdict("outcome", f"{plain} kippo's results hold no KIPPO seeds of {env_id}: no link between a "
+                       "run's CTE and its return is known here.", [CITE_OUTCOME], {})
+    rho, (lo, hi), n = link["rho"], link["rho_ci"], link["seeds"]
+    told = f"Spearman's rho of final CTE and return = {rho:+.2f} [{lo:+.2f}, {hi:+.2f}] over {n} seeds"
+    if n < MIN_SEEDS_FOR_A_LINK:
+        text = (f"{plain} kippo's results hold only {n} KIPPO seeds of {env_id} ({told}): too few to tell whether "
+                "a better-fitting model goes with a better agent here.")
+    elif rho < 0 and hi < 0:
+        text = (f"{plain} Across kippo's KIPPO seeds of {env_id} a lower final CTE went with a higher return "
+                f"({told}): a link across seeds, not evidence that this run's fit makes its return.")
+    elif rho > 0 and lo > 0:
+        text = (f"{plain} Across kippo's KIPPO seeds of {env_id} a higher final CTE went with a higher return "
+                f"({told}): a low CTE is no sign of a good agent here.")
+    else:
+        text = (f"{plain} Across kippo's KIPPO seeds of {env_id} the final CTE did not go with the return in a way "
+                f"that can be told ({told}: the interval covers 0): a better-fitting latent model is not, by "
+                "itself, evidence of a better agent.")
+    return Verdict("outcome", text, [CITE_OUTCOME], {"rho": rho, "rho_ci": [lo, hi], "seeds": n})
 
 
 def prediction_verdicts(pred) -> list[Verdict]:

@@ -720,3 +720,19 @@ def test_the_audits_rollouts_are_kippo_evals_episodes():
     torch_actions = m.policy(episodes=len(obs)).act(obs)
     np.testing.assert_allclose(load_policy("zoo:Hopper-v4/ppo").act(obs), torch_actions, atol=1e-5)
     np.testing.assert_array_equal(m.policy().act(obs[:1]), torch_actions[:1])  # a row's slice is a lone row
+
+
+def test_the_outcome_verdict_says_what_the_seeds_show_and_no_more():
+    from koopman_tools.verdicts import outcome_verdict
+    none = outcome_verdict("Hopper-v4", {"Hopper-v4": {"rho": 0.46, "rho_ci": [-0.14, 0.85], "seeds": 12}})
+    assert "can be told" in none.text and "interval covers 0" in none.text and "not a measure of the policy" in none.text
+    neg = outcome_verdict("X-v0", {"X-v0": {"rho": -0.7, "rho_ci": [-0.9, -0.3], "seeds": 12}}).text
+    assert "a lower final CTE went with a higher return" in neg
+    pos = outcome_verdict("X-v0", {"X-v0": {"rho": 0.7, "rho_ci": [0.3, 0.9], "seeds": 12}}).text
+    assert "a higher final CTE went with a higher return" in pos
+    few = outcome_verdict("X-v0", {"X-v0": {"rho": 1.0, "rho_ci": [1.0, 1.0], "seeds": 4}}).text
+    assert "too few to tell" in few  # 4 seeds: no link claimed however the bootstrap falls
+    assert "no link between" in outcome_verdict("kippo/LinearSystem-v0", {}).text
+    # the shipped numbers: every environment of docs/results with its seeds
+    shipped = outcome_verdict("Walker2d-v4")
+    assert shipped.numbers["seeds"] == 12 and "interval covers 0" in shipped.text

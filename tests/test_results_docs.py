@@ -33,6 +33,14 @@ def test_generated_section_is_current(key):
         "committed CSVs now: run `uv run python docs/results/make_summary.py` and commit the result")
 
 
+def test_the_reports_outcome_links_are_current():
+    """koopman_tools/outcome_links.json (what `kippo inspect` says about CTE and return) is what
+    make_summary.py computes from the committed seeds now."""
+    import json
+    with open(MOD.OUTCOME_LINKS) as f:
+        assert json.load(f) == MOD.outcome_links(), "rerun `uv run python docs/results/make_summary.py`"
+
+
 def test_read_section_mirrors_write_section(tmp_path):
     # what the check above reads is what make_summary wrote; the text around a section is kept
     p = str(tmp_path / "README.md")

@@ -206,6 +206,58 @@ def headline_table() -> str:
     return "\n".join(rows)
 
 
+def audit_table() -> str:
+    """Does the audit go with the outcome? Per environment, across its KIPPO seeds: Spearman's rho
+    of the final return with the trainer's final CTE (every committed seed), and, where the seeds'
+    checkpoints were inspected (ENV/audit/audit_runs.csv, docs/results/audit_outcome.py), with K's
+    spectral radius, its eigenvalues outside the unit circle and the learned model's CTE(20) over
+    the best of the DMDc family on the same windows. Paired bootstrap 95 % intervals."""
+    from kippo.experiments.stats import rank_correlation
+
+    def cell(x, y) -> str:
+        x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+        ok = np.isfinite(x) & np.isfinite(y)
+        if ok.sum() < 3 or np.ptp(x[ok]) == 0 or np.ptp(y[ok]) == 0:
+            return "–"
+        r = rank_correlation(x, y, seed=0)
+        return f"{r['rho']:+.2f} [{r['rho_ci'][0]:+.2f}, {r['rho_ci'][1]:+.2f}] (n {r['n']})"
+
+    rows = ["| environment | ρ(final CTE, return), every KIPPO seed | ρ(spectral radius, return) | "
+            "ρ(eigenvalues outside the unit circle, return) | ρ(learned / best DMDc CTE(20), return) |",
+            "|---|---|---|---|---|"]
+    for env in ENVS:
+        k = all_seeds(env).get("kippo", {})
+        seeds = sorted(k)
+        c = [float(k[s]["cte"]) if k[s]["cte"] else np.nan for s in seeds]
+        ret = [float(k[s]["final_ewma"]) for s in seeds]
+        audit = [r for r in runs_csv(env, "audit", "audit_runs.csv") if r["algo"] == "kippo"]
+        ar = [float(r["final_ewma"]) for r in audit]
+        cells = [cell([float(r[f]) for r in audit], ar) if audit else "not inspected"
+                 for f in ("spectral_radius", "n_unstable", "cte20_learned_over_best_dmdc")]
+        rows.append(f"| {env} | {cell(c, ret)} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+OUTCOME_LINKS = os.path.join(ROOT, "koopman_tools", "outcome_links.json")
+
+
+def outcome_links() -> dict:
+    """What `kippo inspect`'s report says about its CTE and the agent (koopman_tools.verdicts.
+    outcome_verdict): per environment, Spearman's rho of the final return with the final CTE
+    across our KIPPO seeds, with its paired bootstrap interval (audit_table's first column)."""
+    from kippo.experiments.stats import rank_correlation
+
+    out = {}
+    for env in ENVS:
+        k = all_seeds(env).get("kippo", {})
+        pairs = [(float(r["cte"]), float(r["final_ewma"])) for r in k.values() if r["cte"]]
+        if len(pairs) < 3:
+            continue
+        r = rank_correlation([c for c, _ in pairs], [e for _, e in pairs], seed=0)
+        out[env] = {"rho": round(r["rho"], 4), "rho_ci": [round(v, 4) for v in r["rho_ci"]], "seeds": r["n"]}
+    return out
+
+
 def subsets_table() -> str:
     """Could four lucky seeds of ours give the thesis' row? Per environment and method with at least
     8 seeds: of all 4-seed subsets of our seeds, the range of their means and the share whose mean
@@ -578,6 +630,7 @@ SECTIONS = {
     (RESULTS_README, "subsets"): subsets_table, (RESULTS_README, "grid"): grid_table,
     (RESULTS_README, "selection"): selection_table, (RESULTS_README, "switches"): switches_table,
     (RESULTS_README, "thesis_selection"): thesis_selection_table, (RESULTS_README, "units"): units_table,
+    (RESULTS_README, "audit"): audit_table,
 }
 
 
@@ -590,5 +643,9 @@ if __name__ == "__main__":
             bodies[make] = make()
             print(bodies[make])
         write_section(path, name, bodies[make])
+    with open(OUTCOME_LINKS, "w") as f:
+        json.dump(outcome_links(), f, indent=1, sort_keys=True)
+        f.write("\n")
+    print("wrote", OUTCOME_LINKS)
     print("wrote", profiles_figure())
     print("wrote", seeds_figure())
