@@ -1,4 +1,4 @@
-"""docs/results/published_results.csv: the thesis' Tables 4.3, 4.5 and 4.6 as data.
+"""docs/results/published_results.csv: the thesis' Tables 4.3, 4.5, 4.6 and 4.7 as data.
 
 Tables 4.5 (latent dimension 16/32/48) and 4.6 (prediction horizon H 1/3/5/10) list per environment
 the PPO baseline first (its setting and CTE dashed), then one KIPPO row per value of the varied
@@ -195,3 +195,26 @@ def test_every_row_equals_the_thesis_text():
         assert lines[last].strip() == ""
         ours = [(r["env"], r["method"], r["setting"]) + nums(r) for r in thesis(table)]
         assert ours == printed, table
+
+
+def test_table_4_7_equals_the_thesis_text():
+    """Table 4.7 (the loss ablation, lines 1058-1081): per environment the PPO baseline, then the
+    rows rec, rec_latent, rec_latent_state (✓ / – for L_rec, L_pred-ls, L_pred-ss)."""
+    lines = open(THESIS_TXT, encoding="utf-8").read().splitlines()
+    assert lines[1053].startswith("Table 4.7:")
+    names = {(True, False, False): "rec", (True, True, False): "rec_latent", (True, True, True): "rec_latent_state"}
+    printed, env = [], None
+    for line in lines[1057:1081]:
+        f = line.split("\t")
+        assert len(f) == 8, line
+        if f[0]:
+            env = f[0].replace("LunarLanderCont.-v2", "LunarLanderContinuous-v2")
+            printed.append((env, "PPO", "baseline (Table 4.3)", f[4], f[5], "", ""))
+        else:
+            printed.append((env, "KIPPO", names[tuple(x == "✓" for x in f[1:4])], f[4], f[5], f[6], f[7]))
+    assert [(r["env"], r["method"], r["setting"]) + nums(r) for r in thesis("4.7")] == printed
+    # its all-losses row is Table 4.3's KIPPO row, std included (unlike Tables 4.5/4.6)
+    t43 = {(r["env"], r["method"]): nums(r) for r in thesis("4.3")}
+    for r in thesis("4.7"):
+        if r["setting"] == "rec_latent_state":
+            assert nums(r) == t43[(r["env"], "KIPPO")], r["env"]

@@ -22,6 +22,11 @@ ENVS = ["InvertedPendulum-v4", "Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Lu
 THESIS_ID = {"LunarLanderContinuous-v3": "LunarLanderContinuous-v2"}  # the thesis ran v2
 
 
+def _published() -> list[dict]:
+    with open(os.path.join(HERE, "published_results.csv")) as f:
+        return list(csv.DictReader(f))
+
+
 def thesis() -> dict:
     out = {}
     with open(os.path.join(HERE, "published_results.csv")) as f:
@@ -235,6 +240,64 @@ def audit_table() -> str:
         cells = [cell([float(r[f]) for r in audit], ar) if audit else "not inspected"
                  for f in ("spectral_radius", "n_unstable", "cte20_learned_over_best_dmdc")]
         rows.append(f"| {env} | {cell(c, ret)} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+# issue 36 item 2: Table 4.7's rows at 1M steps and the two controls, each row a unit's per-seed
+# CSV under ENV/ablation_1m/ (label, the CSV's folder, its algo, the thesis' Table 4.7 setting);
+# PPO and full KIPPO are the environment's every seed (all_seeds)
+ABLATION_ROWS = [
+    ("PPO", None, "ppo", "baseline (Table 4.3)"),
+    ("L_rec", "rec", "kippo", "rec"),
+    ("L_rec + L_pred-ls", "rec_latent", "kippo", "rec_latent"),
+    ("L_rec + L_pred-ls + L_pred-ss (KIPPO)", None, "kippo", "rec_latent_state"),
+    ("architecture alone (ppo_encoder)", "controls", "ppo_encoder", None),
+    ("random features (ppo_random_encoder)", "controls", "ppo_random_encoder", None),
+]
+
+
+def ablation_scores(env: str) -> dict:
+    """label -> {seed: final EWMA} of each ablation row that has landed."""
+    out = {}
+    for label, folder, algo, _ in ABLATION_ROWS:
+        rows = (list(all_seeds(env).get(algo, {}).values()) if folder is None
+                else [r for r in runs_csv(env, "ablation_1m", folder, "compare_runs.csv") if r["algo"] == algo])
+        if rows:
+            out[label] = {int(r["seed"]): float(r["final_ewma"]) for r in rows}
+    return out
+
+
+def ablation_table() -> str:
+    """What carries KIPPO's gain: per environment, each row's IQM and its P against PPO and
+    against full KIPPO (stratified bootstrap 95 % intervals over each row's seeds), beside the
+    thesis' Table 4.7 row (4 seeds, mean ± std)."""
+    from kippo.experiments.stats import compare_methods
+
+    th = {(r["env"], r["setting"]): r for r in _published() if r["source"] == "kippo_thesis" and r["table"] == "4.7"}
+    rows = ["| environment | row | seeds | IQM [95 % CI] | P(row > PPO) [95 % CI] | P(row > KIPPO) [95 % CI] | "
+            "thesis Table 4.7 (4 seeds) |", "|---|---|---:|---:|---:|---:|---:|"]
+    for env in ("InvertedPendulum-v4", "LunarLanderContinuous-v3") + tuple(e for e in ENVS if e not in (
+            "InvertedPendulum-v4", "LunarLanderContinuous-v3")):
+        scores = ablation_scores(env)
+        if set(scores) <= {"PPO", "L_rec + L_pred-ls + L_pred-ss (KIPPO)"}:
+            continue  # nothing of the ablation has landed for this environment
+        ppo = np.array(list(scores["PPO"].values()))
+        full = np.array(list(scores["L_rec + L_pred-ls + L_pred-ss (KIPPO)"].values()))
+        for label, _, _, setting in ABLATION_ROWS:
+            t = th.get((THESIS_ID.get(env, env), setting)) if setting else None
+            tcell = f"{float(t['final_ewma_mean']):.1f} ± {float(t['final_ewma_std']):.1f}" if t else "–"
+            if label not in scores:
+                rows.append(f"| {env} | {label} | – | not yet trained | | | {tcell} |")
+                continue
+            x = np.array(list(scores[label].values()))
+            vs_p = compare_methods(x, ppo, seed=0)
+            vs_k = compare_methods(x, full, seed=0)
+            pc = "–" if label == "PPO" else _ci(vs_p["p_a_gt_b"], vs_p["p_a_gt_b_ci"], ".2f")
+            kc = "–" if label.endswith("(KIPPO)") else _ci(vs_k["p_a_gt_b"], vs_k["p_a_gt_b_ci"], ".2f")
+            rows.append(f"| {env} | {label} | {len(x)} | {_ci(vs_p['iqm_a'], vs_p['iqm_a_ci'])} | {pc} | {kc} | "
+                        f"{tcell} |")
+    if len(rows) == 2:
+        rows.append("| (no row of the ablation at 1M has landed yet) | | | | | | |")
     return "\n".join(rows)
 
 
@@ -630,7 +693,7 @@ SECTIONS = {
     (RESULTS_README, "subsets"): subsets_table, (RESULTS_README, "grid"): grid_table,
     (RESULTS_README, "selection"): selection_table, (RESULTS_README, "switches"): switches_table,
     (RESULTS_README, "thesis_selection"): thesis_selection_table, (RESULTS_README, "units"): units_table,
-    (RESULTS_README, "audit"): audit_table,
+    (RESULTS_README, "audit"): audit_table, (RESULTS_README, "ablation"): ablation_table,
 }
 
 
