@@ -631,10 +631,13 @@ performance_profiles([(ENV, per_seed)], profile_png)
 display(Image(profile_png))"""),
     ("md", """## Ablate the representation's losses
 
-`ablate` trains the baseline and the three loss subsets of Table 4.7. A loss is switched off by
-giving it weight 0; the others keep their weights (0.75 / 0.1 / 0.5). The CTE is the latent
-model's multi-step prediction error on the last rollout (thesis Eq. 4.2): with the reconstruction
-loss alone nothing trains K and B to predict, so its CTE should be the worst."""),
+`ablate` trains the baseline, the three loss subsets of Table 4.7, and two controls that keep
+KIPPO's networks but drop its losses: "architecture alone" (the encoder trained by PPO's gradient)
+and "random features" (the encoder frozen at its initialisation); `controls=False` leaves them out.
+A loss is switched off by giving it weight 0; the others keep their weights (0.75 / 0.1 / 0.5).
+The CTE is the latent model's multi-step prediction error on the last rollout (thesis Eq. 4.2):
+with the reconstruction loss alone nothing trains K and B to predict, so its CTE should be the
+worst of the three subsets (the controls' K and B never train at all)."""),
     ("code", """from kippo.experiments.ablate import AblateConfig, ablate
 
 abl = ablate(AblateConfig(env=(ENV,), seeds=SEEDS, steps=ABLATE_STEPS, out=ABLATE_OUT, progress=False,

@@ -154,6 +154,7 @@ def test_compare_and_ablate_notebook_runs(tmp_path):
     for f in ("compare.csv", "compare.md", "compare_runs.csv", "curves.png", "profiles.png"):
         assert (cmp_out / f).exists(), f
     abl = pd.read_csv(abl_out / "ablate.csv")
-    assert list(abl["setting"]) == ["baseline", "L_rec", "L_rec + L_pred-ls", "L_rec + L_pred-ls + L_pred-ss"]
+    assert list(abl["setting"]) == ["baseline", "L_rec", "L_rec + L_pred-ls", "L_rec + L_pred-ls + L_pred-ss",
+                                    "architecture alone", "random features"]
     assert list(pd.read_csv(cmp_out / "compare.csv")["method"]) == ["PPO", "KIPPO"]
     assert images(nb) == 4  # curves, per-seed dots, performance profile, ablation bars
