@@ -86,10 +86,7 @@ def poi_cell(env: str) -> str:
     """P(KIPPO > PPO) with its stratified-bootstrap interval over every seed both methods have."""
     from kippo.experiments.stats import compare_methods
 
-    per = all_seeds(env)
-    seeds = sorted(set(per.get("ppo", {})) & set(per.get("kippo", {})))
-    p = np.array([float(per["ppo"][s]["final_ewma"]) for s in seeds])
-    k = np.array([float(per["kippo"][s]["final_ewma"]) for s in seeds])
+    _, seeds, p, k = paired(env)
     st = compare_methods(k, p, seed=0)
     return f"{_ci(st['p_a_gt_b'], st['p_a_gt_b_ci'], '.2f')}, {len(seeds)} seeds"
 
@@ -110,6 +107,18 @@ def all_seeds(env: str) -> dict[str, dict[int, dict]]:
     for r in runs_csv(env, "compare_runs.csv") + runs_csv(env, "fresh_seeds", "compare_runs.csv"):
         out.setdefault(r["algo"], {})[int(r["seed"])] = r
     return out
+
+
+def paired(env: str):
+    """(all_seeds(env), the seeds both PPO and KIPPO have, PPO's and KIPPO's final EWMAs on them
+    [n]), or None with fewer than 2 such seeds."""
+    per = all_seeds(env)
+    seeds = sorted(set(per.get("ppo", {})) & set(per.get("kippo", {})))
+    if len(seeds) < 2:
+        return None
+    p = np.array([float(per["ppo"][s]["final_ewma"]) for s in seeds])
+    k = np.array([float(per["kippo"][s]["final_ewma"]) for s in seeds])
+    return per, seeds, p, k
 
 
 def _ci(point: float, ci, fmt: str = ".1f") -> str:
@@ -167,12 +176,9 @@ def stats_table() -> str:
             "P(KIPPO > PPO) [95 % CI] | Eq. 4.1 as printed: PPO / KIPPO |",
             "|---|---|---:|---:|---:|---:|---:|---:|"]
     for env in ENVS:
-        per = all_seeds(env)
-        seeds = sorted(set(per.get("ppo", {})) & set(per.get("kippo", {})))
-        if len(seeds) < 2:
+        if paired(env) is None:
             continue
-        p = np.array([float(per["ppo"][s]["final_ewma"]) for s in seeds])
-        k = np.array([float(per["kippo"][s]["final_ewma"]) for s in seeds])
+        per, seeds, p, k = paired(env)
         st = compare_methods(k, p, seed=0)
         eq = {a: [float(per[a][s].get("final_ewma_eq41") or "nan") for s in seeds] for a in ("ppo", "kippo")}
         have = [i for i, s in enumerate(seeds) if np.isfinite(eq["ppo"][i]) and np.isfinite(eq["kippo"][i])]
@@ -200,12 +206,9 @@ def headline_table() -> str:
 
     rows = ["| environment | P(KIPPO > PPO) [95 % CI] | seeds per method |", "|---|---:|---:|"]
     for env in ENVS:
-        per = all_seeds(env)
-        seeds = sorted(set(per.get("ppo", {})) & set(per.get("kippo", {})))
-        if len(seeds) < 2:
+        if paired(env) is None:
             continue
-        p = np.array([float(per["ppo"][s]["final_ewma"]) for s in seeds])
-        k = np.array([float(per["kippo"][s]["final_ewma"]) for s in seeds])
+        _, seeds, p, k = paired(env)
         st = compare_methods(k, p, seed=0)
         rows.append(f"| {env} | {_ci(st['p_a_gt_b'], st['p_a_gt_b_ci'], '.2f')} | {len(seeds)} |")
     return "\n".join(rows)
