@@ -55,8 +55,16 @@ def _one(env_id: str, algo: str, seeds: int, iterations: int, **options) -> dict
             "workers": workers}
 
 
+def _value(text: str):
+    """A TrainConfig field's value from key=value: an int (workers=1), else the text (spare_core=off)."""
+    try:
+        return int(text)
+    except ValueError:
+        return text
+
+
 if __name__ == "__main__":
     warnings.filterwarnings("ignore")
     env_id, algo, seeds, iterations = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
-    options = dict(a.split("=", 1) for a in sys.argv[5:])  # TrainConfig fields, e.g. spare_core=off
+    options = {k: _value(v) for k, v in (a.split("=", 1) for a in sys.argv[5:])}  # TrainConfig fields: spare_core=off
     print(json.dumps(_one(env_id, algo, seeds, iterations, **options)))

@@ -288,13 +288,19 @@ def test_existing_run_dir_is_not_overwritten(tiny):
         train(tiny())
 
 
-@pytest.mark.parametrize("kernels", ["fast", "reference"])
-def test_spare_core_gives_the_same_numbers_bit_for_bit(tiny, tmp_path, kernels):
+@pytest.mark.parametrize("kernels, weights, split", [
+    ("fast", {}, True), ("reference", {}, True),
+    ("fast", {"w_pred_state": 0.0}, True),  # Table 4.7's rec + latent row: phi_u still needed
+    ("fast", {"w_pred_latent": 0.0, "w_pred_state": 0.0}, False),  # rec alone: no phi_u to split off
+])
+def test_spare_core_gives_the_same_numbers_bit_for_bit(tiny, tmp_path, kernels, weights, split):
     """--spare-core on (the representation's half of each minibatch in a forked helper that
-    shares its weights) trains exactly as the in-process update: every metric and every weight of
-    a Hopper run, the representation's Adam state too."""
+    shares its weights, the action encoder in this process) trains exactly as the in-process
+    update: every metric and every weight of a Hopper run, the representation's Adam state too."""
+    from kippo.training import spare_core
     kw = dict(env_id="Hopper-v4", num_steps=256, num_minibatches=4, update_epochs=2, total_timesteps=256 * 3,
-              latent_dim=16, horizon=3, kernels=kernels)
+              latent_dim=16, horizon=3, kernels=kernels, **weights)
+    assert spare_core.splits_action_encoder(tiny(**kw)) is split
     on = train(tiny(run_dir=str(tmp_path / "on"), spare_core="on", **kw))[0]
     off = train(tiny(run_dir=str(tmp_path / "off"), spare_core="off", **kw))[0]
     assert len(rows(on.run_dir)) == 3 and rows(on.run_dir) == rows(off.run_dir)

@@ -4,7 +4,7 @@ losses (thesis Eq. 3.3-3.7). Everything is vectorised over trials, batch and hor
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable, Optional
 
 import torch
 
@@ -142,6 +142,22 @@ class KoopmanTerms:
 
 
 @dataclass
+class ActionEncoderPass:
+    """Where the action encoder phi_u runs in the hand-written update: `forward` maps the windows'
+    actions u [S, M*H, A] to (phi_u(u) [S, M*H, La], the activations `backward` gets), `backward`
+    adds phi_u's weight gradients for dL/d phi_u(u) [S, M*H, La]. phi_u meets the rest of the
+    representation only there, so another process may run it (kippo.training.spare_core) on the
+    same numbers; `in_process` is the default."""
+    forward: Callable[[torch.Tensor], tuple[torch.Tensor, Optional[list]]]
+    backward: Callable[[Optional[list], torch.Tensor], None]
+
+    @staticmethod
+    def in_process(model: KoopmanModel, fast: bool) -> "ActionEncoderPass":
+        return ActionEncoderPass(lambda u: _mlp_forward(model.action_encoder, u, fast),
+                                 lambda acts, d_v: _mlp_backward(model.action_encoder, acts, d_v, False, fast))
+
+
+@dataclass
 class KoopmanForward:
     """The forward's intermediates the hand-written gradient needs (koopman_losses_backward)."""
     y_enc: torch.Tensor  # [S, M*(H+1), L] encoded window states (or [S, M, L]: the starts only)
@@ -158,7 +174,8 @@ class KoopmanForward:
 
 
 def koopman_forward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor,
-                    need: Optional[dict] = None, fast: bool = False) -> tuple[KoopmanTerms, KoopmanForward]:
+                    need: Optional[dict] = None, fast: bool = False,
+                    encode_actions: Optional[Callable] = None) -> tuple[KoopmanTerms, KoopmanForward]:
     """Thesis Eq. 3.3-3.6 for windows states [S, M, H+1, d], acts [S, M, H, A], mask [S, M, H]: the
     one forward both gradients use (autograd's through `koopman_losses`, and
     `koopman_losses_backward`'s by hand).
@@ -169,6 +186,7 @@ def koopman_forward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tenso
     Masked terms count as zero and the batch mean divides by |B| (Algorithm 3, lines 11-16). A
     term whose weight is 0 (need[name] False: kippo.terms.needed) is not computed: it is 0. fast:
     the networks' arithmetic of --kernels fast (kippo.algo.kernels), else the reference's.
+    encode_actions: ActionEncoderPass.forward (default: phi_u here).
     """
     need = {t.name: True for t in TERMS} if need is None else need
     need_latent, need_state = need["pred_latent"], need["pred_state"]
@@ -182,7 +200,9 @@ def koopman_forward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tenso
     y0 = y_enc.view(S, M, H1, L)[:, :, 0] if need_latent else y_enc  # [S, M, L]
     ys = y_hat = v = aenc_acts = r_state = r_lat = None
     if need_latent or need_state:  # y_h = y_{h-1} K^T + B phi_u(u_{h-1})
-        v, aenc_acts = _mlp_forward(model.action_encoder, acts.reshape(S, M * H, -1), fast)  # [S, M*H, La]
+        u = acts.reshape(S, M * H, -1)
+        v, aenc_acts = encode_actions(u) if encode_actions is not None else _mlp_forward(model.action_encoder, u, fast)
+        # v: [S, M*H, La]
         bv = torch.bmm(v, model.B.transpose(1, 2)).view(S, M, H, L)
         kt = model.K.transpose(1, 2)
         ys = [y0]
@@ -227,9 +247,11 @@ def koopman_losses(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor
 
 @torch.no_grad()
 def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor,
-                            weights: dict, fast: bool = False) -> KoopmanTerms:
+                            weights: dict, fast: bool = False,
+                            action_encoder: Optional[ActionEncoderPass] = None) -> KoopmanTerms:
     """`koopman_losses` and the gradient of sum_term weights[term] L_term (per trial, summed over
     trials), added to the model's parameters' .grad; weights {term name: weight} (kippo.terms).
+    action_encoder: where phi_u's forward and backward run (default: here, in order).
 
     states [S, M, H+1, d], acts [S, M, H, A], mask [S, M, H]. Returns the terms, as koopman_losses.
     """
@@ -239,7 +261,8 @@ def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: tor
     need = needed(weights)
     need_latent, need_state = need["pred_latent"], need["pred_state"]
     w_rec, w_pred_latent, w_pred_state = weights["rec"], weights["pred_latent"], weights["pred_state"]
-    terms, f = koopman_forward(model, states, acts, mask, need, fast)
+    action_encoder = action_encoder or ActionEncoderPass.in_process(model, fast)
+    terms, f = koopman_forward(model, states, acts, mask, need, fast, action_encoder.forward)
     y_enc, enc_acts, ys, y_hat, v, aenc_acts = f.y_enc, f.enc_acts, f.ys, f.y_hat, f.v, f.aenc_acts
     x_dec, dec_acts, r_rec, r_state, r_lat = f.x_dec, f.dec_acts, f.r_rec, f.r_state, f.r_lat
     # ---- backward: dL/d(everything) for L = sum over trials of the weighted terms ----
@@ -268,7 +291,7 @@ def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: tor
         d_y0 = d_y0 + g
         d_bv = d_bv.view(S, M * H, L)
         model.B.grad.baddbmm_(d_bv.transpose(1, 2), v)
-        _mlp_backward(model.action_encoder, aenc_acts, torch.bmm(d_bv, model.B), False, fast)
+        action_encoder.backward(aenc_acts, torch.bmm(d_bv, model.B))  # dL/d phi_u(u) [S, M*H, La]
     if need_latent:
         d_enc = torch.empty_like(y_enc).view(S, M, H1, L)
         d_enc[:, :, 0] = d_y0

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from kippo.algo import kernels
-from kippo.algo.losses import (PPOTerms, encoder_backward, encoder_forward, koopman_losses, koopman_losses_backward,
+from kippo.algo.losses import (ActionEncoderPass, PPOTerms, encoder_backward, encoder_forward, koopman_losses, koopman_losses_backward,
                                ppo_loss, ppo_loss_backward)
 from kippo.algo.optim import clip_grad_norm_joint_
 from kippo.algo.rollout import HorizonWindows, RolloutStorage, build_windows
@@ -72,17 +72,19 @@ def shuffle(state: TrainState) -> torch.Tensor:
     return torch.from_numpy(np.stack([r.permutation(state.cfg.num_steps) for r in state.np_rngs])).to(state.device)
 
 
-def representation_grad(state: TrainState, w: HorizonWindows, sums: torch.Tensor) -> torch.Tensor:
+def representation_grad(state: TrainState, w: HorizonWindows, sums: torch.Tensor,
+                        action_encoder: Optional[ActionEncoderPass] = None) -> torch.Tensor:
     """The representation's losses on one minibatch's windows and their gradient in opt_km's buffer
     (by hand, or with autograd under --grad autograd); adds the terms to `sums` [len(TERMS), S]
-    and returns phi_x(x_t) of the window starts [S, M, L], detached: the actor-critic's input."""
+    and returns phi_x(x_t) of the window starts [S, M, L], detached: the actor-critic's input.
+    action_encoder: where phi_u runs (by hand only; the spare core's split, default here)."""
     cfg = state.cfg
     weights = weights_of(cfg)  # {term name: weight}
     fast = cfg.kernels != "reference"
     state.opt_km.zero_grad()
     if cfg.grad == "manual":
         backward = kernels.compiled(koopman_losses_backward) if cfg.kernels == "compiled" else koopman_losses_backward
-        kt = backward(state.km, w.states, w.acts, w.mask, weights, fast=fast)
+        kt = backward(state.km, w.states, w.acts, w.mask, weights, fast=fast, action_encoder=action_encoder)
     else:
         kt = koopman_losses(state.km, w.states, w.acts, w.mask, needed(weights), fast=fast)
         kt.total(weights).sum().backward()  # trials are independent: the sum's gradient is each one's

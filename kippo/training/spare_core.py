@@ -1,5 +1,5 @@
 """The representation's update on the spare core (--spare-core): one seed trains on one core and
-leaves the other idle; this puts half of each minibatch's work there, without changing a number.
+leaves the other idle; this puts most of each minibatch's work there, without changing a number.
 
 On each minibatch the update computes the representation's gradient, then PPO's on its
 phi_x(x_t) (detached: PPO never updates the representation), then the two clipped Adam steps. The
@@ -8,11 +8,25 @@ half of every minibatch of an iteration (forward, gradient, clip, Adam step) and
 minibatch's phi_x(x_t) into shared memory as soon as it has it; this process runs PPO's half of
 minibatch k once phi_x(x_t) of k is there, while the helper goes on with k's backward and k+1.
 
-The helper runs the same functions on the same numbers in the same order as the in-process
-update, so a run is bit for bit the same with it or without (tests/test_trainer.py). The
-representation's parameters and Adam state live in shared memory (FlatAdam.share_memory_): this
-process reads the weights the helper writes (the rollout's policy, the CTE, the checkpoints,
-a resume's restore) in place, between iterations, when the helper is idle.
+PPO's half is about a third of the representation's, so this process also runs the action
+encoder phi_u (a quarter of the representation's arithmetic), which meets the rest only in
+phi_u(u) and dL/d phi_u(u) (losses.ActionEncoderPass). Per minibatch k:
+
+    this process                               the helper
+    phi_u(u_k) -> v ---------------------->   encoder, K/B recursion, decoder, their backward
+    phi_u's backward  <-- dL/d phi_u(u_k) --   (then the encoder's backward)
+    gradients into the shared buffer ----->   clip over all of them, Adam step
+    phi_u(u_{k+1}) (its weights stepped) ->   ...
+    PPO's gradient and step on phi_x(x_k)
+
+Both processes run the same functions on the same numbers as the in-process update, and every
+gradient lands in the same place of the one flat buffer before the helper clips and steps, so a
+run is bit for bit the same with the spare core or without (tests/test_trainer.py). The
+representation's parameters, gradients and Adam state live in shared memory
+(FlatAdam.share_memory_): the helper writes the weights, this process reads them (phi_u, the
+rollout's policy, the CTE, the checkpoints, a resume's restore) in place, when the helper is not
+stepping. The split is off (the helper runs phi_u too) under --grad autograd and --kernels
+compiled, whose backward is one piece, and where no prediction loss needs phi_u.
 
 Off (the in-process update) where it cannot help or cannot be exact: PPO (no representation),
 --grad-clip joint (one clip over both halves' gradients), --target-kl (the epochs stop on PPO's
@@ -31,10 +45,11 @@ from typing import Optional
 
 import torch
 
-from kippo.terms import TERMS
+from kippo.terms import TERMS, needed, weights_of
 from kippo.config import TrainConfig
 from kippo.errors import ConfigError
 from kippo.run.procs import cores
+from kippo.algo.losses import ActionEncoderPass, _mlp_backward, _mlp_forward
 from kippo.algo.rollout import HorizonWindows
 from kippo.training.minibatch import representation_grad, representation_step
 
@@ -68,6 +83,13 @@ def resolve(cfg: TrainConfig, workers: int) -> str:
     return "on" if cores() >= 2 * workers else "off"
 
 
+def splits_action_encoder(cfg: TrainConfig) -> bool:
+    """Whether this process runs phi_u (see the module's docstring): by hand, not compiled, and a
+    prediction loss that needs it."""
+    need = needed(weights_of(cfg))
+    return cfg.grad == "manual" and cfg.kernels != "compiled" and (need["pred_latent"] or need["pred_state"])
+
+
 class SpareCore:
     """This process's side of the helper. Per iteration: `start` (the windows, every epoch's
     shuffles, the learning rate), then `phi(k)` for each minibatch k in order, then `finish`
@@ -84,8 +106,18 @@ class SpareCore:
         self.perms = shared(E, S, T, dtype=torch.long)  # every epoch's shuffle, drawn here
         self.y0 = shared(E * (T // M), S, M, L)  # phi_x(x_t) of minibatch k's window starts
         self.sums = shared(len(TERMS), S)
+        self.km, self.fast, self.M, self.n_mb = state.km, cfg.kernels != "reference", M, E * (T // M)
+        self.split = splits_action_encoder(cfg)
         ctx = mp.get_context("fork")  # the helper inherits the state; nothing is pickled
         self.ready = ctx.Semaphore(0)  # released once per minibatch whose phi_x(x_t) is written
+        if self.split:  # phi_u here: its output and its gradient cross, once each per minibatch
+            La = state.km.action_encoder.layers[-1].weight.shape[1]
+            self.v, self.d_v = shared(S, M * H, La), shared(S, M * H, La)  # phi_u(u_k), dL/d phi_u(u_k)
+            self.v_ready, self.dv_ready = ctx.Semaphore(0), ctx.Semaphore(0)
+            self.grads_in = ctx.Semaphore(0)  # phi_u's gradients of minibatch k are in the buffer
+            self.stepped = ctx.Semaphore(0)  # the helper's step k is done (phi_u's weights are k+1's)
+        self._aenc_acts = None
+        self.busy = False
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_serve, args=(state, self, child), name="kippo-representation", daemon=True)
         self.proc.start()
@@ -99,17 +131,45 @@ class SpareCore:
         except (BrokenPipeError, OSError):
             self._check()
             raise
+        self.busy = True
+        if self.split:
+            self._encode_actions(0)
 
     def phi(self, k: int) -> torch.Tensor:
-        """phi_x(x_t) [S, M, L] of minibatch k, once the helper has it."""
-        while not self.ready.acquire(timeout=1.0):
-            self._check()
+        """phi_x(x_t) [S, M, L] of minibatch k, once the helper has it; with the split, first
+        phi_u's backward of k and its forward of k+1 (once the helper has stepped k)."""
+        if self.split:
+            self._wait(self.dv_ready)
+            with torch.no_grad():
+                _mlp_backward(self.km.action_encoder, self._aenc_acts, self.d_v, False, self.fast)
+            self.grads_in.release()
+            if k + 1 < self.n_mb:
+                self._wait(self.stepped)
+                self._encode_actions(k + 1)
+        self._wait(self.ready)
         return self.y0[k]
+
+    def _encode_actions(self, k: int) -> None:
+        """phi_u of minibatch k's window actions, as the helper's rows() gathers them, into v."""
+        per_epoch = self.perms.shape[2] // self.M
+        start = (k % per_epoch) * self.M
+        mb = self.perms[k // per_epoch, :, start:start + self.M]  # [S, M]
+        ar = torch.arange(mb.shape[0])[:, None]
+        u = self.windows.acts[ar, mb]  # [S, M, H, A]
+        with torch.no_grad():
+            v, self._aenc_acts = _mlp_forward(self.km.action_encoder, u.reshape(u.shape[0], -1, u.shape[-1]), self.fast)
+        self.v.copy_(v)
+        self.v_ready.release()
+
+    def _wait(self, sem) -> None:
+        while not sem.acquire(timeout=1.0):
+            self._check()
 
     def finish(self) -> torch.Tensor:
         while not self.conn.poll(1.0):
             self._check()
         self._raise_if_error(self.conn.recv())
+        self.busy = False
         return self.sums.clone()
 
     def _check(self) -> None:
@@ -136,7 +196,7 @@ class SpareCore:
             self.conn.send(None)
         except (BrokenPipeError, OSError):
             pass
-        self.proc.join(timeout=5)
+        self.proc.join(timeout=0 if self.busy else 5)  # busy: it may wait on this process forever
         if self.proc.is_alive():  # mid-iteration (Ctrl-C, an error here): its work is not wanted
             self.proc.terminate()
             self.proc.join()
@@ -159,6 +219,17 @@ def _serve(state, shared: SpareCore, conn) -> None:
     shared.conn.close()  # the parent's end: with it closed here, the parent's death is an EOF
     torch.set_num_threads(state.cfg.torch_threads)
     cfg, S, T, M = state.cfg, state.S, state.cfg.num_steps, state.cfg.minibatch_size
+    action_encoder = None
+    if shared.split:  # phi_u runs in the parent (the module's docstring)
+        def encode_actions(u):
+            shared.v_ready.acquire()
+            return shared.v, None
+
+        def action_encoder_backward(_, d_v):
+            shared.d_v.copy_(d_v)
+            shared.dv_ready.release()
+        action_encoder = ActionEncoderPass(encode_actions, action_encoder_backward)
+    n_mb = cfg.update_epochs * (T // M)
     while True:
         try:
             lr = conn.recv()
@@ -173,9 +244,13 @@ def _serve(state, shared: SpareCore, conn) -> None:
             for epoch in range(cfg.update_epochs):
                 for start in range(0, T, M):
                     windows = shared.windows.rows(shared.perms[epoch, :, start:start + M])
-                    shared.y0[k].copy_(representation_grad(state, windows, sums))
+                    shared.y0[k].copy_(representation_grad(state, windows, sums, action_encoder))
                     shared.ready.release()
+                    if shared.split:
+                        shared.grads_in.acquire()
                     representation_step(state)
+                    if shared.split and k + 1 < n_mb:
+                        shared.stepped.release()
                     k += 1
             shared.sums.copy_(sums)
             conn.send(("done", None))
