@@ -48,13 +48,31 @@ def command(name: str, cfg) -> str:
     return " ".join(words)
 
 
+# AMD's CPU families and models -> the core's name: the machines kippo is measured on say only
+# "AMD EPYC", and the cores differ 2x in GEMM rate (Zen 1 executes AVX2 as two 128-bit halves)
+AMD_CORES = ((23, 0x00, 0x2F, "Zen 1"), (23, 0x30, 0xFF, "Zen 2"), (25, 0x00, 0x0F, "Zen 3"),
+             (25, 0x10, 0x1F, "Zen 4"), (25, 0x20, 0x5F, "Zen 3"), (25, 0x60, 0xFF, "Zen 4"), (26, 0x00, 0xFF, "Zen 5"))
+
+
+def cpu_name(cpuinfo: str) -> str:
+    """The CPU of /proc/cpuinfo's text: its model name, and for AMD its family, model and core."""
+    field = lambda key: next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines()
+                              if line.split(":", 1)[0].strip() == key), "")
+    name, vendor = field("model name"), field("vendor_id")
+    if vendor != "AuthenticAMD" or not field("cpu family").isdigit() or not field("model").isdigit():
+        return name
+    fam, model = int(field("cpu family")), int(field("model"))
+    core = next((c for f, lo, hi, c in AMD_CORES if f == fam and lo <= model <= hi), "")
+    return f"{name} (family {fam} model {model}{': ' + core if core else ''})"
+
+
 def machine() -> str:
     import torch  # late: the report helpers are used without torch (docs/results/make_summary.py)
     cpu = platform.processor() or ""
     try:
         with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
+            cpu = cpu_name(f.read()) or cpu
+    except OSError:
         pass
     return (f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, torch {torch.__version__} "
             f"({torch.backends.cpu.get_cpu_capability()}), torch threads {torch.get_num_threads()} default / 1 used")

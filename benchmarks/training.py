@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -86,6 +87,19 @@ def env_only(env_id: str, steps: int, mode: str) -> float:
         if te or tr:
             env.reset()
     return steps / (time.perf_counter() - t)
+
+
+def _supports(root: Optional[str], options: dict) -> bool:
+    """Whether the checkout at root (None: this one) has these TrainConfig fields (an --against
+    checkout from before --spare-core or --kernels does not: its KIPPO is its one-core KIPPO)."""
+    if root is None or not options:
+        return True
+    try:
+        with open(os.path.join(root, "kippo", "config.py")) as f:
+            text = f.read()
+    except OSError:
+        return False
+    return all(re.search(rf"^\s+{name}: ", text, re.M) for name in options)
 
 
 def training(env_id: str, algo: str, seeds: int, iterations: int, root: Optional[str] = None, **options) -> dict:
@@ -221,7 +235,7 @@ def run(cfg: BenchConfig) -> str:
                     got: dict[str, list] = {}
                     for rep in range(cfg.repeats):
                         for name, root in reversed(sides):  # the other checkout first, then this one
-                            if options and root is not None:  # an older checkout: one core and one arithmetic
+                            if not _supports(root, options):  # an older checkout: one core and one arithmetic
                                 continue
                             status.update(f"{env_id}: {key} ({name}, {rep + 1}/{cfg.repeats})")
                             got.setdefault(name, []).append(training(env_id, algo, n, cfg.iterations, root,

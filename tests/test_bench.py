@@ -37,3 +37,17 @@ def test_the_floor_counts_the_representations_products_by_hand():
             (M * H, L, L), (L, M * H, L), (M * H, L, L),  # B
             (M, L, L), (M, L, L), (L, M, L), (M, L, L), (L, M, L), (M, L, L)]  # K over H = 2
     assert sorted(g) == sorted(want)
+
+
+def test_the_machine_line_names_amds_core():
+    """Benchmarks say which core they ran on: AMD's model name is only "AMD EPYC", and its cores
+    differ 2x in GEMM rate (the family and model say which)."""
+    from benchmarks.report import cpu_name
+    amd = "vendor_id\t: AuthenticAMD\ncpu family\t: {}\nmodel\t\t: {}\nmodel name\t: AMD EPYC\n"
+    assert cpu_name(amd.format(23, 1)) == "AMD EPYC (family 23 model 1: Zen 1)"
+    assert cpu_name(amd.format(23, 49)) == "AMD EPYC (family 23 model 49: Zen 2)"
+    assert cpu_name(amd.format(25, 1)) == "AMD EPYC (family 25 model 1: Zen 3)"
+    assert cpu_name(amd.format(25, 17)) == "AMD EPYC (family 25 model 17: Zen 4)"
+    assert cpu_name(amd.format(99, 1)) == "AMD EPYC (family 99 model 1)"  # unknown: the numbers alone
+    intel = "vendor_id\t: GenuineIntel\ncpu family\t: 6\nmodel\t\t: 106\nmodel name\t: Intel(R) Xeon(R) Platinum 8375C\n"
+    assert cpu_name(intel) == "Intel(R) Xeon(R) Platinum 8375C"
