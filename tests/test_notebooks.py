@@ -29,8 +29,9 @@ def execute(name: str, tmp_path, env: dict) -> nbformat.NotebookNode:
     os.environ.update(env)  # the kernel inherits the environment
     try:
         # outputs may trail a cell's reply by seconds on a loaded machine: nbclient's 4 s iopub wait
-        # would drop them silently (raise_on_iopub_timeout is off), so wait up to a minute
-        NotebookClient(nb, timeout=900, kernel_name="python3", iopub_timeout=60, startup_timeout=300,
+        # would drop them silently, so wait up to five minutes, and say so if even that is not enough
+        NotebookClient(nb, timeout=900, kernel_name="python3", iopub_timeout=300, raise_on_iopub_timeout=True,
+                       startup_timeout=300,
                        resources={"metadata": {"path": str(tmp_path)}}).execute()
     finally:
         for k, v in old.items():

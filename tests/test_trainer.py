@@ -4,6 +4,7 @@ uninterrupted, batched seeds == separate runs, checkpoints, and clear errors."""
 import csv
 import dataclasses
 import os
+import signal
 
 import numpy as np
 import pytest
@@ -326,6 +327,36 @@ def test_spare_core_is_on_where_a_core_is_free_and_refused_where_it_cannot_be_ex
                       (dict(algo="ppo"), "learns no representation")):
         with pytest.raises(ConfigError, match=word):
             spare_core.resolve(tiny(spare_core="on", **bad), workers=1)
+
+
+def test_spare_core_survives_waits_that_time_out(tiny, tmp_path, monkeypatch):
+    """On a loaded machine a wait for the helper times out and checks on it; the helper may have
+    ended its iteration by then. That check must keep the helper's "done" for finish(), not eat
+    it (finish() would wait for it forever). Every wait here checks, late, after it got its
+    semaphore, so the last one sees the "done" first; the run ends with the same numbers."""
+    import time
+
+    from kippo.training import spare_core
+
+    def late_wait(self, sem):
+        sem.acquire()
+        time.sleep(0.05)  # the helper steps and reports its iteration done meanwhile
+        self._check()
+    kw = dict(env_id="Hopper-v4", num_steps=64, num_minibatches=2, update_epochs=2, total_timesteps=64 * 2,
+              latent_dim=8, horizon=2)
+    off = train(tiny(run_dir=str(tmp_path / "off"), spare_core="off", **kw))[0]
+    monkeypatch.setattr(spare_core.SpareCore, "_wait", late_wait)
+
+    def hung(*_):
+        raise TimeoutError("the trainer waited two minutes for a helper that had ended its iteration")
+    before = signal.signal(signal.SIGALRM, hung)
+    signal.alarm(120)
+    try:
+        on = train(tiny(run_dir=str(tmp_path / "on"), spare_core="on", **kw))[0]
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, before)
+    assert rows(on.run_dir) == rows(off.run_dir)
 
 
 def test_spare_core_failure_is_reported_not_hung(tiny, monkeypatch):

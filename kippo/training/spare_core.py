@@ -117,6 +117,7 @@ class SpareCore:
             self.grads_in = ctx.Semaphore(0)  # phi_u's gradients of minibatch k are in the buffer
             self.stepped = ctx.Semaphore(0)  # the helper's step k is done (phi_u's weights are k+1's)
         self._aenc_acts = None
+        self._done = None  # the helper's end-of-iteration message, once received
         self.busy = False
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_serve, args=(state, self, child), name="kippo-representation", daemon=True)
@@ -166,15 +167,19 @@ class SpareCore:
             self._check()
 
     def finish(self) -> torch.Tensor:
-        while not self.conn.poll(1.0):
+        while self._done is None and not self.conn.poll(1.0):
             self._check()
-        self._raise_if_error(self.conn.recv())
+        msg, self._done = self._done or self.conn.recv(), None
+        self._raise_if_error(msg)
         self.busy = False
         return self.sums.clone()
 
     def _check(self) -> None:
-        if self.conn.poll():
-            self._raise_if_error(self.conn.recv())
+        """Raise the helper's error, if it sent one; keep its "done" for `finish` (a wait that
+        timed out on a loaded machine may see it first)."""
+        if self._done is None and self.conn.poll():
+            self._done = self.conn.recv()
+            self._raise_if_error(self._done)
         if not self.proc.is_alive():
             raise RuntimeError(f"the representation's process (--spare-core) ended with exit code "
                                f"{self.proc.exitcode} mid-update; rerun with --spare-core off to see the error here")
