@@ -5,7 +5,10 @@ make_summary.py's `audit` section holds them, and the CTE of every committed KIP
 the returns (rank correlations with bootstrap intervals).
 
     uv run python docs/results/audit_outcome.py ENV RUN_DIR [RUN_DIR ...]
+    uv run python docs/results/audit_outcome.py --into ablation_1m/rec_latent ENV RUN_DIR [RUN_DIR ...]
 
+--into: the CSV's folder under docs/results/<ENV>/ (default audit; an ablation row's runs go into
+that row's folder, beside its compare_runs.csv, where make_summary.py's audit table finds them).
 Run while the runs' checkpoints exist (they do not outlive a machine; the CSV does). Rows of seeds
 already in the CSV are replaced, others kept."""
 
@@ -51,8 +54,11 @@ def main(argv: list[str]) -> int:
     if len(argv) < 2:
         print(__doc__, file=sys.stderr)
         return 2
+    into = "audit"
+    if argv[0] == "--into":
+        into, argv = argv[1], argv[2:]
     env, dirs = argv[0], argv[1:]
-    path = os.path.join(HERE, env, "audit", "audit_runs.csv")
+    path = os.path.join(HERE, env, into, "audit_runs.csv")
     rows = {}
     if os.path.exists(path):
         with open(path) as f:

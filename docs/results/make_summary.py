@@ -243,6 +243,17 @@ def audit_table() -> str:
         cells = [cell([float(r[f]) for r in audit], ar) if audit else "not inspected"
                  for f in ("spectral_radius", "n_unstable", "cte20_learned_over_best_dmdc")]
         rows.append(f"| {env} | {cell(c, ret)} | " + " | ".join(cells) + " |")
+        for label, folder, algo, _ in ABLATION_ROWS:  # an ablation row whose checkpoints were inspected
+            audit = [r for r in runs_csv(env, "ablation_1m", folder or "", "audit_runs.csv") if r["algo"] == algo]
+            if not folder or not audit:
+                continue
+            runs = [r for r in runs_csv(env, "ablation_1m", folder, "compare_runs.csv") if r["algo"] == algo]
+            c = [float(r["cte"]) if r["cte"] else np.nan for r in runs]
+            ar = [float(r["final_ewma"]) for r in audit]
+            cells = [cell([float(r[f]) for r in audit], ar)
+                     for f in ("spectral_radius", "n_unstable", "cte20_learned_over_best_dmdc")]
+            rows.append(f"| {env}, ablation row {label} | {cell(c, [float(r['final_ewma']) for r in runs])} | "
+                        + " | ".join(cells) + " |")
     return "\n".join(rows)
 
 
