@@ -51,13 +51,12 @@ def run(cfg: JobsBenchConfig) -> str:
         f"| --jobs 1 | {w1:.1f} | 1.00 |",
         f"| --jobs {cfg.jobs} | {wn:.1f} | {w1 / wn:.2f} x faster |", "",
         f"Final EWMAs of the 8 runs {'equal' if same else 'DIFFER'} between the two (rtol 1e-5). What each "
-        "uses: `--jobs 1` trains each batch (PPO's 4 seeds, then KIPPO's) in one process, and KIPPO's with its "
-        "spare-core helper (`--spare-core auto`: a second core for the representation's half of each "
-        "minibatch); `--jobs N` splits each batch's seeds over N processes, each on one core and without a "
-        "helper (they fill the cores). So on 2 cores both use both cores for KIPPO, and the split gives "
-        f"{'more' if wn < w1 else 'less'}: {w1 / wn:.2f}x. A batch of 4 seeds costs much less than twice a batch "
-        "of 2 (the batched rows of the training throughput above), which is what halving the seeds per "
-        "process gives back.", "",
+        "uses: `--jobs 1` trains each batch (PPO's 4 seeds, then KIPPO's) with `kippo train`'s own worker "
+        "processes, one per core (4 seeds on 2 cores: 2 workers of 2 seeds, no spare-core helper: they fill "
+        "the cores); `--jobs N` splits each batch's seeds over N job processes, spawned once for the whole "
+        "command, each on its share of the cores. On 2 cores both train 2 seeds per process on both cores, so "
+        f"the arithmetic is the same and the ratio ({w1 / wn:.2f}x) is how the processes are started and "
+        "scheduled, not what they compute.", "",
     ])
     print(report)
     if cfg.out:

@@ -36,8 +36,10 @@ class ExperimentOptions:
     out: str = "runs/experiment"
     """output directory (tables, figures, and the runs under runs/); re-run to continue"""
     jobs: int = 1
-    """worker processes (one core each): every method's seeds are split among them, so N jobs
-    train N groups at once; results do not depend on it (with --address: N Ray tasks per method)"""
+    """processes: every method's seeds are split among them, so N jobs train N groups at once, each
+    on its share of the cores (--jobs 1: one job on every core, which `kippo train` fills as it does
+    alone: worker processes, or one seed and its spare core); results do not depend on it (with
+    --address: N Ray tasks per method, one CPU each)"""
     address: Optional[str] = None
     """address of an existing Ray cluster: run the jobs there as Ray tasks (its nodes need this
     kippo installed and --out on a shared filesystem, at the same path)"""
