@@ -49,7 +49,7 @@ from kippo.terms import TERMS, needed, weights_of
 from kippo.config import TrainConfig
 from kippo.errors import ConfigError
 from kippo.run.procs import cores
-from kippo.algo.losses import ActionEncoderPass, _mlp_backward, _mlp_forward
+from kippo.algo.losses import ActionEncoderPass
 from kippo.algo.rollout import HorizonWindows
 from kippo.training.minibatch import representation_grad, representation_step
 
@@ -106,7 +106,8 @@ class SpareCore:
         self.perms = shared(E, S, T, dtype=torch.long)  # every epoch's shuffle, drawn here
         self.y0 = shared(E * (T // M), S, M, L)  # phi_x(x_t) of minibatch k's window starts
         self.sums = shared(len(TERMS), S)
-        self.km, self.fast, self.M, self.n_mb = state.km, cfg.kernels != "reference", M, E * (T // M)
+        self.M, self.n_mb = M, E * (T // M)
+        self.phi_u = ActionEncoderPass.in_process(state.km, cfg.kernels != "reference")  # run here with the split
         self.split = splits_action_encoder(cfg)
         ctx = mp.get_context("fork")  # the helper inherits the state; nothing is pickled
         self.ready = ctx.Semaphore(0)  # released once per minibatch whose phi_x(x_t) is written
@@ -142,7 +143,7 @@ class SpareCore:
         if self.split:
             self._wait(self.dv_ready)
             with torch.no_grad():
-                _mlp_backward(self.km.action_encoder, self._aenc_acts, self.d_v, False, self.fast)
+                self.phi_u.backward(self._aenc_acts, self.d_v)
             self.grads_in.release()
             if k + 1 < self.n_mb:
                 self._wait(self.stepped)
@@ -158,7 +159,7 @@ class SpareCore:
         ar = torch.arange(mb.shape[0])[:, None]
         u = self.windows.acts[ar, mb]  # [S, M, H, A]
         with torch.no_grad():
-            v, self._aenc_acts = _mlp_forward(self.km.action_encoder, u.reshape(u.shape[0], -1, u.shape[-1]), self.fast)
+            v, self._aenc_acts = self.phi_u.forward(u.reshape(u.shape[0], -1, u.shape[-1]))  # [S, M*H, La]
         self.v.copy_(v)
         self.v_ready.release()
 
