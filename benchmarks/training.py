@@ -31,6 +31,7 @@ from benchmarks import floor as bench_floor
 from benchmarks.report import command, machine, parse, read_section, write_section  # noqa: F401 - read_section: the docs' tests
 from kippo.envs import TrialEnvs, check_env_id
 from kippo.errors import ConfigError
+from kippo.run.procs import cores
 
 # the measuring code of one training, run as a script on either checkout's packages (PYTHONPATH)
 ONE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "training_one.py")
@@ -181,6 +182,42 @@ def targets(r_by_env: dict, cleanrl_sps: Optional[float], seeds: int, base: Opti
     return out
 
 
+def at_floor(r_by_env: dict, floors: dict, seeds: int, workers: int) -> dict:
+    """What the speed targets' figures would be if the representation's update ran at its floor
+    (its GEMMs at this core's rate plus the fast tanh, `benchmarks.floor`) and everything else took
+    what it took in this run: the best the issue's lever 2 (the representation near the matmul rate)
+    can give on this CPU with this arithmetic. A target this misses is out of reach here whatever
+    the representation's code does. r_by_env: env -> one checkout's results; floors: env -> floor
+    seconds per iteration (fast); workers: the worker processes several seeds train on.
+
+    One seed: KIPPO's iteration less the representation's measured share (KIPPO's one-core update
+    less PPO's) plus the floor; with the spare core, the update's work (PPO's share plus the floor)
+    split evenly over two cores, no hand-off. Several seeds: a worker's iteration (2048 steps of
+    each of its seeds / aggregate steps/s) with its representation share (KIPPO's update less PPO's,
+    both of that many seeds) replaced by its seeds' floors."""
+    out = {}
+    r = r_by_env.get("Hopper-v4")
+    if r is None or "Hopper-v4" not in floors:
+        return out
+    fl = floors["Hopper-v4"]
+    it = lambda k: 2048 / r[k]["sps"]  # seconds per iteration, one seed
+    rep1 = r["kippo_x1_onecore"]["update_s"] - r["ppo_x1"]["update_s"]
+    out["one core"] = (it("kippo_x1_onecore") - rep1 + fl) / it("ppo_x1")
+    ppo_share = r["ppo_x1"]["update_s"]
+    out["spare core"] = (it("kippo_x1") - r["kippo_x1"]["update_s"] + (ppo_share + fl) / 2) / it("ppo_x1")
+
+    def several(rr: dict, floor_s: float) -> float:  # minutes for seeds x 1M at the floor
+        t_w = 2048 * seeds / rr[f"kippo_x{seeds}"]["sps"]  # one worker's iteration, seconds
+        rep_w = rr[f"kippo_x{seeds}"]["update_s"] - rr[f"ppo_x{seeds}"]["update_s"]
+        t_w = t_w - rep_w + seeds / workers * floor_s
+        return 1e6 * seeds / (2048 * seeds / t_w) / 60
+
+    out["seeds"] = several(r, fl)
+    if "HalfCheetah-v4" in r_by_env and "HalfCheetah-v4" in floors:
+        out["halfcheetah"] = several(r_by_env["HalfCheetah-v4"], floors["HalfCheetah-v4"])
+    return out
+
+
 def _median(results: list[dict]) -> dict:
     """Each number's median over repeated measurements of one training."""
     return {k: float(np.median([x[k] for x in results])) if isinstance(results[0][k], (int, float)) else results[0][k]
@@ -257,7 +294,8 @@ def run(cfg: BenchConfig) -> str:
         console.print("\n".join(floor_block))
         lines += floor_block
         if "Hopper-v4" in by_env:
-            block = _targets_block(by_env, sides, cleanrl_sps, cfg.seeds)
+            block = _targets_block(by_env, sides, cleanrl_sps, cfg.seeds,
+                                   {f.env_id: f.floor_s("fast") for f in floors})
             console.print("\n".join(block))
             lines += block
     argv = command("training", cfg)
@@ -324,13 +362,22 @@ def _env_block(env_id: str, env: dict, r: dict, sides: list, seeds: int) -> list
     return rows + [""]
 
 
-def _targets_block(by_env: dict, sides: list, cleanrl_sps: Optional[float], seeds: int) -> list[str]:
+def _targets_block(by_env: dict, sides: list, cleanrl_sps: Optional[float], seeds: int,
+                   floors: Optional[dict] = None) -> list[str]:
     names = [n for n, _ in sides]
     base = by_env["Hopper-v4"][names[1]] if len(names) > 1 else None
     figs = {n: targets({e: r[n] for e, r in by_env.items()}, cleanrl_sps, seeds, base if n == names[0] else None)
             for n in names}
-    rows = ["### Targets (issue 35)", "", "| figure | target | " + " | ".join(names) + " | this checkout |",
-            "|---|---|" + "---:|" * len(names) + "---|"]
+    bound = at_floor({e: r[names[0]] for e, r in by_env.items()}, floors or {}, seeds, min(seeds, cores()))
+    bound_of = [bound.get("one core"), bound.get("spare core"), bound.get("seeds"), bound.get("halfcheetah")]
+    rows = ["### Targets (issue 35)", "",
+            "The last column is `at_floor`: the figure if this checkout's representation ran at its floor (the "
+            "section above: its GEMMs at this core's rate plus the fast tanh) and everything else took what it "
+            "took here; with the spare core, the update's work split evenly over both cores. A target that "
+            "column misses is out of this CPU's reach with this arithmetic, whatever the representation's code "
+            "does.", "",
+            "| figure | target | " + " | ".join(names) + " | this checkout | at the floor |",
+            "|---|---|" + "---:|" * len(names) + "---|---:|"]
     for i, (what, target, _, unit) in enumerate(figs[names[0]]):
         vals = [next((f[2] for f in figs[n] if f[0] == what), None) for n in names]
         if unit == "min":
@@ -339,7 +386,12 @@ def _targets_block(by_env: dict, sides: list, cleanrl_sps: Optional[float], seed
             cells = [_fmt(v, unit) for v in vals]
         v0 = vals[0]
         verdict = "not measured" if v0 is None else ("pass" if _LIMITS[target](v0) else "miss")
-        rows.append(f"| {what} | {target} | " + " | ".join(cells) + f" | {verdict} |")
+        b = bound_of[i] if i < 4 and target in ("<= 1.6x", "<= 1.25x", "<= 20 min (>= 3,500 steps/s)", "<= 40 min") \
+            else None
+        cell = "" if b is None else (f"{_fmt(b, unit)} ({'within' if _LIMITS[target](b) else 'out of'} reach)"
+                                     if unit == "x" else f"{b:.0f} min ({1e6 * seeds / b / 60:.0f} steps/s; "
+                                     f"{'within' if _LIMITS[target](b) else 'out of'} reach)")
+        rows.append(f"| {what} | {target} | " + " | ".join(cells) + f" | {verdict} | {cell} |")
     return rows + [""]
 
 

@@ -51,3 +51,20 @@ def test_the_machine_line_names_amds_core():
     assert cpu_name(amd.format(99, 1)) == "AMD EPYC (family 99 model 1)"  # unknown: the numbers alone
     intel = "vendor_id\t: GenuineIntel\ncpu family\t: 6\nmodel\t\t: 106\nmodel name\t: Intel(R) Xeon(R) Platinum 8375C\n"
     assert cpu_name(intel) == "Intel(R) Xeon(R) Platinum 8375C"
+
+
+def test_the_targets_at_the_floor_by_hand():
+    """at_floor replaces the representation's measured share by its floor, on numbers chosen so
+    the arithmetic is done by hand: PPO's iteration 1 s (0.4 s update); KIPPO on one core 2 s
+    (1.4 s update: the representation 1 s), with the spare core 1.5 s (0.9 s update); floor 0.5 s."""
+    r = {"ppo_x1": {"sps": 2048, "update_s": 0.4}, "kippo_x1_onecore": {"sps": 1024, "update_s": 1.4},
+         "kippo_x1": {"sps": 2048 / 1.5, "update_s": 0.9},
+         "ppo_x4": {"sps": 8192, "update_s": 0.5}, "kippo_x4": {"sps": 4096, "update_s": 1.5}}
+    got = bench.at_floor({"Hopper-v4": r}, {"Hopper-v4": 0.5}, seeds=4, workers=2)
+    assert got["one core"] == pytest.approx((2.0 - 1.0 + 0.5) / 1.0)  # 1.5x
+    assert got["spare core"] == pytest.approx((1.5 - 0.9) + (0.4 + 0.5) / 2)  # 1.05x
+    # a worker: 2 seeds x 2048 steps in 2 s, its representation share 1 s -> 2 x 0.5 s: still 2 s
+    assert got["seeds"] == pytest.approx(4e6 / (8192 / 2.0) / 60)
+    assert "halfcheetah" not in got
+    got = bench.at_floor({"Hopper-v4": r, "HalfCheetah-v4": r}, {"Hopper-v4": 0.5, "HalfCheetah-v4": 1.0}, 4, 2)
+    assert got["halfcheetah"] == pytest.approx(4e6 / (8192 / 3.0) / 60)  # 2 - 1 + 2 x 1.0 = 3 s
