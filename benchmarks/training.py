@@ -210,7 +210,7 @@ def at_floor(r_by_env: dict, floors: dict, seeds: int, workers: int) -> dict:
         t_w = 2048 * seeds / rr[f"kippo_x{seeds}"]["sps"]  # one worker's iteration, seconds
         rep_w = rr[f"kippo_x{seeds}"]["update_s"] - rr[f"ppo_x{seeds}"]["update_s"]
         t_w = t_w - rep_w + seeds / workers * floor_s
-        return 1e6 * seeds / (2048 * seeds / t_w) / 60
+        return 1e6 / 2048 * t_w / 60  # 1M steps of each seed: 1e6 / 2048 worker iterations
 
     out["seeds"] = several(r, fl)
     if "HalfCheetah-v4" in r_by_env and "HalfCheetah-v4" in floors:
@@ -369,7 +369,8 @@ def _targets_block(by_env: dict, sides: list, cleanrl_sps: Optional[float], seed
     figs = {n: targets({e: r[n] for e, r in by_env.items()}, cleanrl_sps, seeds, base if n == names[0] else None)
             for n in names}
     bound = at_floor({e: r[names[0]] for e, r in by_env.items()}, floors or {}, seeds, min(seeds, cores()))
-    bound_of = [bound.get("one core"), bound.get("spare core"), bound.get("seeds"), bound.get("halfcheetah")]
+    bound_of = {"<= 1.6x": bound.get("one core"), "<= 1.25x": bound.get("spare core"),  # target -> its floor figure
+                "<= 20 min (>= 3,500 steps/s)": bound.get("seeds"), "<= 40 min": bound.get("halfcheetah")}
     rows = ["### Targets (issue 35)", "",
             "The last column is `at_floor`: the figure if this checkout's representation ran at its floor (the "
             "section above: its GEMMs at this core's rate plus the fast tanh) and everything else took what it "
@@ -378,7 +379,7 @@ def _targets_block(by_env: dict, sides: list, cleanrl_sps: Optional[float], seed
             "does.", "",
             "| figure | target | " + " | ".join(names) + " | this checkout | at the floor |",
             "|---|---|" + "---:|" * len(names) + "---|---:|"]
-    for i, (what, target, _, unit) in enumerate(figs[names[0]]):
+    for what, target, _, unit in figs[names[0]]:
         vals = [next((f[2] for f in figs[n] if f[0] == what), None) for n in names]
         if unit == "min":
             cells = [f"{v:.0f} min ({1e6 * seeds / v / 60:.0f} steps/s)" if v else "-" for v in vals]
@@ -386,11 +387,12 @@ def _targets_block(by_env: dict, sides: list, cleanrl_sps: Optional[float], seed
             cells = [_fmt(v, unit) for v in vals]
         v0 = vals[0]
         verdict = "not measured" if v0 is None else ("pass" if _LIMITS[target](v0) else "miss")
-        b = bound_of[i] if i < 4 and target in ("<= 1.6x", "<= 1.25x", "<= 20 min (>= 3,500 steps/s)", "<= 40 min") \
-            else None
-        cell = "" if b is None else (f"{_fmt(b, unit)} ({'within' if _LIMITS[target](b) else 'out of'} reach)"
-                                     if unit == "x" else f"{b:.0f} min ({1e6 * seeds / b / 60:.0f} steps/s; "
-                                     f"{'within' if _LIMITS[target](b) else 'out of'} reach)")
+        b = bound_of.get(target)
+        cell = ""
+        if b is not None:
+            reach = "within" if _LIMITS[target](b) else "out of"
+            cell = (f"{_fmt(b, unit)} ({reach} reach)" if unit == "x"
+                    else f"{b:.0f} min ({1e6 * seeds / b / 60:.0f} steps/s; {reach} reach)")
         rows.append(f"| {what} | {target} | " + " | ".join(cells) + f" | {verdict} | {cell} |")
     return rows + [""]
 
