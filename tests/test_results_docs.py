@@ -5,6 +5,7 @@ and units.json: a landed run whose make_summary.py was not rerun, or a hand edit
 markers, fails here."""
 
 import importlib.util
+import json
 import os
 
 import pytest
@@ -14,15 +15,15 @@ from kippo.run.sections import read_section, write_section
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location("make_summary", os.path.join(ROOT, "docs", "results",
-                                                                             "make_summary.py"))
+def _load(name):
+    """One of docs/results' scripts, as a module (they are scripts, not a package)."""
+    spec = importlib.util.spec_from_file_location(name, os.path.join(ROOT, "docs", "results", f"{name}.py"))
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
 
 
-MOD = _load()
+MOD = _load("make_summary")
 
 
 @pytest.mark.parametrize("key", list(MOD.SECTIONS), ids=lambda k: f"{os.path.relpath(k[0], ROOT)}:{k[1]}")
@@ -69,14 +70,6 @@ def test_grid_table_keeps_the_thesis_settings_not_run_yet(monkeypatch):
     assert rows[0][3] != "not run yet" and rows[0][2] == "1-4"
 
 
-def _load_append():
-    spec = importlib.util.spec_from_file_location("append_grid_setting", os.path.join(
-        ROOT, "docs", "results", "append_grid_setting.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def _write(path, fields, rows):
     import csv
     with open(path, "w", newline="") as f:
@@ -88,7 +81,7 @@ def _write(path, fields, rows):
 def test_append_grid_setting_puts_a_compare_unit_where_kippo_grid_would(tmp_path):
     # a landed grid of Walker2d (baseline 1000 ± 100, (16, 1)) and a `kippo compare` unit of (48, 10)
     from kippo.experiments.tables import RUN_FIELDS, SUMMARY_FIELDS
-    app = _load_append()
+    app = _load("append_grid_setting")
     grid = tmp_path / "res" / "Walker2d-v4" / "grid"
     grid.mkdir(parents=True)
     unit = tmp_path / "unit"
@@ -133,7 +126,7 @@ def test_append_grid_setting_builds_a_grid_a_unit_at_a_time(tmp_path):
     # no ENV/grid yet: a setting first (no baseline, so no % difference), then the PPO baseline, which
     # goes first and gives the setting its % difference; a second baseline is refused
     from kippo.experiments.tables import RUN_FIELDS, SUMMARY_FIELDS
-    app = _load_append()
+    app = _load("append_grid_setting")
     res = tmp_path / "res"
     koop = dict(env="BipedalWalker-v3", method="KIPPO", algo="kippo", setting="baseline", latent_dim=16, horizon=3,
                 final_ewma_mean=220, final_ewma_std=10, cte_mean=0.1, cte_std=0.01, seeds=2)
@@ -215,3 +208,56 @@ def test_done_units_files_exist():
         assert os.path.isdir(path), f"{u['unit']!r}: docs/results/{u['files']} does not exist"
         assert {"compare_runs.csv", "grid_runs.csv"} & set(os.listdir(path)), (
             f"{u['unit']!r}: docs/results/{u['files']} has no compare_runs.csv or grid_runs.csv")
+
+
+def test_land_unit_lands_a_unit_in_parts_and_refuses_what_would_lose_landed_work(tmp_path):
+    # a planned unit of two parts on the same --out: part 1 lands as running; a report of part 2's
+    # seeds alone would drop part 1's from the destination and is refused; the report over all
+    # seeds lands it done, with both parts' wall times; a done unit, another environment's report
+    # and an unknown unit are refused before anything is copied
+    from kippo.experiments.tables import RUN_FIELDS, SUMMARY_FIELDS
+    land = _load("land_unit")
+    res, out = tmp_path / "res", tmp_path / "out"
+    res.mkdir()
+    out.mkdir()
+    unit = "LunarLander controls, seeds 1-4"
+    (res / "units.json").write_text(json.dumps({"about": "", "units": [dict(
+        unit=unit, env="LunarLanderContinuous-v3", item="controls", command=[], commit="9b11015", wall="",
+        status="planned", files="", result="", notes="")]}))
+
+    def report(seeds, env="LunarLanderContinuous-v3"):
+        runs = [dict(env=env, algo=a, seed=s, final_ewma=v + s) for a, v in (("ppo_encoder", 200), ("ppo_random_encoder", 100))
+                for s in seeds]
+        _write(out / "compare_runs.csv", RUN_FIELDS, runs)
+        _write(out / "compare.csv", SUMMARY_FIELDS, [dict(env=env, algo="ppo_encoder")])
+
+    into = "LunarLanderContinuous-v3/ablation_1m/controls"
+    report([1, 2])
+    rec = land.main(unit, str(out), into, "10 min", running=True, results_dir=str(res), summary=False)
+    assert (rec["status"], rec["wall"], rec["files"]) == ("running", "10 min", into + "/")
+    # mean ± population std of 201, 202: 201.50 ± 0.50
+    assert rec["result"] == ("ppo_encoder 201.50 ± 0.50 (2 seeds: s1 201.0, s2 202.0); "
+                             "ppo_random_encoder 101.50 ± 0.50 (2 seeds: s1 101.0, s2 102.0)")
+    report([3, 4])
+    with pytest.raises(SystemExit, match=r"drops 4 run\(s\) already landed .*ppo_encoder s1"):
+        land.main(unit, str(out), into, "11 min", results_dir=str(res), summary=False)
+    assert len(land._rows(str(res / into / "compare_runs.csv"))) == 4  # part 1's rows are still there
+    report([1, 2, 3, 4])
+    rec = land.main(unit, str(out), into, "11 min", results_dir=str(res), summary=False)
+    assert (rec["status"], rec["wall"]) == ("done", "10 min + 11 min")
+    assert len(rec["land"]) == 1 and "--into " + into in rec["land"][0]
+    assert json.loads((res / "units.json").read_text())["units"][0] == rec
+    assert len(land._rows(str(res / into / "compare_runs.csv"))) == 8
+    with pytest.raises(SystemExit, match="already done"):
+        land.main(unit, str(out), into, "1 min", results_dir=str(res), summary=False)
+    with pytest.raises(SystemExit, match="no unit named"):
+        land.main("LunarLander control", str(out), into, "1 min", results_dir=str(res), summary=False)
+    rec = json.loads((res / "units.json").read_text())
+    rec["units"][0]["status"] = "running"
+    (res / "units.json").write_text(json.dumps(rec))
+    report([1, 2, 3, 4], env="Hopper-v4")
+    with pytest.raises(SystemExit, match="runs are of Hopper-v4, the unit's is LunarLanderContinuous-v3"):
+        land.main(unit, str(out), into, "1 min", results_dir=str(res), summary=False)
+    report([1, 2, 3, 4])
+    with pytest.raises(SystemExit, match="must be a folder under LunarLanderContinuous-v3/"):
+        land.main(unit, str(out), "Hopper-v4/ablation_1m/controls", "1 min", results_dir=str(res), summary=False)

@@ -1,0 +1,115 @@
+"""Land one unit of units.json: copy a `kippo compare` run directory's report into docs/results and
+bring the unit's record up to date (files, status, wall, result, how it was landed), then rerun
+make_summary.py so that README.md's tables include it.
+
+Why: runs/ does not outlive a machine, so a unit is landed as soon as it (or one of its parts)
+finishes. A long unit trains in parts on the same --out; each part's report covers only its own
+seeds, so the safe order is: read every part's seeds first (`kippo compare ... --seeds <all>
+--report-only`), then land. This script refuses what would lose landed work: a report that drops
+seeds already landed in the destination, a second landing of a unit marked done, a report of
+another environment than the unit's. Everything is checked before a file is copied.
+
+    uv run python docs/results/land_unit.py "LunarLander controls, seeds 1-12: ppo_encoder, ppo_random_encoder" \\
+        runs/ctrl_LunarLanderContinuous-v3 --into LunarLanderContinuous-v3/ablation_1m/controls \\
+        --wall "46 min (18:37-19:23 on 2 cores, AMD EPYC Zen 2)" --running
+
+`--running`: more parts are to come (the record stays `running`); a later landing of the same unit
+appends its wall time to the record's (`a + b`). Without it the unit is `done`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+REPORT = ("compare.csv", "compare_runs.csv", "compare.md", "curves.png")  # what `kippo compare` writes to --out
+REQUIRED = REPORT[:2]
+
+
+def _rows(path: str) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def result_text(runs: list[dict]) -> str:
+    """Per algorithm: the final EWMA's mean ± population std over seeds (as `kippo compare` prints
+    it), then each seed's value in seed order."""
+    parts = []
+    for algo in dict.fromkeys(r["algo"] for r in runs):
+        mine = sorted((int(r["seed"]), float(r["final_ewma"])) for r in runs if r["algo"] == algo)
+        v = [x for _, x in mine]
+        seeds = ", ".join(f"s{s} {x:.1f}" for s, x in mine)
+        parts.append(f"{algo} {statistics.fmean(v):.2f} ± {statistics.pstdev(v):.2f} ({len(v)} seeds: {seeds})")
+    return "; ".join(parts)
+
+
+def main(unit: str, run_dir: str, into: str, wall: str, running: bool = False, results_dir: str = HERE,
+         summary: bool = True) -> dict:
+    """Check everything, then copy the report to results_dir/into and update the unit's record in
+    results_dir/units.json; returns the record."""
+    units_path = os.path.join(results_dir, "units.json")
+    with open(units_path) as f:
+        book = json.load(f)
+    rec = next((u for u in book["units"] if u["unit"] == unit), None)
+    if rec is None:
+        near = [u["unit"] for u in book["units"] if u["unit"].split()[0] == unit.split()[0]] if unit.split() else []
+        sys.exit(f"land_unit: no unit named {unit!r} in {units_path}; give its `unit` field exactly"
+                 + (" (units starting alike: " + "; ".join(near) + ")" if near else ""))
+    if rec["status"] == "done":
+        sys.exit(f"land_unit: {unit!r} is already done (files {rec['files']!r}); landing it again would "
+                 "overwrite what is saved. Edit units.json by hand if it must change.")
+    missing = [f for f in REQUIRED if not os.path.isfile(os.path.join(run_dir, f))]
+    if missing:
+        sys.exit(f"land_unit: {run_dir} has no {', '.join(missing)}: give the --out of a finished `kippo compare`, "
+                 "or read its runs with the same command and --report-only")
+    runs = _rows(os.path.join(run_dir, "compare_runs.csv"))
+    envs = sorted({r["env"] for r in runs})
+    if envs != [rec["env"]]:
+        sys.exit(f"land_unit: {run_dir}'s runs are of {', '.join(envs) or 'no environment'}, the unit's is {rec['env']}")
+    into = into.strip("/")
+    if into.split("/")[0] != rec["env"] or ".." in into.split("/"):
+        sys.exit(f"land_unit: --into {into!r} must be a folder under {rec['env']}/ (e.g. {rec['env']}/ablation_1m/rec)")
+    dest = os.path.join(results_dir, into)
+    landed_path = os.path.join(dest, "compare_runs.csv")
+    if os.path.isfile(landed_path):
+        new = {(r["algo"], int(r["seed"])) for r in runs}
+        lost = sorted({(r["algo"], int(r["seed"])) for r in _rows(landed_path)} - new)
+        if lost:
+            sys.exit(f"land_unit: {run_dir}'s report drops {len(lost)} run(s) already landed in {into}/ "
+                     f"({', '.join(f'{a} s{s}' for a, s in lost)}): read every part's seeds first, "
+                     "`kippo compare <the unit's flags> --seeds <all its seeds> --out <its --out> --report-only`")
+    os.makedirs(dest, exist_ok=True)
+    for name in REPORT:
+        if os.path.isfile(os.path.join(run_dir, name)):
+            shutil.copy(os.path.join(run_dir, name), dest)
+    rec["wall"] = f"{rec['wall']} + {wall}" if rec["status"] == "running" and rec["wall"] else wall
+    rec["status"] = "running" if running else "done"
+    rec["files"] = into + "/"
+    rec["result"] = result_text(runs)
+    how = f'uv run python docs/results/land_unit.py "{unit}" {os.path.normpath(run_dir)} --into {into}'
+    rec["land"] = [c for c in rec.get("land", []) if c != how] + [how]
+    with open(units_path, "w") as f:
+        json.dump(book, f, indent=1, ensure_ascii=False)
+        f.write("\n")
+    if summary:  # the whole of make_summary.py: README tables, outcome links, figures
+        subprocess.run([sys.executable, os.path.join(HERE, "make_summary.py")], check=True, stdout=subprocess.DEVNULL)
+    return rec
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("unit", help="the unit's `unit` field in units.json, exactly")
+    ap.add_argument("run_dir", help="the unit's --out, after its last part (or --report-only over all its seeds)")
+    ap.add_argument("--into", required=True, help="destination under docs/results, e.g. ENV/ablation_1m/rec")
+    ap.add_argument("--wall", required=True, help="wall time as logged, with the machine and what ran beside it")
+    ap.add_argument("--running", action="store_true", help="more parts are to come: the unit stays `running`")
+    a = ap.parse_args()
+    r = main(a.unit, a.run_dir, a.into, a.wall, a.running)
+    print(f"{r['unit']}: {r['status']}, {r['files']}: {r['result']}")
