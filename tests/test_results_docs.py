@@ -10,6 +10,7 @@ import os
 
 import pytest
 
+from kippo.experiments.tables import read_csv
 from kippo.run.sections import read_section, write_section
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -107,17 +108,17 @@ def test_append_grid_setting_puts_a_compare_unit_where_kippo_grid_would(tmp_path
     row = app.main("Walker2d-v4", str(unit), str(tmp_path / "res"))
     # % differences as kippo grid computes them against its baseline: 100 (1200 - 1000) / 1000, 100 (150 - 100) / 100
     assert row["setting"] == "latent=48 H=10" and row["pct_diff_mean"] == 20.0 and row["pct_diff_std"] == 50.0
-    runs = app.read(str(grid / "grid_runs.csv"))
+    runs = read_csv(str(grid / "grid_runs.csv"))
     assert [(r["label"], r["seed"], r["final_ewma"]) for r in runs[4:]] == [
         ("Walker2d-v4 kippo_L48_H10", "1", "1050"), ("Walker2d-v4 kippo_L48_H10", "2", "1350")]
-    assert len(app.read(str(grid / "grid.csv"))) == 3
+    assert len(read_csv(str(grid / "grid.csv"))) == 3
     md = open(grid / "grid.md").read()
     assert "|  | 10 | 1200.00 | 150.00 | 0.200 | 0.020 |" in md.split("Prediction horizon")[1]
     assert "|  | 16 | 800.00 | 50.00 |" in md.split("Prediction horizon")[0]
     with pytest.raises(SystemExit, match="already has"):  # a second append would count the unit twice
         app.main("Walker2d-v4", str(unit), str(tmp_path / "res"))
     _write(unit / "compare_runs.csv", RUN_FIELDS, [dict(env="Walker2d-v4", algo="kippo", seed=5, final_ewma=1)])
-    _write(grid / "grid.csv", SUMMARY_FIELDS, app.read(str(grid / "grid.csv"))[:2])
+    _write(grid / "grid.csv", SUMMARY_FIELDS, read_csv(str(grid / "grid.csv"))[:2])
     with pytest.raises(SystemExit, match="not the grid's seeds"):
         app.main("Walker2d-v4", str(unit), str(tmp_path / "res"))
 
@@ -142,10 +143,10 @@ def test_append_grid_setting_builds_a_grid_a_unit_at_a_time(tmp_path):
     assert first["setting"] == "latent=16 H=3" and first["pct_diff_mean"] == ""
     app.main("BipedalWalker-v3", str(tmp_path / "p"), str(res))
     grid = res / "BipedalWalker-v3" / "grid"
-    summary = app.read(str(grid / "grid.csv"))
+    summary = read_csv(str(grid / "grid.csv"))
     assert [r["setting"] for r in summary] == ["baseline", "latent=16 H=3"]
     assert float(summary[1]["pct_diff_mean"]) == 10.0 and float(summary[1]["pct_diff_std"]) == -50.0
-    assert [r["label"] for r in app.read(str(grid / "grid_runs.csv"))] == (
+    assert [r["label"] for r in read_csv(str(grid / "grid_runs.csv"))] == (
         ["BipedalWalker-v3 ppo"] * 2 + ["BipedalWalker-v3 kippo_L16_H3"] * 2)
     md = open(grid / "grid.md").read()
     assert md.count(app.NOTE) == 2 and "(16, 3), trained alone" in md and "PPO (the baseline), trained alone" in md
@@ -241,13 +242,13 @@ def test_land_unit_lands_a_unit_in_parts_and_refuses_what_would_lose_landed_work
     report([3, 4])
     with pytest.raises(SystemExit, match=r"drops 4 run\(s\) already landed .*ppo_encoder s1"):
         land.main(unit, str(out), into, "11 min", results_dir=str(res), summary=False)
-    assert len(land._rows(str(res / into / "compare_runs.csv"))) == 4  # part 1's rows are still there
+    assert len(read_csv(str(res / into / "compare_runs.csv"))) == 4  # part 1's rows are still there
     report([1, 2, 3, 4])
     rec = land.main(unit, str(out), into, "11 min", results_dir=str(res), summary=False)
     assert (rec["status"], rec["wall"]) == ("done", "10 min + 11 min")
     assert len(rec["land"]) == 1 and "--into " + into in rec["land"][0]
     assert json.loads((res / "units.json").read_text())["units"][0] == rec
-    assert len(land._rows(str(res / into / "compare_runs.csv"))) == 8
+    assert len(read_csv(str(res / into / "compare_runs.csv"))) == 8
     with pytest.raises(SystemExit, match="already done"):
         land.main(unit, str(out), into, "1 min", results_dir=str(res), summary=False)
     with pytest.raises(SystemExit, match="no unit named"):

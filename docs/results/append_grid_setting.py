@@ -17,21 +17,15 @@ first or last; a first unit creates ENV/grid/).
 
 from __future__ import annotations
 
-import csv
 import os
 import sys
 
 from kippo.config import ENV_DEFAULTS
 from kippo.experiments.grid import _lead  # the setting columns of kippo grid's own grid.md
 from kippo.experiments.runner import pct_diff
-from kippo.experiments.tables import RUN_FIELDS, SUMMARY_FIELDS, ewma_cte_markdown, fmt, write_csv
+from kippo.experiments.tables import RUN_FIELDS, SUMMARY_FIELDS, ewma_cte_markdown, fmt, read_csv, write_csv
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-
-
-def read(path: str) -> list[dict]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
 
 
 def grid_markdown(env: str, rows: list[dict], seeds: list[int], notes: list[str]) -> str:
@@ -66,15 +60,15 @@ def _with_pct(row: dict, base: dict) -> dict:
 def main(env: str, unit: str, results_dir: str = HERE) -> dict:
     """Returns the appended summary row."""
     grid_dir = os.path.join(results_dir, env, "grid")
-    new_sum = read(os.path.join(unit, "compare.csv"))
-    new_runs = read(os.path.join(unit, "compare_runs.csv"))
+    new_sum = read_csv(os.path.join(unit, "compare.csv"))
+    new_runs = read_csv(os.path.join(unit, "compare_runs.csv"))
     if len(new_sum) != 1 or new_sum[0]["algo"] not in ("kippo", "ppo") or new_sum[0]["env"] != env:
         raise SystemExit(f"{unit}/compare.csv: expected one KIPPO or PPO row of {env}, found {len(new_sum)} rows "
                          "(a unit is `kippo compare --algos kippo --latent-dim L --horizon H` or `--algos ppo`)")
     row = dict(new_sum[0])
     old = os.path.exists(os.path.join(grid_dir, "grid.csv"))
-    summary = read(os.path.join(grid_dir, "grid.csv")) if old else []
-    runs = read(os.path.join(grid_dir, "grid_runs.csv")) if old else []
+    summary = read_csv(os.path.join(grid_dir, "grid.csv")) if old else []
+    runs = read_csv(os.path.join(grid_dir, "grid_runs.csv")) if old else []
     md_path = os.path.join(grid_dir, "grid.md")
     notes = [ln.rstrip("\n") for ln in open(md_path) if ln.startswith(NOTE)] if os.path.exists(md_path) else []
     base = next((r for r in summary if r["setting"] == "baseline"), None)

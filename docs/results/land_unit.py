@@ -20,7 +20,6 @@ appends its wall time to the record's (`a + b`). Without it the unit is `done`.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import shutil
@@ -28,14 +27,12 @@ import statistics
 import subprocess
 import sys
 
+from kippo.experiments.tables import read_csv
+from kippo.run.atomic import atomic_open
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPORT = ("compare.csv", "compare_runs.csv", "compare.md", "curves.png")  # what `kippo compare` writes to --out
 REQUIRED = REPORT[:2]
-
-
-def _rows(path: str) -> list[dict]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
 
 
 def result_text(runs: list[dict]) -> str:
@@ -69,7 +66,7 @@ def main(unit: str, run_dir: str, into: str, wall: str, running: bool = False, r
     if missing:
         sys.exit(f"land_unit: {run_dir} has no {', '.join(missing)}: give the --out of a finished `kippo compare`, "
                  "or read its runs with the same command and --report-only")
-    runs = _rows(os.path.join(run_dir, "compare_runs.csv"))
+    runs = read_csv(os.path.join(run_dir, "compare_runs.csv"))
     envs = sorted({r["env"] for r in runs})
     if envs != [rec["env"]]:
         sys.exit(f"land_unit: {run_dir}'s runs are of {', '.join(envs) or 'no environment'}, the unit's is {rec['env']}")
@@ -80,7 +77,7 @@ def main(unit: str, run_dir: str, into: str, wall: str, running: bool = False, r
     landed_path = os.path.join(dest, "compare_runs.csv")
     if os.path.isfile(landed_path):
         new = {(r["algo"], int(r["seed"])) for r in runs}
-        lost = sorted({(r["algo"], int(r["seed"])) for r in _rows(landed_path)} - new)
+        lost = sorted({(r["algo"], int(r["seed"])) for r in read_csv(landed_path)} - new)
         if lost:
             sys.exit(f"land_unit: {run_dir}'s report drops {len(lost)} run(s) already landed in {into}/ "
                      f"({', '.join(f'{a} s{s}' for a, s in lost)}): read every part's seeds first, "
@@ -95,7 +92,7 @@ def main(unit: str, run_dir: str, into: str, wall: str, running: bool = False, r
     rec["result"] = result_text(runs)
     how = f'uv run python docs/results/land_unit.py "{unit}" {os.path.normpath(run_dir)} --into {into}'
     rec["land"] = [c for c in rec.get("land", []) if c != how] + [how]
-    with open(units_path, "w") as f:
+    with atomic_open(units_path) as f:  # a landing cut short leaves units.json as it was
         json.dump(book, f, indent=1, ensure_ascii=False)
         f.write("\n")
     if summary:  # the whole of make_summary.py: README tables, outcome links, figures

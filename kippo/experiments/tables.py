@@ -43,6 +43,12 @@ def summary_row(res: BatchResult, setting: str, baseline: Optional[BatchResult])
     return row
 
 
+def read_csv(path: str) -> list[dict]:
+    """The rows of a CSV that write_csv wrote, as dicts of strings."""
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
 def write_csv(rows: list[dict], path: str, fields: list[str]) -> None:
     with atomic_open(path, newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
