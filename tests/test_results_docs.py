@@ -247,6 +247,9 @@ def test_land_unit_lands_a_unit_in_parts_and_refuses_what_would_lose_landed_work
     rec = land.main(unit, str(out), into, "11 min", results_dir=str(res), summary=False)
     assert (rec["status"], rec["wall"]) == ("done", "10 min + 11 min")
     assert len(rec["land"]) == 1 and "--into " + into in rec["land"][0]
+    assert f'"{unit}" {out} --into' in rec["land"][0]  # tmp_path is in no checkout: the path as given
+    (tmp_path / ".git").write_text("gitdir: elsewhere")  # a worktree's .git is a file
+    assert land.as_out(str(out)) == "out" and land.as_out(str(out / "runs" / "x")) == os.path.join("out", "runs", "x")
     assert json.loads((res / "units.json").read_text())["units"][0] == rec
     assert len(read_csv(str(res / into / "compare_runs.csv"))) == 8
     with pytest.raises(SystemExit, match="already done"):

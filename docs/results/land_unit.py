@@ -47,6 +47,20 @@ def result_text(runs: list[dict]) -> str:
     return "; ".join(parts)
 
 
+def as_out(run_dir: str) -> str:
+    """The run directory as the unit's `--out` reads: relative to the root of the checkout (a
+    folder holding `.git`, a worktree's file included) it lies in, else as given. Why: an absolute
+    path names one machine's folders; the recorded landing command should read the same on any
+    checkout where the unit's command was run."""
+    path = os.path.abspath(run_dir)
+    root = os.path.dirname(path)
+    while root != os.path.dirname(root):
+        if os.path.exists(os.path.join(root, ".git")):
+            return os.path.relpath(path, root)
+        root = os.path.dirname(root)
+    return os.path.normpath(run_dir)
+
+
 def main(unit: str, run_dir: str, into: str, wall: str, running: bool = False, results_dir: str = HERE,
          summary: bool = True) -> dict:
     """Check everything, then copy the report to results_dir/into and update the unit's record in
@@ -90,7 +104,7 @@ def main(unit: str, run_dir: str, into: str, wall: str, running: bool = False, r
     rec["status"] = "running" if running else "done"
     rec["files"] = into + "/"
     rec["result"] = result_text(runs)
-    how = f'uv run python docs/results/land_unit.py "{unit}" {os.path.normpath(run_dir)} --into {into}'
+    how = f'uv run python docs/results/land_unit.py "{unit}" {as_out(run_dir)} --into {into}'
     rec["land"] = [c for c in rec.get("land", []) if c != how] + [how]
     with atomic_open(units_path) as f:  # a landing cut short leaves units.json as it was
         json.dump(book, f, indent=1, ensure_ascii=False)
