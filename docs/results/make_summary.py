@@ -290,8 +290,8 @@ def ablation_table() -> str:
     th = {(r["env"], r["setting"]): r for r in _published() if r["source"] == "kippo_thesis" and r["table"] == "4.7"}
     rows = ["| environment | row | seeds | IQM [95 % CI] | P(row > PPO) [95 % CI] | P(row > KIPPO) [95 % CI] | "
             "thesis Table 4.7 (4 seeds) |", "|---|---|---:|---:|---:|---:|---:|"]
-    for env in ("InvertedPendulum-v4", "LunarLanderContinuous-v3") + tuple(e for e in ENVS if e not in (
-            "InvertedPendulum-v4", "LunarLanderContinuous-v3")):
+    gain = ("InvertedPendulum-v4", "LunarLanderContinuous-v3")  # where KIPPO beats PPO: the controls run there
+    for env in gain + tuple(e for e in ENVS if e not in gain):
         scores = ablation_scores(env)
         if set(scores) <= {"PPO", "L_rec + L_pred-ls + L_pred-ss (KIPPO)"}:
             continue  # nothing of the ablation has landed for this environment
@@ -301,7 +301,8 @@ def ablation_table() -> str:
             t = th.get((THESIS_ID.get(env, env), setting)) if setting else None
             tcell = f"{float(t['final_ewma_mean']):.1f} ± {float(t['final_ewma_std']):.1f}" if t else "–"
             if label not in scores:
-                rows.append(f"| {env} | {label} | – | not yet trained | | | {tcell} |")
+                why = "not yet trained" if setting or env in gain else "not run here (the controls run where KIPPO beats PPO)"
+                rows.append(f"| {env} | {label} | – | {why} | | | {tcell} |")
                 continue
             x = np.array(list(scores[label].values()))
             vs_p = compare_methods(x, ppo, seed=0)
