@@ -84,6 +84,23 @@ def test_golden_run_reproduces_bit_for_bit(trained, name):
 
 
 @pytest.mark.slow
+def test_an_avx512_machine_also_reproduces_the_avx2_entry():
+    """torch's AVX2 kernels on an AVX-512 CPU (ATEN_CPU_CAPABILITY=avx2) round as an AVX2 CPU does:
+    so the bit-exact tier guards both instruction sets' entries on every AVX-512 machine."""
+    import subprocess
+    import sys
+    if golden.platform()["cpu_capability"] != "AVX512":
+        pytest.skip("needs an AVX-512 CPU (on this one the test above checks its own entry)")
+    if not at_pins(golden.platform()):
+        pytest.skip("off pyproject.toml's pins: the bit-exact tier holds at the pins only")
+    env = dict(os.environ, ATEN_CPU_CAPABILITY="avx2", PYTHONWARNINGS="ignore")
+    r = subprocess.run([sys.executable, os.path.join(HERE, "golden", "golden.py"), "--check"], env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "AVX2: all 4 runs bit-exact" in r.stderr
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(golden.RUNS))
 def test_golden_run_within_the_portable_tolerance(trained, name):
     assert name in PORTABLE["runs"], (f"golden.json has no portable reference for {name}: make it with "
@@ -113,8 +130,10 @@ def test_portable_tier_fails_a_one_percent_change_of_one_loss_weight(trained):
 
 
 def test_compare_passes_what_is_within_the_tolerance_and_names_what_is_not():
-    want = {"a": [1.0, 1.0], "b": [0.0, 2.0], "c": [5.0, 10.0]}
-    assert golden.compare({"a": [1.0005, 1.0], "b": [-0.0019, 2.0], "c": [5.009, 10.0]}, want) == []
+    want = {"a": [1.0, 1.0], "b": [0.0, 2.0], "c": [5.0, 10.0], "n": [float("nan"), 1.0]}
+    assert golden.compare({"a": [1.0005, 1.0], "b": [-0.0019, 2.0], "c": [5.009, 10.0], "n": [float("nan"), 1.0]},
+                          want) == []
+    want.pop("n")
     bad = golden.compare({"a": [1.002, 1.0], "b": [float("nan"), 2.0], "d": [0.0, 0.0]}, want)
     assert [line.split(":")[0] for line in bad] == ["b", "c", "d", "a"]  # nan and missing first, then by ratio
     assert "only in golden.json" in bad[1] and "only in the run" in bad[2]

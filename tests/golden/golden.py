@@ -8,7 +8,12 @@ results are bit-exact only for the same library versions on the same CPU instruc
 and the vectorised kernels round differently with AVX2 and AVX-512), so golden.json holds one
 entry per platform (`platforms`: its versions and instruction set, and its runs), each made at a
 commit known to be right; the test compares against the entry of the platform it runs on, and
-`main()` adds or replaces this platform's entry, keeping the others.
+`main()` adds or replaces this platform's entry, keeping the others. torch picks its kernels by
+the instruction set it reports (`torch.backends.cpu.get_cpu_capability()`), and an AVX-512
+machine run with ATEN_CPU_CAPABILITY=avx2 reproduces the entry made on an AVX2 machine bit for
+bit (checked: all four runs), so one AVX-512 machine checks both entries (`--check`, which
+tests/test_golden.py runs that way). At torch 2.16 the two instruction sets' entries are equal
+for these runs; at torch 2.15 they were not (tests/golden/spread.md), so they stay two entries.
 
 The portable tier (`fingerprint`, `compare`, golden.json's `portable`): the same runs' numbers
 compared within tolerances, on every machine. Bit-exactness dies with every new CPU or library
@@ -44,12 +49,13 @@ RUNS = {
 
 
 # The portable tier's tolerance: a quantity q passes when |got - want| <= RTOL * scale(q).
-# Measured (tests/golden/spread.md): AVX2 against AVX-512 (golden.json's two torch 2.15 entries),
-# torch 2.15/mujoco 4.1 against torch 2.16/mujoco 4.2 on AVX2, and torch's scalar kernels
-# (ATEN_CPU_CAPABILITY=default) or MKL's compatible path (MKL_CBWR=COMPATIBLE) against AVX2 here
-# move no quantity of these 3-iteration runs by more than ~1e-4 of its scale (episode lengths and
-# counts not at all). RTOL = 1e-3 leaves 10x of room over that spread; a 1 % change of one loss
-# weight moves them by more than 1e-2 (tests/test_golden.py trains one to show it fails).
+# Measured (tests/golden/spread.md): AVX2 against AVX-512 (golden.json's torch 2.15 entries),
+# torch 2.15/mujoco 4.1 against torch 2.16/mujoco 4.2, torch's scalar kernels
+# (ATEN_CPU_CAPABILITY=default) and MKL's compatible path (MKL_CBWR=COMPATIBLE) against the
+# vectorised ones move no quantity of these 3-iteration runs by more than 5.2e-5 of its scale
+# (episode lengths and counts not at all). RTOL = 1e-3 leaves 19x of room over that spread; a 1 %
+# change of one loss weight or of its gradient moves them by far more than 1e-3 (tests/test_golden.py
+# trains one to show it fails).
 RTOL = 1e-3
 
 
@@ -83,8 +89,9 @@ def weights_hash(ckpt: dict) -> str:
 
 def fingerprint(metrics, episodes, ckpt: dict) -> dict:
     """What the portable tier compares, as plain floats: every non-timing metrics column per
-    iteration, every episode's return and length, and per weight tensor three numbers that move
-    with any of its entries (its sum, its L2 norm and its projection on a fixed +-1 vector).
+    iteration (columns that are nan throughout left out), every episode's return and length, and
+    per weight tensor three numbers that move with any of its entries (its sum, its L2 norm and
+    its projection on a fixed +-1 vector).
     Each quantity comes with the scale its tolerance is relative to: a column's largest magnitude
     over the iterations (a loss that crosses zero is not compared relative to ~0), a tensor's
     L2 norm times sqrt(its size) for the sum and the projection (their size when the entries are
@@ -92,6 +99,8 @@ def fingerprint(metrics, episodes, ckpt: dict) -> dict:
     q: dict[str, tuple[float, float]] = {}  # name -> (value, scale)
     for col in metrics.columns:
         v = metrics[col].to_numpy(dtype=float)
+        if np.isnan(v).all():  # a column this algorithm does not log (PPO's representation losses)
+            continue
         scale = float(np.max(np.abs(v))) if len(v) else 0.0
         for i, x in enumerate(v):
             q[f"metrics/{col}/{i + 1}"] = (float(x), scale)
@@ -135,7 +144,9 @@ def compare(got: dict, want: dict, rtol: float = RTOL) -> list[str]:
         g, (w, scale) = got[k][0], want[k]
         allowed = rtol * scale
         err = abs(g - w)
-        if not err <= allowed:  # also catches nan
+        if g != g and w != w:  # nan on both sides: the same undefined number
+            continue
+        if not err <= allowed:  # also catches nan on one side
             bad.append((err / allowed if allowed and err == err else float("inf"),
                         f"{k}: {g!r}, golden {w!r} (|diff| {err:.3g} > {allowed:.3g} = {rtol:g} x scale {scale:.3g})"))
     return [line for _, line in sorted(bad, key=lambda t: -t[0])]
@@ -213,5 +224,29 @@ def load() -> list[dict]:
     return read()["platforms"]
 
 
+def check() -> int:
+    """Train the runs and compare them bit for bit with this platform's entry; print what differs.
+    0 when all match, 1 when one differs, 2 when there is no entry for this platform."""
+    torch.set_num_threads(1)
+    here = platform()
+    entry = next((e for e in load() if e["platform"] == here), None)
+    if entry is None:
+        print(f"no bit-exact entry for {here}", file=sys.stderr)
+        return 2
+    bad = []
+    with tempfile.TemporaryDirectory() as root:
+        for name, want in entry["runs"].items():
+            got = run(name, root)
+            for seed in want:
+                for k in ("metrics", "episodes", "weights_sha256"):
+                    if got[seed][k] != want[seed][k]:
+                        bad.append(f"{name} seed {seed}: {k} differs")
+    print(f"{here['cpu_capability']}: " + ("; ".join(bad) if bad else f"all {len(entry['runs'])} runs bit-exact"),
+          file=sys.stderr)
+    return 1 if bad else 0
+
+
 if __name__ == "__main__":
+    if sys.argv[1:2] == ["--check"]:
+        sys.exit(check())
     main()
