@@ -7,6 +7,7 @@ machine, written into docs/benchmarks.md, one section each, between its markers)
     python -m benchmarks experiments `kippo compare` with --jobs 1 against --jobs N
     python -m benchmarks inspect     `kippo inspect`'s stages, as fresh processes
     python -m benchmarks viewer      `kippo view` start-up to the first frame in a browser
+    python -m benchmarks mpc         one Koopman MPC step (koopman_tools.mpc) per shipped agent
 
 Each module has a dataclass config read by tyro (`--help` lists its options) and a `main(argv)`;
 `report` holds what they share (the machine's line, the sections of docs/benchmarks.md). This
@@ -20,4 +21,5 @@ BENCHMARKS = {  # name -> module: `python -m benchmarks NAME`
     "experiments": "benchmarks.experiments",
     "inspect": "benchmarks.inspect_stages",
     "viewer": "benchmarks.viewer",
+    "mpc": "benchmarks.mpc",
 }

@@ -16,14 +16,16 @@ from kippo.errors import ConfigError
 from kippo.config import check_device, check_seed
 from kippo.agent.evaluate import EVAL_SEED
 from koopman_tools.predictors import BASELINES
-from koopman_tools.report import inspect
+from koopman_tools.mpc import DEFAULT_READOUT, MPC_HORIZONS
+from koopman_tools.report import CONTROLLERS, inspect
 from koopman_tools.robustness import SIGMAS, check_sigmas
 
 
 @dataclass
 class InspectConfig:
     """Audit a checkpoint's latent dynamics: spectrum, multi-step prediction against DMDc/EDMDc
-    baselines, latent LQR, optionally robustness to noise; writes report.html, summary.json, PNGs
+    baselines, latent LQR, the policy's closed loop, optionally Koopman MPC (--controllers mpc) and
+    robustness to noise; writes report.html, summary.json, PNGs
     and trajectories.npz."""
 
     checkpoint: tyro.conf.Positional[str]
@@ -55,6 +57,15 @@ class InspectConfig:
     """LQR state weight: Q = q I"""
     r: float = 1.0
     """LQR input weight: R = r I"""
+    controllers: tuple[str, ...] = ()
+    """controllers to run beside the policy and the LQR: mpc (Koopman MPC, koopman_tools.mpc: the task
+    LQR and the MPC at each --mpc-horizons N on the learned model and on every --baselines fit with a
+    linear lifted form, OSQP, the env's action box as constraints; --control-episodes episodes each)"""
+    mpc_horizons: tuple[int, ...] = MPC_HORIZONS
+    """the MPC's horizons N (agent steps)"""
+    readout: Literal["lstsq", "decoder"] = DEFAULT_READOUT
+    """how the latent MPC reads the observation out of the latent: a least-squares map fitted on the
+    training episodes (lstsq) or the decoder's Jacobian at the target (decoder)"""
     device: str = "cpu"
     torch_threads: int = 1
     """intra-op threads for torch (small networks: 1 is fastest)"""
@@ -103,6 +114,11 @@ def inspect_main(argv: list[str]) -> int:
     if not (math.isfinite(cfg.q) and math.isfinite(cfg.r)) or cfg.q <= 0 or cfg.r <= 0:
         raise ConfigError(f"--q {cfg.q} --r {cfg.r}: LQR weights must be > 0")
     sigmas = check_sigmas(cfg.noise_sigmas)  # bad sizes refused before any checkpoint loads
+    unknown = [c for c in cfg.controllers if c not in CONTROLLERS]
+    if unknown:
+        raise ConfigError(f"--controllers {' '.join(unknown)}: unknown; choose from {', '.join(CONTROLLERS)}")
+    if any(N < 1 for N in cfg.mpc_horizons) or not cfg.mpc_horizons:
+        raise ConfigError(f"--mpc-horizons {' '.join(map(str, cfg.mpc_horizons))}: each must be an integer >= 1")
     torch.set_num_threads(cfg.torch_threads)
     out = cfg.out or default_out_dir(cfg.checkpoint)
     res = inspect(cfg.checkpoint, out, episodes=cfg.episodes, h_max=cfg.h_max, seed=cfg.seed,
@@ -110,7 +126,8 @@ def inspect_main(argv: list[str]) -> int:
                   residual_tol=cfg.residual_tol, control_episodes=cfg.control_episodes,
                   design=cfg.design, Q=cfg.q, R=cfg.r, device=cfg.device, progress=cfg.progress,
                   allow_env_module=cfg.allow_env_module, robustness=cfg.robustness, against=cfg.against,
-                  noise_sigmas=sigmas)
+                  noise_sigmas=sigmas, controllers=cfg.controllers, mpc_horizons=cfg.mpc_horizons,
+                  readout=cfg.readout)
     print(f"wrote {res.files['html']} and {res.files['summary']}")
     return 0
 

@@ -19,9 +19,12 @@ from rich.markup import escape
 from rich.table import Table
 
 from kippo.agent.evaluate import EVAL_SEED
+from koopman_tools.closed_loop import plot_closed_loop, policy_closed_loop
+from koopman_tools.closed_loop import verdict_text as closed_loop_verdict
 from koopman_tools.control import BaselineLQRController, NotStabilisableError, lqr, run_controller
 from koopman_tools.figures import plot_control, plot_pca
 from koopman_tools.loading import NoLatentModelError, load
+from koopman_tools.mpc import DEFAULT_READOUT, MPC_HORIZONS, closed_loop_control
 from koopman_tools.modes import RESIDUAL_TOL, latent_modes, linear_modes, match_modes
 from koopman_tools.prediction import evaluate_predictions, plot_errors
 from koopman_tools.predictors import BASELINES, DEFAULT_BASELINES, NEEDS_PYKOOPMAN, _pykoopman, learned_predictors
@@ -29,7 +32,7 @@ from koopman_tools.report_templates import fmt, write_html
 from koopman_tools.robustness import SIGMAS, audit, check_pair, check_sigmas, compare, plot_robustness
 from koopman_tools.spectrum import plot_spectrum, spectrum
 from koopman_tools.trajectories import collect
-from koopman_tools.verdicts import control_verdicts, outcome_verdict, prediction_verdicts, stability_verdicts
+from koopman_tools.verdicts import Verdict, control_verdicts, outcome_verdict, prediction_verdicts, stability_verdicts
 
 REFERENCE_CONTROL_BASELINE = "dmdc"
 
@@ -79,12 +82,18 @@ def _esc_console(text: str) -> str:
     return escape(str(text))
 
 
+CONTROLLERS = ("mpc",)
+"""what `controllers` may name beside the LQR that always runs."""
+
+
 def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: int = EVAL_SEED,
             deterministic: bool = True, train_frac: float = 0.7, baselines: Sequence[str] = DEFAULT_BASELINES,
             control_episodes: Optional[int] = None, design: Literal["action", "latent"] = "action",
             Q=None, R=None, device: str = "cpu", progress: bool = True, console=None,
             residual_tol: float = RESIDUAL_TOL, allow_env_module=(), robustness: bool = False,
-            against: Optional[str] = None, noise_sigmas: Sequence[float] = SIGMAS) -> InspectResult:
+            against: Optional[str] = None, noise_sigmas: Sequence[float] = SIGMAS,
+            controllers: Sequence[str] = (), mpc_horizons: Sequence[int] = MPC_HORIZONS,
+            readout: str = DEFAULT_READOUT) -> InspectResult:
     """Load -> roll out -> prediction errors (learned vs baselines, one predictor interface) ->
     spectrum and per-mode evidence (K and the affine DMDc) -> latent LQR -> verdicts -> report.
     A PPO checkpoint gets "no latent model" for the spectrum and LQR sections while the
@@ -93,8 +102,16 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
     `episodes`. robustness=True adds the noise audit (koopman_tools.robustness: `episodes`
     episodes per noise size in `noise_sigmas`, seeds from `seed`, CTE(h_max)); `against` (a second
     checkpoint of the same env, e.g. its PPO counterpart; implies robustness) is audited with the
-    same seeds and noise draws and compared."""
+    same seeds and noise draws and compared. controllers=("mpc",) adds Koopman MPC
+    (koopman_tools.mpc: the task LQR and the MPC at each N of `mpc_horizons` on the learned model
+    and every fitted baseline with a linear lifted form, beside the policy, on `control_episodes`
+    episodes); a latent model always gets its policy's closed-loop spectrum (koopman_tools.closed_loop)."""
     unknown = [b for b in baselines if b not in BASELINES]
+    if any(c not in CONTROLLERS for c in controllers):
+        raise ValueError(f"unknown controller(s) {[c for c in controllers if c not in CONTROLLERS]}; choose from "
+                         f"{', '.join(CONTROLLERS)}")
+    if "mpc" in controllers and any(int(N) != N or N < 1 for N in mpc_horizons):
+        raise ValueError(f"MPC horizons {list(mpc_horizons)}: each must be an integer >= 1")
     if unknown:
         raise ValueError(f"unknown baseline(s) {unknown}; choose from {', '.join(BASELINES)}")
     robustness = robustness or against is not None
@@ -121,7 +138,9 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
         "settings": {"episodes": episodes, "h_max": h_max, "seed": seed, "deterministic": deterministic,
                      "train_frac": train_frac, "baselines": list(baselines), "design": design,
                      "control_episodes": episodes if control_episodes is None else control_episodes, "residual_tol": residual_tol,
-                     "robustness": robustness, "against": against, "noise_sigmas": list(sigmas)},
+                     "robustness": robustness, "against": against, "noise_sigmas": list(sigmas),
+                     "controllers": list(controllers), "mpc_horizons": [int(N) for N in mpc_horizons],
+                     "readout": readout},
     }
 
     with timer("rollout"):
@@ -197,6 +216,22 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
             except NotStabilisableError as e:
                 summary["control_baseline"] = {"baseline": REFERENCE_CONTROL_BASELINE, "not_stabilisable": str(e)}
     verdicts += control_verdicts(summary["control"], summary.get("control_baseline"))
+    if "mpc" in controllers:
+        with timer("mpc"):
+            try:
+                summary["mpc"] = closed_loop_control(model, traj, fitted, pred.train_episodes, test, n_ctrl, seed,
+                                                     mpc_horizons, readout=readout)
+            except ValueError as e:  # no target for this env, a model refused: said in the report
+                summary["mpc"] = {"error": str(e)}
+    cl = None
+    if model.has_latent_model:
+        with timer("closed loop"):
+            cl = policy_closed_loop(model, traj)
+            cl["verdict"] = closed_loop_verdict(cl)
+            summary["closed_loop"] = {k: v for k, v in cl.items() if k != "radius"}  # per step: the figure only
+            verdicts.append(Verdict("control", cl["verdict"], ["closed-loop figure"],
+                                    {"radius_median": cl["radius_median"], "dmd_spectral_radius": cl["dmd_spectral_radius"],
+                                     "contracting_fraction": cl["contracting_fraction"]}))
     if robustness:
         with timer("robustness"):
             summary["robustness"] = _robustness(model, other, sigmas, episodes, seed, h_max, progress,
@@ -214,6 +249,9 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
             files["pca_png"] = plot_pca(traj, f("latent_pca.png"))
         if reps:
             files["control_png"] = plot_control(reps, model.normalize, f("control.png"))
+        if cl is not None:
+            files["closed_loop_png"] = plot_closed_loop(cl, f("closed_loop.png"),
+                                                        f"{model.env_id}: the policy's closed loop in the latent space")
         if robustness:
             files["robustness_png"] = plot_robustness(summary["robustness"]["agents"], f("robustness.png"),
                                                       f"{model.env_id}: return and latent CTE under noise")

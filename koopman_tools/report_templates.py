@@ -250,6 +250,52 @@ def _control(s: dict, files: dict) -> list[str]:
     return parts
 
 
+def _closed_loop(s: dict, files: dict) -> list[str]:
+    """The policy's own closed loop in the latent space: its Jacobian's spectral radius per step
+    beside the DMD of the policy's latent trajectory."""
+    cl = s.get("closed_loop")
+    if not cl:
+        return []
+    parts = ["<h2 id=closed-loop>The policy's closed loop in the latent space</h2>",
+             f"<p>{fmt(cl['verdict'])}</p>",
+             _table({"Jacobian of y' = K y + B φu(π(y)), per step": {
+                 "median radius": cl["radius_median"], "5 %": cl["radius_p5"], "95 %": cl["radius_p95"],
+                 "contracting steps": cl["contracting_fraction"]},
+                 "radius of the mean Jacobian": {"median radius": cl["mean_jacobian_spectral_radius"]},
+                 "DMD of the policy's latent trajectory": {"median radius": cl["dmd_spectral_radius"]},
+                 "K alone (open loop)": {"median radius": cl["open_loop_spectral_radius"]}},
+                 f"{fmt(cl['steps'])} steps"),
+             "<div id=closed-loop-figure></div>" + _img(files.get("closed_loop_png"), "closed loop")]
+    return parts
+
+
+def _mpc(s: dict) -> list[str]:
+    """Koopman MPC (and the task LQR) on each linear model, beside the policy, on the same episodes."""
+    mp = s.get("mpc")
+    if not mp:
+        return []
+    parts = ["<h2 id=mpc>Koopman MPC</h2>"]
+    if "error" in mp:
+        return parts + [f"<p class=warn>{fmt(mp['error'])}</p>"]
+    c = mp["cost"]
+    ro = "; ".join(f"{k} {fmt(v['rmse'])}" for k, v in mp.get("readouts", {}).items())
+    parts.append(f"<p>Target: {fmt(c['note'])} (x* = {fmt(list(c['x_target']))}, weights q = {fmt(list(c['q']))} on "
+                 f"the normalised observation, r = {fmt(c['r'])} on the action); OSQP, warm-started; the learned "
+                 f"model read out with {fmt(mp['readout'])}" + (f" (held-out RMSE: {ro})" if ro else "") + ".</p>")
+    rows = {}
+    for r in mp["controllers"]:
+        if "error" in r:
+            rows[r["label"]] = {"return mean": r["error"]}
+            continue
+        rows[r["label"]] = {"return mean": r["return_mean"], "95 % interval": _interval(r["return_ci"]),
+                            "length mean": r["length_mean"],
+                            "box active": r.get("constraint_active_fraction", "–"),
+                            "solve ms (median)": r.get("solve_ms_median", "–"),
+                            "solve ms (p95)": r.get("solve_ms_p95", "–"), "failed solves": r.get("failed_solves", "–")}
+    parts.append(_table(rows, f"{fmt(mp['episodes'])} episodes, seeds {fmt(mp['seed'])}…"))
+    return parts
+
+
 def _interval(ci) -> Optional[str]:
     return None if ci is None else f"[{fmt(ci[0])}, {fmt(ci[1])}]"
 
@@ -316,7 +362,7 @@ def _timings(s: dict) -> list[str]:
 def render_html(s: dict, files: dict) -> str:
     """The whole page for summary `s` (koopman_tools.report.inspect's), PNGs of `files` inlined."""
     parts = (_overview(s) + _spectrum(s, files) + _dmdc_modes(s) + _prediction(s, files) + _control(s, files)
-             + _robustness(s, files) + _timings(s))
+             + _mpc(s) + _closed_loop(s, files) + _robustness(s, files) + _timings(s))
     return PAGE.format(css=CSS, body="".join(parts))
 
 
