@@ -43,7 +43,7 @@ from koopman_tools import control as control_mod
 from koopman_tools.loading import LoadedModel
 from koopman_tools.predictors import AffineLinear
 from koopman_tools.robustness import mean_ci
-from koopman_tools.trajectories import Trajectories
+from koopman_tools.trajectories import Trajectories, run_lockstep, to_trajectories
 
 SOLVED = ("solved",)  # OSQP statuses whose x is used; "solved inaccurate" counts as a failure
 
@@ -494,12 +494,14 @@ def _summary(label: str, predictor: str, N, rets, lens, seed: int, extra: Option
 def closed_loop_control(model: LoadedModel, traj: Trajectories, fitted: dict, train: Sequence[int],
                         test: Sequence[int], episodes: int, seed: int, horizons: Sequence[int] = MPC_HORIZONS,
                         cost: Optional[TaskCost] = None, readout: str = DEFAULT_READOUT,
-                        max_steps: Optional[int] = None, progress=None) -> dict:
+                        max_steps: Optional[int] = None, progress=None, replay_episodes: int = 0) -> dict:
     """The policy, and per predictor of `fitted` with a linear lifted form the task LQR and the
     MPC at each N in `horizons`, on the same seeded episodes (episode i resets with seed + i) in
     the real env. Returns {"cost", "readouts", "controllers": [row per controller]}; a row has
     returns, their mean and 95 % bootstrap interval, lengths, and for the MPC the solve-time
-    median/p95 (ms), the constraint-active fraction and the failed solves."""
+    median/p95 (ms), the constraint-active fraction and the failed solves. replay_episodes > 0
+    also records that many episodes of the policy, of the learned model's best MPC and of the
+    best baseline MPC for the viewer (result["replay"]["trajectories"], replay_trajectories)."""
     cost = task_cost(model, cost)
     if any(int(N) != N or N < 1 for N in horizons):
         raise ValueError(f"MPC horizons {list(horizons)}: each must be an integer >= 1")
@@ -535,6 +537,39 @@ def closed_loop_control(model: LoadedModel, traj: Trajectories, fitted: dict, tr
                                  {**ctrl.mpc.stats.to_dict(), "terminal": ctrl.mpc.terminal}))
             if progress is not None:
                 progress(rows[-1])
-    return {"cost": {"x_target": cost.x_target, "q": cost.q, "r": cost.r, "note": cost.note},
+    best = {}  # predictor -> its best MPC (by mean return) for the replay
+    for r in rows:
+        prev = best.get(r["predictor"])
+        if isinstance(r.get("N"), int) and (prev is None or r["return_mean"] > prev["return_mean"]):
+            best[r["predictor"]] = r
+    replay = {}
+    if replay_episodes:
+        picks = [best[p] for p in ("learned",) if p in best]
+        base = [best[p] for p in best if p != "learned"]
+        picks += sorted(base, key=lambda r: -r["return_mean"])[:1]
+        ctrls = {r["label"]: MPCController(model, forms[r["predictor"]], r["N"], cost, r["label"]) for r in picks}
+        replay = {"trajectories": replay_trajectories(model, ctrls, min(replay_episodes, episodes), seed),
+                  "labels": list(ctrls)}
+    return {"cost": {"x_target": cost.x_target, "q": cost.q, "r": cost.r, "note": cost.note}, "replay": replay,
             "readout": readout, "readouts": readouts, "episodes": episodes, "seed": seed,
             "horizons": [int(N) for N in horizons], "controllers": rows}
+
+
+def replay_trajectories(model: LoadedModel, controllers: dict, episodes: int, seed: int) -> Trajectories:
+    """The policy's first `episodes` episodes and each controller's on the same seeds, recorded
+    for replay (MuJoCo states included) as one Trajectories whose meta names each episode's
+    driver and seed: `kippo view CHECKPOINT --trajectories FILE` shows them side by side in its
+    episode list. `controllers`: label -> an MPCController/TaskLQRController (fresh or reset)."""
+    policy = model.policy(episodes)
+    recs = run_lockstep(model, lambda o, rows: policy.act(o, rows, True), episodes, seed, record_state=True,
+                        indexed=True)
+    labels = ["policy"] * episodes
+    for label, ctrl in controllers.items():
+        act = ctrl.action if isinstance(ctrl, TaskLQRController) else (lambda o, rows, c=ctrl: c.action(o, rows))
+        recs += run_lockstep(model, act, episodes, seed, record_state=True,
+                             indexed=not isinstance(ctrl, TaskLQRController))
+        labels += [label] * episodes
+    traj = to_trajectories(model, recs, seed, True)
+    traj.meta["episode_labels"] = labels
+    traj.meta["episode_seeds"] = [seed + i for i in range(episodes)] * (1 + len(controllers))
+    return traj

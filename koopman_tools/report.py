@@ -220,7 +220,11 @@ def inspect(path: str, out_dir: str, episodes: int = 10, h_max: int = 20, seed: 
         with timer("mpc"):
             try:
                 summary["mpc"] = closed_loop_control(model, traj, fitted, pred.train_episodes, test, n_ctrl, seed,
-                                                     mpc_horizons, readout=readout)
+                                                     mpc_horizons, readout=readout, replay_episodes=2)
+                rep = summary["mpc"].pop("replay")
+                if rep:  # `kippo view CHECKPOINT --trajectories mpc_replay.npz`: the MPCs' episodes beside the policy's
+                    files["mpc_replay"] = rep["trajectories"].save(f("mpc_replay.npz"))
+                    summary["mpc"]["replay"] = {"file": "mpc_replay.npz", "drivers": ["policy"] + rep["labels"]}
             except ValueError as e:  # no target for this env, a model refused: said in the report
                 summary["mpc"] = {"error": str(e)}
     cl = None

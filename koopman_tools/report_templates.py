@@ -293,6 +293,10 @@ def _mpc(s: dict) -> list[str]:
                             "solve ms (median)": r.get("solve_ms_median", "–"),
                             "solve ms (p95)": r.get("solve_ms_p95", "–"), "failed solves": r.get("failed_solves", "–")}
     parts.append(_table(rows, f"{fmt(mp['episodes'])} episodes, seeds {fmt(mp['seed'])}…"))
+    rp = mp.get("replay")
+    if rp:
+        parts.append(f"<p>Watch them: <code>kippo view CHECKPOINT --trajectories {fmt(rp['file'])}</code> replays the "
+                     f"first episodes of {fmt(', '.join(rp['drivers']))}, each named in the episode list.</p>")
     return parts
 
 

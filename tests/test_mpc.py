@@ -227,3 +227,19 @@ def test_policy_closed_loop_reports_its_spectrum_and_the_dmd_beside_it(pendulum)
     assert cl["steps"] == len(traj) and len(cl["radius"]) == len(traj)
     assert 0 <= cl["contracting_fraction"] <= 1 and cl["radius_p5"] <= cl["radius_median"] <= cl["radius_p95"]
     assert len(cl["dmd_eigenvalues"]) == m.latent_dim and cl["dmd_spectral_radius"] > 0
+
+
+def test_a_replay_holds_the_policy_and_each_controller_on_the_same_seeds_for_the_viewer(pendulum, tmp_path):
+    from koopman_tools.mpc import replay_trajectories
+    from koopman_tools.trajectories import Trajectories
+    from viz.data import split_episodes
+    m, traj, fitted = pendulum
+    cost = task_cost(m)
+    form = linear_form("dmdc", m, fitted["dmdc"], traj, [0, 1, 2], [3], m.normalize(cost.x_target[None])[0])
+    rep = replay_trajectories(m, {"MPC N=5 on DMDc": MPCController(m, form, 5, cost)}, 2, 777)
+    back = Trajectories.load(rep.save(str(tmp_path / "replay.npz")))
+    eps = split_episodes(back)
+    assert [e.driver for e in eps] == ["policy", "policy", "MPC N=5 on DMDc", "MPC N=5 on DMDc"]
+    assert [e.seed for e in eps] == [777, 778, 777, 778]
+    assert back.qpos is not None  # MuJoCo states: the viewer replays the bodies
+    np.testing.assert_allclose(eps[0].obs_raw[0], eps[2].obs_raw[0])  # the same reset for both drivers

@@ -86,7 +86,8 @@ class Viewer:
         ep0 = self.episodes[0]
         self.timeline = Timeline(s, [ep.length for ep in self.episodes], self.model.dt,
                                  returns=[float(ep.rewards.sum()) for ep in self.episodes],
-                                 seeds=[ep.seed for ep in self.episodes] if ep0.seed is not None else None)
+                                 seeds=[ep.seed for ep in self.episodes] if ep0.seed is not None else None,
+                                 drivers=[ep.driver for ep in self.episodes])
         self.scene = make_scene(self, center_agent)
         # (centre, half-size) of the latent view, left of the agent; the camera looks at both
         self.latent_place = place_camera_and_latent(s, *self.scene.bounds, self.has_latent)

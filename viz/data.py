@@ -74,6 +74,7 @@ class Episode:
     latents: Optional[np.ndarray]  # [T + 1, L]
     qpos: Optional[np.ndarray]  # [T, nq]
     qvel: Optional[np.ndarray]
+    driver: str = ""  # who acted, where the trajectories say (a controller's replay: "policy", "MPC N=20 on ...")
 
     @property
     def length(self) -> int:
@@ -81,7 +82,12 @@ class Episode:
 
 
 def split_episodes(traj) -> list[Episode]:
-    seed0 = (traj.meta or {}).get("seed")
+    """The trajectory table per episode. Its meta may name each episode's seed and driver
+    (`episode_seeds`, `episode_labels`: koopman_tools.mpc.replay_trajectories' controllers beside
+    the policy); else episode e has seed meta["seed"] + e."""
+    meta = traj.meta or {}
+    seed0 = meta.get("seed")
+    seeds, drivers = meta.get("episode_seeds"), meta.get("episode_labels")
     out = []
     for e in range(traj.n_episodes):
         r = np.flatnonzero(traj.episode == e)
@@ -92,7 +98,8 @@ def split_episodes(traj) -> list[Episode]:
             nl = traj.next_latents if traj.next_latents is not None else traj.latents
             lat = np.concatenate([traj.latents[r], nl[last]])
         out.append(Episode(
-            index=e, seed=None if seed0 is None else int(seed0) + e,
+            index=e, seed=int(seeds[e]) if seeds else (None if seed0 is None else int(seed0) + e),
+            driver=str(drivers[e]) if drivers else "",
             obs_raw=traj.obs_raw[r],
             states_raw=np.concatenate([traj.obs_raw[r], traj.next_obs_raw[last]]),
             states=np.concatenate([traj.obs[r], traj.next_obs[last]]).astype(np.float64),

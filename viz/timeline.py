@@ -19,7 +19,8 @@ SPEEDS = ("0.25x", "0.5x", "1x", "2x", "4x")
 
 class Timeline:
     def __init__(self, server: viser.ViserServer, lengths: Sequence[int], dt: float,
-                 returns: Optional[Sequence[float]] = None, seeds: Optional[Sequence[int]] = None):
+                 returns: Optional[Sequence[float]] = None, seeds: Optional[Sequence[int]] = None,
+                 drivers: Optional[Sequence[str]] = None):
         if not lengths or min(lengths) < 1:
             raise ValueError("the timeline needs at least one episode with at least one step")
         self.lengths = [int(n) for n in lengths]
@@ -36,6 +37,7 @@ class Timeline:
         self._carry = 0.0  # fractional frames not yet shown
 
         gui = server.gui
+        self._drivers = list(drivers) if drivers and any(drivers) else None
         self._ep_labels = self._labels(returns, seeds)
         with gui.add_folder("Timeline"):
             self.label = gui.add_markdown(self._label_text())
@@ -83,6 +85,8 @@ class Timeline:
     def _labels(self, returns: Optional[Sequence[float]], seeds: Optional[Sequence[int]]) -> list[str]:
         def ep_label(i: int) -> str:
             s = f"episode {i}: {self.lengths[i]} steps"
+            if self._drivers is not None:
+                s = f"{self._drivers[i]}, {s}"
             if returns is not None:
                 s += f", return {returns[i]:.1f}"
             if seeds is not None:
