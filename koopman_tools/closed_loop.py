@@ -71,13 +71,19 @@ def policy_closed_loop(model: LoadedModel, traj: Trajectories, episodes: Sequenc
     dmd_eigs = np.linalg.eigvals(fit.A)
     mean_eigs = np.linalg.eigvals(J.mean(axis=0))
     returns = traj.episode_returns[eps]
+    # where the policy's action is clipped, d clip/du = 0 there: the loop is locally open (J_t = K) in those components
+    clipped = np.any(traj.actions[rows] != traj.policy_actions[rows], axis=-1)
+    saturated = float(np.mean(clipped))
+    free = radius[~clipped]
     per_episode = [float(np.median(radius[traj.episode[rows] == e])) for e in eps]
     dmd_r = float(np.abs(dmd_eigs).max())
     med = float(np.median(radius))
     return {"episodes": eps, "steps": int(len(radius)), "radius": radius,
             "radius_median": med, "radius_p5": float(np.percentile(radius, 5)),
             "radius_p95": float(np.percentile(radius, 95)),
-            "contracting_fraction": float(np.mean(radius < 1.0)),
+            "contracting_fraction": float(np.mean(radius < 1.0)), "saturated_fraction": saturated,
+            "radius_median_unclipped": float(np.median(free)) if len(free) else float("nan"),
+            "contracting_fraction_unclipped": float(np.mean(free < 1.0)) if len(free) else float("nan"),
             "radius_median_per_episode": per_episode, "episode_returns": returns,
             "mean_jacobian_eigenvalues": mean_eigs.astype(complex),
             "mean_jacobian_spectral_radius": float(np.abs(mean_eigs).max()),
@@ -97,6 +103,12 @@ def verdict_text(cl: dict) -> str:
          f"{cl['dmd_spectral_radius']:.3f}")
     s += (", so the two agree (within 5 %)." if cl["agree"] else
           ", so they disagree: the model's loop is not the one the data show.")
+    if cl.get("saturated_fraction", 0) > 0.05:
+        s += (f" The policy's action is clipped at {100 * cl['saturated_fraction']:.0f} % of the steps; there the "
+              "loop is locally open in the clipped components (the clip's derivative is 0), so J_t is K's own "
+              "dynamics in those directions; at the unclipped steps the radius is "
+              f"{cl['radius_median_unclipped']:.3f} (median), contracting at "
+              f"{100 * cl['contracting_fraction_unclipped']:.0f} % of them.")
     return s
 
 

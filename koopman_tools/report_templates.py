@@ -261,6 +261,9 @@ def _closed_loop(s: dict, files: dict) -> list[str]:
              _table({"Jacobian of y' = K y + B φu(π(y)), per step": {
                  "median radius": cl["radius_median"], "5 %": cl["radius_p5"], "95 %": cl["radius_p95"],
                  "contracting steps": cl["contracting_fraction"]},
+                 "the same at the steps whose action is not clipped": {
+                     "median radius": cl["radius_median_unclipped"],
+                     "contracting steps": cl["contracting_fraction_unclipped"]},
                  "radius of the mean Jacobian": {"median radius": cl["mean_jacobian_spectral_radius"]},
                  "DMD of the policy's latent trajectory": {"median radius": cl["dmd_spectral_radius"]},
                  "K alone (open loop)": {"median radius": cl["open_loop_spectral_radius"]}},

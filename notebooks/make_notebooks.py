@@ -668,6 +668,99 @@ comparison is noise; the mechanics are the same at 1M steps. `docs/results/` hol
 repository's own 4 x 1M reproductions next to the thesis' numbers."""),
 ])
 
+notebook("05_control_with_the_learned_model.ipynb", [
+    ("md", """# 05 · What the learned model is good for as a controller
+
+KIPPO's latent model $y' = K y + B\\, \\phi_u(u)$ is linear in the latent. This notebook asks what
+that buys a control engineer, with `koopman_tools`:
+
+1. **The policy's own closed loop in the latent space**: KIPPO's actor acts on $y$, so the model
+   gives $y' = K y + B\\, \\phi_u(\\pi(y))$. Its Jacobian per step, against a DMD fit of the
+   policy's latent trajectory: does the model describe the loop the agent is in, and does it contract?
+2. **Koopman MPC** (Korda & Mezić 2018): a QP over a horizon $N$ on the learned model, the action box
+   as exact constraints (OSQP), a cost on the observation read out of the latent, against the same
+   MPC on DMDc fitted on the same rollouts, and the policy, on the same seeded episodes.
+
+`CHECKPOINT` is the one input (default: the shipped LunarLander KIPPO agent, where the question is
+open: its learned model predicts, but does it land?). `docs/results/control.md` holds the full
+tables for the shipped agents; `kippo inspect CHECKPOINT --controllers mpc` writes them for yours."""),
+    ("code", """import os
+CHECKPOINT = os.environ.get("KIPPO_NB_CHECKPOINT", "zoo:LunarLanderContinuous-v3")
+EPISODES = int(os.environ.get("KIPPO_NB_EPISODES", "6"))        # policy rollouts the baselines are fitted on
+CONTROL_EPISODES = int(os.environ.get("KIPPO_NB_CONTROL_EPISODES", "5"))  # episodes per controller
+HORIZONS = [int(n) for n in os.environ.get("KIPPO_NB_HORIZONS", "10 20").split()]
+MAX_STEPS = int(os.environ.get("KIPPO_NB_MAX_STEPS", "300"))    # caps an episode (a quick look; 0: none)"""),
+    ("code", """%matplotlib inline
+import tempfile
+import warnings
+
+import gymnasium  # noqa: F401  (first: importing it installs gymnasium's own warning filters)
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from IPython.display import Image, display
+
+import koopman_tools as kt
+from koopman_tools.closed_loop import plot_closed_loop, policy_closed_loop, verdict_text
+from koopman_tools.mpc import closed_loop_control, task_cost
+from koopman_tools.predictors import fit_predictors
+from koopman_tools.trajectories import collect
+
+warnings.filterwarnings("ignore", message=".*is out of date.*")
+torch.set_num_threads(1)
+model = kt.load(CHECKPOINT)
+traj = collect(model, EPISODES, 12345, True, progress=False)
+train = list(range(max(1, int(0.7 * EPISODES))))
+test = [e for e in range(EPISODES) if e not in train]
+print(model.name, f"{len(traj)} transitions; policy return {traj.episode_returns.mean():.1f}")"""),
+    ("md", """## 1 · The policy's closed loop in the latent space
+
+Left: the spectral radius of the Jacobian of $y \\mapsto K y + B \\phi_u(\\mathrm{clip}(\\pi(y)))$ at each
+step (below 1: the model says the loop contracts there), with the DMD of the policy's latents and
+$K$ alone marked. Where the policy's action is clipped the loop is locally open (the clip's
+derivative is 0), so the Jacobian is $K$'s own dynamics there."""),
+    ("code", """cl = policy_closed_loop(model, traj)
+print(verdict_text(cl))
+figures = tempfile.TemporaryDirectory(prefix="kippo_control_")
+display(Image(plot_closed_loop(cl, os.path.join(figures.name, "closed_loop.png"), model.name)))"""),
+    ("md", """## 2 · Koopman MPC on the learned model and on DMDc
+
+The task's target and weights come from `koopman_tools.mpc.TARGETS` (LunarLander: on the pad at
+rest). Every controller runs the same seeded episodes as the policy. The learned model's action
+encoder is re-linearised at each step's previous action; the latent is read out to the observation
+by least squares (its held-out error is printed)."""),
+    ("code", """cost = task_cost(model)
+print("target:", cost.note)
+fitted = fit_predictors(["learned", "dmdc"], model, traj, train)
+res = closed_loop_control(model, traj, fitted, train, test, CONTROL_EPISODES, 12345, HORIZONS, cost=cost,
+                          max_steps=MAX_STEPS or None)
+print("latent read-out held-out RMSE:", {k: round(v["rmse"], 4) for k, v in res["readouts"].items()})
+for r in res["controllers"]:
+    if "error" in r:
+        print(f"{r['label']:32s} {r['error']}")
+        continue
+    solve = f"solve {r['solve_ms_median']:.2f} ms, box {r['constraint_active_fraction']:.2f}, failed {r['failed_solves']}" \\
+        if "solve_ms_median" in r else ""
+    print(f"{r['label']:32s} return {r['return_mean']:8.1f} [{r['return_ci'][0]:.1f}, {r['return_ci'][1]:.1f}]"
+          f"  length {r['length_mean']:6.0f}  {solve}")"""),
+    ("code", """rows = [r for r in res["controllers"] if "error" not in r]
+fig, ax = plt.subplots(figsize=(9, 3.5))
+ax.barh([r["label"] for r in rows], [r["return_mean"] for r in rows],
+        xerr=np.array([[r["return_mean"] - r["return_ci"][0], r["return_ci"][1] - r["return_mean"]] for r in rows]).T,
+        color=["grey" if r["predictor"] == "policy" else "tab:blue" if r["predictor"] == "learned" else "tab:orange"
+               for r in rows])
+ax.set(xlabel="episode return (mean, 95 % bootstrap interval)", title=f"{model.env_id}: controllers on the same seeds")
+ax.invert_yaxis()
+fig.tight_layout()
+plt.show()"""),
+    ("md", """## Reading it
+
+An MPC is only as good as its model at the MPC's horizon and its read-out: the learned model's
+multi-step error (`kippo inspect`'s CTE table) and the read-out RMSE above are the first places to
+look when the latent MPC fails where DMDc's does not. `docs/results/control.md` gives the answer on
+the shipped agents, with 20 episodes per controller and the PPO agent's fits beside KIPPO's."""),
+])
+
 def build(name: str) -> nbformat.NotebookNode:
     cells = [new_markdown_cell(src) if kind == "md" else new_code_cell(src) for kind, src in NOTEBOOKS[name]]
     for i, cell in enumerate(cells):  # stable ids: regenerating an unchanged notebook changes nothing

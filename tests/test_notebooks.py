@@ -159,3 +159,20 @@ def test_compare_and_ablate_notebook_runs(tmp_path):
                                     "architecture alone", "random features"]
     assert list(pd.read_csv(cmp_out / "compare.csv")["method"]) == ["PPO", "KIPPO"]
     assert images(nb) == 4  # curves, per-seed dots, performance profile, ablation bars
+
+
+@pytest.mark.notebook
+@pytest.mark.slow
+def test_control_notebook_runs_the_closed_loop_and_the_mpc(tmp_path):
+    """05 on the shipped LunarLander agent, a few short episodes: the closed-loop verdict, the read-out
+    error, the MPC rows of the learned model and of DMDc beside the policy, two figures."""
+    t0 = time.perf_counter()
+    nb = execute("05_control_with_the_learned_model.ipynb", tmp_path, {
+        "KIPPO_NB_EPISODES": "4", "KIPPO_NB_CONTROL_EPISODES": "2", "KIPPO_NB_HORIZONS": "10",
+        "KIPPO_NB_MAX_STEPS": "60"})
+    print(f"05_control_with_the_learned_model.ipynb: {time.perf_counter() - t0:.1f} s")
+    text = outputs_text(nb)
+    assert "the learned closed loop" in text and "latent read-out held-out RMSE" in text
+    for label in ("policy", "LQR on learned K, B", "MPC N=10 on learned K, B", "MPC N=10 on DMDc (affine)"):
+        assert label in text, (label, text[-3000:])
+    assert images(nb) == 2
