@@ -39,11 +39,12 @@ import scipy.linalg
 import scipy.sparse as sp
 import torch
 
-from koopman_tools import control as control_mod
+from kippo.algo.metrics import cte, step_errors
 from koopman_tools.loading import LoadedModel
 from koopman_tools.predictors import AffineLinear
 from koopman_tools.robustness import mean_ci
 from koopman_tools.trajectories import Trajectories, run_lockstep, to_trajectories
+from koopman_tools.windows import make_windows
 
 SOLVED = ("solved",)  # OSQP statuses whose x is used; "solved inaccurate" counts as a failure
 
@@ -484,6 +485,18 @@ CONTROL_PREDICTORS = ("learned", "dmdc", "edmdc_rbf", "edmdc_poly2")
 """the registry's predictors with a linear lifted form, in the tables' order (persistence has none)."""
 
 
+MODEL_ERROR_H = 10
+"""the horizon of the model errors each controller row reports on its own episodes (CTE, Eq. 4.2)."""
+
+
+def prediction_cte(predictor, traj: Trajectories, h: int) -> float:
+    """CTE(h) of a fitted predictor on every window of `traj` (NaN where no window reaches h steps)."""
+    w = make_windows(traj, h)
+    with np.errstate(all="ignore"):
+        e = step_errors(predictor.predict(w.states[:, 0], w.actions), w.states[:, 1:], w.mask)
+    return float(cte(e)) if np.isfinite(e).all() else float("nan")
+
+
 def _summary(label: str, predictor: str, N, rets, lens, seed: int, extra: Optional[dict] = None) -> dict:
     rets = np.asarray(rets, np.float64)
     return {"label": label, "predictor": predictor, "N": N, "episodes": len(rets), "returns": rets,
@@ -499,7 +512,9 @@ def closed_loop_control(model: LoadedModel, traj: Trajectories, fitted: dict, tr
     MPC at each N in `horizons`, on the same seeded episodes (episode i resets with seed + i) in
     the real env. Returns {"cost", "readouts", "controllers": [row per controller]}; a row has
     returns, their mean and 95 % bootstrap interval, lengths, and for the MPC the solve-time
-    median/p95 (ms), the constraint-active fraction and the failed solves. replay_episodes > 0
+    median/p95 (ms), the constraint-active fraction and the failed solves, and every row the
+    linear models' CTE(10) on that row's own episodes (does a model still predict where its
+    controller takes the env?). replay_episodes > 0
     also records that many episodes of the policy, of the learned model's best MPC and of the
     best baseline MPC for the viewer (result["replay"]["trajectories"], replay_trajectories)."""
     cost = task_cost(model, cost)
@@ -516,27 +531,34 @@ def closed_loop_control(model: LoadedModel, traj: Trajectories, fitted: dict, tr
              for name in CONTROL_PREDICTORS if name in fitted}
     for form in forms.values():
         CondensedMPC(form, 1, cost.q, cost.r, x_t_n, model.action_low, model.action_high)  # shapes checked
+    def drive(label: str, predictor: str, N, act, indexed: bool, extra: Optional[dict] = None) -> dict:
+        """Run the episodes with `act`; the row: returns, lengths and every linear model's CTE(10)
+        on these very episodes (the states this controller drove the env into)."""
+        recs = run_lockstep(model, act, episodes, seed, max_steps, indexed=indexed)
+        driven = to_trajectories(model, recs, seed, True)
+        err = {n: prediction_cte(fitted[n], driven, MODEL_ERROR_H) for n in forms}
+        row = _summary(label, predictor, N, driven.episode_returns, driven.episode_lengths, seed,
+                       {**(extra or {}), "model_cte_on_its_episodes": err})
+        if progress is not None:
+            progress(row)
+        return row
+
     policy = model.policy(episodes)
-    p_ret, p_len, _, _ = control_mod._run_episodes(model, policy.act, episodes, seed, cost.x_target, max_steps,
-                                                   indexed=True)
-    rows.append(_summary("policy", "policy", None, p_ret, p_len, seed))
+    rows.append(drive("policy", "policy", None, lambda o, r: policy.act(o, r, True), True))
     for name, form in forms.items():
         label = fitted[name].label
         try:
             lqr_ctrl = TaskLQRController(model, form, cost)
-            r_, l_, _, _ = control_mod._run_episodes(model, lqr_ctrl.action, episodes, seed, cost.x_target, max_steps)
-            rows.append(_summary(f"LQR on {label}", name, "inf", r_, l_, seed,
-                                 {"closed_loop_spectral_radius": lqr_ctrl.closed_loop_spectral_radius}))
         except ValueError as e:
             rows.append({"label": f"LQR on {label}", "predictor": name, "N": "inf", "error": str(e)})
+        else:
+            rows.append(drive(f"LQR on {label}", name, "inf", lqr_ctrl.action, False,
+                              {"closed_loop_spectral_radius": lqr_ctrl.closed_loop_spectral_radius}))
         for N in horizons:
             ctrl = MPCController(model, form, int(N), cost, f"MPC N={N} on {label}")
-            r_, l_, _, _ = control_mod._run_episodes(model, ctrl.action, episodes, seed, cost.x_target, max_steps,
-                                                     indexed=True)
-            rows.append(_summary(ctrl.label, name, int(N), r_, l_, seed,
-                                 {**ctrl.mpc.stats.to_dict(), "terminal": ctrl.mpc.terminal}))
-            if progress is not None:
-                progress(rows[-1])
+            row = drive(ctrl.label, name, int(N), ctrl.action, True)
+            row.update(ctrl.mpc.stats.to_dict(), terminal=ctrl.mpc.terminal)
+            rows.append(row)
     best = {}  # predictor -> its best MPC (by mean return) for the replay
     for r in rows:
         prev = best.get(r["predictor"])

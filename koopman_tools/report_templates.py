@@ -294,7 +294,9 @@ def _mpc(s: dict) -> list[str]:
                             "length mean": r["length_mean"],
                             "box active": r.get("constraint_active_fraction", "–"),
                             "solve ms (median)": r.get("solve_ms_median", "–"),
-                            "solve ms (p95)": r.get("solve_ms_p95", "–"), "failed solves": r.get("failed_solves", "–")}
+                            "solve ms (p95)": r.get("solve_ms_p95", "–"), "failed solves": r.get("failed_solves", "–"),
+                            **{f"CTE(10) of {k} on these episodes": v
+                               for k, v in r.get("model_cte_on_its_episodes", {}).items()}}
     parts.append(_table(rows, f"{fmt(mp['episodes'])} episodes, seeds {fmt(mp['seed'])}…"))
     rp = mp.get("replay")
     if rp:

@@ -135,6 +135,9 @@ def test_the_latent_mpc_and_lqr_run_the_real_env_beside_the_policy(pendulum):
             assert r["steps"] == int(np.sum(r["lengths"])) and r["failed_solves"] == 0
             assert 0 <= r["constraint_active_fraction"] <= 1 and r["solve_ms_median"] > 0
             assert r["terminal"] == "riccati"
+    for r in res["controllers"]:  # every model's error on the episodes each controller drove
+        assert set(r["model_cte_on_its_episodes"]) == {"learned", "dmdc"}
+        assert all(v >= 0 for v in r["model_cte_on_its_episodes"].values())
     assert set(res["readouts"]) == {"lstsq", "decoder"}
     assert res["readouts"]["lstsq"]["rmse"] < 0.05  # the latent reads the pendulum's state out linearly
 
@@ -175,11 +178,11 @@ def test_read_outs_are_fitted_and_scored_on_held_out_states(pendulum):
 
 def test_bad_input_is_refused_before_any_episode(pendulum, monkeypatch):
     m, traj, fitted = pendulum
-    import koopman_tools.control as control_mod
+    import koopman_tools.mpc as mpc_mod
 
     def no_episode(*a, **k):
         raise AssertionError("an episode ran before the input was checked")
-    monkeypatch.setattr(control_mod, "_run_episodes", no_episode)
+    monkeypatch.setattr(mpc_mod, "run_lockstep", no_episode)
     run = lambda **kw: closed_loop_control(m, traj, fitted, [0, 1, 2], [3], episodes=1, seed=0, **kw)  # noqa: E731
     with pytest.raises(ValueError, match="observation's shape"):
         run(cost=TaskCost(np.zeros(3), np.ones(3)))

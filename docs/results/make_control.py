@@ -77,18 +77,22 @@ def table(env: str) -> list[str]:
         lines += ["Latent read-out's held-out RMSE (normalised units): " +
                   ", ".join(f"{k} {v['rmse']:.2g}" for k, v in ro.items()) +
                   f"; the MPC used {runs['kippo']['mpc']['readout']}.", ""]
-    lines += ["| agent | controller | return | length | box | solve (ms) | failed |", "|---|---|---:|---:|---:|---:|---:|"]
+    lines += ["CTE(10) columns: each model's 10-step prediction error (Eq. 4.2, normalised units) on the episodes "
+              "that row's controller drove, with the fits made on the policy's episodes.", "",
+              "| agent | controller | return | length | box | solve (ms) | failed | CTE(10) learned | CTE(10) DMDc |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for algo, run in runs.items():
         ck = run["checkpoint"]
         who = f"{algo.upper()} s1 ({ck['global_step']:,} steps)"
         for r in run["mpc"]["controllers"]:
             if "error" in r:
-                lines.append(f"| {who} | {r['label']} | {r['error'][:80]} | | | | |")
+                lines.append(f"| {who} | {r['label']} | {r['error'][:80]} | | | | | | |")
                 continue
             solve = (f"{r['solve_ms_median']:.2f} / {r['solve_ms_p95']:.2f}" if "solve_ms_median" in r else "–")
             box = _f(r.get("constraint_active_fraction"), 2) if "constraint_active_fraction" in r else "–"
+            err = r.get("model_cte_on_its_episodes", {})
             lines.append(f"| {who} | {r['label']} | {_ci(r)} | {r['length_mean']:.0f} | {box} | {solve} | "
-                         f"{r.get('failed_solves', '–')} |")
+                         f"{r.get('failed_solves', '–')} | {_f(err.get('learned'), 3)} | {_f(err.get('dmdc'), 3)} |")
     cl = runs.get("kippo", {}).get("closed_loop")
     if cl:
         lines += ["", f"The KIPPO policy's closed loop in the latent space ({cl['steps']} steps of "
