@@ -28,7 +28,6 @@ ENV_DEFAULTS: dict[str, dict[str, int]] = {
 }
 GENERIC_DEFAULTS = {"latent_dim": 48, "horizon": 3}
 
-ALGOS = ALGO_NAMES  # the table in kippo.algorithms
 
 
 def check_device(device: str) -> None:
@@ -253,8 +252,8 @@ def validate(cfg: TrainConfig) -> None:
     def bad(name: str, value, why: str):
         raise ConfigError(f"--{name.replace('_', '-')} {value!r}: {why}")
 
-    if cfg.algo not in ALGOS:
-        bad("algo", cfg.algo, f"choose one of {', '.join(ALGOS)}")
+    if cfg.algo not in ALGO_NAMES:
+        bad("algo", cfg.algo, f"choose one of {', '.join(ALGO_NAMES)}")
     for name, choices in CHOICES.items():  # tyro checks the CLI; Python callers too
         if getattr(cfg, name) not in choices:
             bad(name, getattr(cfg, name), f"choose one of {', '.join(choices)}")

@@ -138,7 +138,8 @@ def _real_minibatch(tmp_path, env_id: str = "Hopper-v4", seeds=(1, 2), **kw):
     from kippo.algo.inference import NumpyPolicy
     from kippo.algo.rollout import RolloutStorage, compute_gae
     from kippo.algo.state import build_state
-    from kippo.training.loop import collect_rollout, update_batch
+    from kippo.training.loop import collect_rollout
+    from kippo.training.minibatch import update_batch
     cfg = TrainConfig(**{**dict(env_id=env_id, algo="kippo", seeds=list(seeds), num_steps=64, num_minibatches=4,
                                 update_epochs=1, hidden_size=32, progress=False, track_tensorboard=False), **kw}).resolve()
     probe = check_env_id(env_id)
@@ -159,7 +160,7 @@ def _real_minibatch(tmp_path, env_id: str = "Hopper-v4", seeds=(1, 2), **kw):
 def test_gradient_isolation_both_ways_on_the_trainers_path(tmp_path, grad):
     """On a real Hopper minibatch, through the trainer's own steps: the representation's gradient
     touches only its optimiser's buffer, and PPO's (on phi_x(x), detached) only the actor-critic's."""
-    from kippo.training.loop import ppo_grad, representation_grad
+    from kippo.training.minibatch import ppo_grad, representation_grad
     state, mb = _real_minibatch(tmp_path, grad=grad)
     state.opt_ac.zero_grad()
     sums = torch.zeros(3, state.S)
@@ -175,7 +176,7 @@ def test_gradient_isolation_both_ways_on_the_trainers_path(tmp_path, grad):
 def test_manual_gradients_equal_autograd_on_a_real_hopper_minibatch(tmp_path):
     """--grad manual (hand-written) and --grad autograd (the reference, through the same forward)
     give the same terms and the same gradients on a real Hopper minibatch, per trial."""
-    from kippo.training.loop import ppo_grad, representation_grad
+    from kippo.training.minibatch import ppo_grad, representation_grad
     got = {}
     for grad in ("manual", "autograd"):
         state, mb = _real_minibatch(tmp_path / grad, grad=grad)

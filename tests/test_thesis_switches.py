@@ -12,7 +12,7 @@ from kippo.errors import ConfigError
 from kippo.config import SWITCHES, TrainConfig
 from kippo.algo.optim import FlatAdam, clip_grad_norm_joint_
 from kippo.algo.rollout import RolloutStorage, build_windows
-from kippo.training.loop import representation_windows
+from kippo.training.minibatch import representation_windows
 from kippo.training import train
 
 

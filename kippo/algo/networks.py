@@ -132,10 +132,6 @@ class KoopmanModel(nn.Module):
     def decode(self, y: torch.Tensor) -> torch.Tensor:  # [S, N, latent] -> [S, N, obs]
         return self.decoder(y)
 
-    def step(self, y: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        """One latent step for [S, N, latent] y and [S, N, latent_action] v = phi_u(u)."""
-        return torch.baddbmm(torch.bmm(v, self.B.transpose(1, 2)), y, self.K.transpose(1, 2))
-
     def predict_latent(self, y0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """y0 [S, N, L], actions [S, N, H, A] -> predicted latents y_1..y_H [S, N, H, L]."""
         S, N, H, A = actions.shape

@@ -34,8 +34,8 @@ from kippo.config import TrainConfig
 from kippo.envs import check_env_id, control_dt
 from kippo.errors import CheckpointError, DivergenceError, first_line
 from kippo.run.results import TrialResult
-from kippo.training.minibatch import (Batch, clip_and_step, control_input, ppo_grad,  # noqa: F401
-                                      representation_grad, representation_windows, shuffle, update_batch)
+from kippo.training.minibatch import (clip_and_step, control_input, ppo_grad, representation_grad, shuffle,
+                                      update_batch)
 from kippo.training.recorder import RunRecorder
 from kippo.training.spare_core import SpareCore
 
