@@ -70,13 +70,15 @@ def main(argv: list[str]) -> int:
              f"and model, {cfg.steps} MPC steps over its own deterministic episode: the step's time (learned: "
              "the action encoder's re-linearisation + condensing + OSQP; DMDc: OSQP on the QP condensed once), "
              "median and 95th percentile, and the whole `action` call per step (lift included) beside the env's "
-             "control period.", "",
+             "control period. The learned model's QP changes at every step (phi_u re-linearised), so OSQP "
+             "refactorises its KKT matrix at every solve: profiled, that is most of the learned model's time at N = 40 "
+             "(120 variables for Hopper); the baselines' QP is condensed and factorised once.", "",
              "| env | model | lifted dim | actions | N | step median (ms) | step p95 (ms) | action call (ms) | "
              "control period (ms) | period / p95 | failed |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for env, pred, nz, m_, N, med, p95, wall, period, failed in rows:
         parts.append(f"| {env} | {pred} | {nz} | {m_} | {N} | {med:.3f} | {p95:.3f} | {wall:.3f} | {period:.0f} | "
-                     f"{period / p95:.0f}x | {failed} |")
+                     f"{period / p95:.1f}x | {failed} |")
     parts.append("")
     section = "\n".join(parts)
     if cfg.out:

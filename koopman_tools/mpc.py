@@ -339,23 +339,24 @@ class CondensedMPC:
         if not self.form.time_varying and getattr(self, "_static", None) is not None:
             return self._static  # a fixed B: condensed once
         G, T = self._gamma(B)
-        Qbar = np.kron(np.eye(self.N - 1), self.Q) if self.N > 1 else np.zeros((0, 0))
-        H = G.T @ Qbar @ G + T.T @ self.P @ T + np.kron(np.eye(self.N), self.R)
-        out = (H + H.T, G, T, Qbar)  # 2 x the symmetrised Hessian: OSQP's 0.5 U'HU
+        qbar = np.tile(np.diag(self.Q), self.N - 1)  # the stage weights, Q diagonal: [(N-1) d]
+        H = G.T @ (qbar[:, None] * G) + T.T @ (self.P @ T)
+        H[np.diag_indices_from(H)] += np.tile(np.diag(self.R), self.N)  # R diagonal
+        out = (H + H.T, G, T, qbar)  # 2 x the symmetrised Hessian: OSQP's 0.5 U'HU
         if not self.form.time_varying:
             self._static = out
         return out
 
     def qp(self, z0: np.ndarray, B: np.ndarray, c: np.ndarray):
         """(H, g): the QP 0.5 U'HU + g'U of one row (the matrices the tests solve independently)."""
-        H, G, T, Qbar = self._hessian(B)
+        H, G, T, qbar = self._hessian(B)
         N = self.N
         # free response: read-out of z_1..z_{N-1} and z_N with U = 0
         free_stage = (np.einsum("kdz,z->kd", self.CA[1:N], z0) + np.einsum("kdz,z->kd", self.CS[:N - 1], c)).ravel()
         free_term = self.AP[N] @ z0 + self.S[N - 1] @ c
         e_stage = free_stage - np.tile(self.t_stage, N - 1)
         e_term = free_term - self.form.z_target
-        g = 2.0 * (G.T @ (Qbar @ e_stage) + T.T @ (self.P @ e_term))
+        g = 2.0 * (G.T @ (qbar * e_stage) + T.T @ (self.P @ e_term))
         return H, g
 
     def plan(self, slot, z0: np.ndarray, B: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, bool, str]:
