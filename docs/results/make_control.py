@@ -67,9 +67,9 @@ def table(env: str) -> list[str]:
     c = mp["cost"]
     lines = [f"### {env}", "",
              f"Target: {c['note']} (q = {c['q']} on the normalised observation, r = {c['r']}); "
-             f"{mp['episodes']} episodes, seeds {mp['seed']}..{mp['seed'] + mp['episodes'] - 1}; models fitted on "
-             f"{len(any_run['settings'].get('baselines', []))} baselines' data of {any_run['settings']['episodes']} "
-             "policy episodes (70 % train). Return: mean [95 % bootstrap interval]; solve: median / p95 ms "
+             f"{mp['episodes']} episodes per controller, seeds {mp['seed']}..{mp['seed'] + mp['episodes'] - 1}; the "
+             f"baselines fitted on the first 70 % of {any_run['settings']['episodes']} deterministic episodes of that "
+             "agent's policy. Return: mean [95 % bootstrap interval]; solve: median / p95 ms "
              "(beside training on 2 cores: the clean numbers are docs/benchmarks.md's); box: fraction of steps "
              "with an action on the box; failed: OSQP solves not solved.", ""]
     if "kippo" in runs and runs["kippo"]["mpc"].get("readouts"):
@@ -107,10 +107,47 @@ def table(env: str) -> list[str]:
     return lines + [""]
 
 
+def _load(env: str, algo: str):
+    p = os.path.join(OUT, f"{env}_{algo}.json")
+    if not os.path.exists(p):
+        return None
+    with open(p) as f:
+        return json.load(f)
+
+
+def _best(rows, pred=None, mpc=True, exclude=None):
+    """The best row (by mean return) of the MPC (or LQR) rows of predictor `pred` (or of every
+    predictor but `exclude`)."""
+    ok = [r for r in rows if "error" not in r and r["predictor"] != "policy"
+          and (isinstance(r["N"], int) if mpc else r["N"] == "inf")
+          and (pred is None or r["predictor"] == pred) and (exclude is None or r["predictor"] != exclude)]
+    return max(ok, key=lambda r: r["return_mean"]) if ok else None
+
+
+def overview() -> list[str]:
+    """Per env: the KIPPO policy, its latent LQR, its best latent MPC, the best baseline MPC on the
+    KIPPO agent's data and on the PPO agent's (the regression's answer on the same kind of data)."""
+    lines = ["| env | KIPPO policy | latent LQR | best latent MPC | best DMDc/EDMDc MPC (KIPPO's data) | "
+             "PPO policy | best DMDc/EDMDc MPC (PPO's data) |", "|---|---|---|---|---|---|---|"]
+    cell = lambda r, with_n=True: "–" if r is None else (  # noqa: E731
+        _ci(r) + (f" ({r['label'].split(' on ')[0].replace('MPC ', '')}" +
+                  (f", {r['predictor']})" if r["predictor"] != "learned" else ")") if with_n else ""))
+    for env in ENVS:
+        k, p = _load(env, "kippo"), _load(env, "ppo")
+        if k is None:
+            continue
+        kr = k["mpc"]["controllers"]
+        pr = p["mpc"]["controllers"] if p else []
+        lines.append(f"| {env} | {cell(kr[0], False)} | {cell(_best(kr, 'learned', mpc=False), False)} | "
+                     f"{cell(_best(kr, 'learned'))} | {cell(_best(kr, exclude='learned'))} | "
+                     f"{cell(pr[0], False) if pr else '–'} | {cell(_best(pr, exclude='learned')) if pr else '–'} |")
+    return lines + [""]
+
+
 def main(argv: list[str]) -> int:
     for d in argv:
         print("landed", land(d))
-    body = []
+    body = ["## Per environment, the best of each kind", ""] + overview() + ["## Every controller", ""]
     for env in ENVS:
         body += table(env)
     path = os.path.join(HERE, "control.md")
