@@ -67,7 +67,7 @@ def test_grid_table_keeps_the_thesis_settings_not_run_yet(monkeypatch):
     rows = [r.split(" | ") for r in MOD.grid_table().splitlines() if r.startswith("| Hopper-v4")]
     assert [r[1] for r in rows] == ["16, 3", "32, 3", "48, 3 (selected)", "48, 1", "48, 5", "48, 10"]
     assert [r[1] for r in rows if r[3] == "not run yet"] == ["32, 3", "48, 1", "48, 5", "48, 10"]
-    assert rows[-1][5] == "1789.5 ± 132.2"  # the thesis' (48, 10), Table 4.6
+    assert rows[-1][7] == "1789.5 ± 132.2"  # the thesis' (48, 10), Table 4.6 (after the two P columns)
     assert rows[0][3] != "not run yet" and rows[0][2] == "1-4"
 
 
@@ -265,3 +265,17 @@ def test_land_unit_lands_a_unit_in_parts_and_refuses_what_would_lose_landed_work
     report([1, 2, 3, 4])
     with pytest.raises(SystemExit, match="must be a folder under LunarLanderContinuous-v3/"):
         land.main(unit, str(out), "Hopper-v4/ablation_1m/controls", "1 min", results_dir=str(res), summary=False)
+
+
+def test_grid_table_p_columns_are_the_stats_of_the_landed_seeds():
+    """P(> the grid's PPO) and P(> selected) of a landed setting are kippo.experiments.stats'
+    compare_methods on the seeds the table lists (Hopper's (16, 3) against its grid PPO and (48, 3))."""
+    import numpy as np
+
+    from kippo.experiments.stats import compare_methods
+    grid, base = MOD.grid_settings("Hopper-v4"), MOD.grid_baseline("Hopper-v4")
+    v = lambda runs: np.array([float(r["final_ewma"]) for r in runs.values()])  # noqa: E731
+    row = next(r.split(" | ") for r in MOD.grid_table().splitlines() if r.startswith("| Hopper-v4 | 16, 3 |"))
+    for cell, ref in ((row[5], base), (row[6], grid[(48, 3)])):
+        st = compare_methods(v(grid[(16, 3)]), v(ref), seed=0)
+        assert cell == f"{st['p_a_gt_b']:.2f} [{st['p_a_gt_b_ci'][0]:.2f}, {st['p_a_gt_b_ci'][1]:.2f}]"

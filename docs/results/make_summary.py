@@ -463,13 +463,22 @@ def thesis_grid() -> dict:
 
 def grid_table() -> str:
     """Tables 4.5/4.6 with our code next to the thesis' rows, per environment whose grid has landed:
-    final EWMA mean ± std over seeds 1-4 and CTE, each setting; the selected setting (the default,
-    the thesis' pick) is marked."""
+    final EWMA mean ± std over seeds 1-4 and CTE, each setting, and P(setting > the grid's PPO) and
+    P(setting > the selected setting) over those seeds (95 % stratified-bootstrap intervals,
+    kippo.experiments.stats.compare_methods); the selected setting (the default, the thesis' pick) is
+    marked."""
     from kippo.config import ENV_DEFAULTS
+    from kippo.experiments.stats import compare_methods
+
+    def p_cell(v: np.ndarray, ref: dict) -> str:  # P(this setting > ref) over the seeds, 95 % interval
+        if not ref:
+            return "–"
+        st = compare_methods(v, np.array([float(r["final_ewma"]) for r in ref.values()]), seed=0)
+        return f"{st['p_a_gt_b']:.2f} [{st['p_a_gt_b_ci'][0]:.2f}, {st['p_a_gt_b_ci'][1]:.2f}]"
 
     th = thesis_grid()
-    rows = ["| environment | setting (latent, H) | seeds | ours: final EWMA | ours: CTE | thesis: final EWMA | "
-            "thesis: CTE |", "|---|---|---|---:|---:|---:|---:|"]
+    rows = ["| environment | setting (latent, H) | seeds | ours: final EWMA | ours: CTE | P(> the grid's PPO) | "
+            "P(> selected) | thesis: final EWMA | thesis: CTE |", "|---|---|---|---:|---:|---:|---:|---:|---:|"]
     for env in ENVS:
         grid = grid_settings(env)
         if len(grid) < 2:
@@ -481,7 +490,8 @@ def grid_table() -> str:
             t = th.get((THESIS_ID.get(env, env), "ppo"))
             thesis = f"{float(t['final_ewma_mean']):.1f} ± {float(t['final_ewma_std']):.1f} | – |" if t else "– | – |"
             rows.append(f"| {env} | PPO (the grid's baseline) | {seeds_text(list(base))} | "
-                        f"{v.mean():.1f} ± {v.std():.1f} | – | {thesis}")
+                        f"{v.mean():.1f} ± {v.std():.1f} | – | – | – | {thesis}")
+        selected = grid.get((d["latent_dim"], d["horizon"]), {})
         # the thesis' settings we have not trained yet stay in the table, so a part-way grid shows what is missing
         tid = THESIS_ID.get(env, env)
         thesis_keys = {k for e, k in th if e == tid and k != "ppo"}
@@ -491,13 +501,14 @@ def grid_table() -> str:
                       f"{float(t['cte_mean']):.3g} |" if t else "– | – |")
             mark = " (selected)" if key == (d["latent_dim"], d["horizon"]) else ""
             if key not in grid:
-                rows.append(f"| {env} | {key[0]}, {key[1]} | – | not run yet | – | {thesis}")
+                rows.append(f"| {env} | {key[0]}, {key[1]} | – | not run yet | – | – | – | {thesis}")
                 continue
             runs = grid[key]
             v = np.array([float(r["final_ewma"]) for r in runs.values()])
             cte = [float(r["cte"]) for r in runs.values() if r.get("cte")]
             rows.append(f"| {env} | {key[0]}, {key[1]}{mark} | {seeds_text(list(runs))} | "
-                        f"{v.mean():.1f} ± {v.std():.1f} | {np.mean(cte):.3g} | {thesis}")
+                        f"{v.mean():.1f} ± {v.std():.1f} | {np.mean(cte):.3g} | {p_cell(v, base)} | "
+                        f"{'–' if mark else p_cell(v, selected)} | {thesis}")
     return "\n".join(rows) if len(rows) > 2 else "(no environment's grid has landed yet)"
 
 
