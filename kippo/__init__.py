@@ -1,11 +1,11 @@
 """kippo: PPO and Koopman-Inspired PPO, with the tools to audit the learned latent dynamics.
 
-The Python API, two lines from a trained agent (README, "Python"):
+The Python API, two lines from a trained agent (docs/guide/agents.md, "Using an agent outside kippo"):
 
     results = kippo.train(env_id="Hopper-v4", algo="kippo", total_timesteps=100_000)  # one TrialResult per seed
     policy = kippo.load_policy(results[0].run_dir)  # or "zoo:Hopper-v4"; policy.predict(obs) -> (action, None)
 
-Everything else lives in the subpackages (README, "Where things are"). The names above resolve on
+Everything else lives in the subpackages (docs/guide/layout.md, "Where things are"). The names above resolve on
 first use (PEP 562), so that `import kippo.errors` and the commands' --help stay light.
 """
 

@@ -105,15 +105,15 @@ def test_an_onnx_policy_plays_an_episode_with_kippo_evals_return(name, rel, tmp_
 
 
 def _readme_block(marker: str) -> str:
-    text = open(os.path.join(ROOT, "README.md")).read()
+    text = open(os.path.join(ROOT, "docs", "guide", "agents.md")).read()
     m = re.search(rf"<!-- {marker} -->\s*```python\n(.*?)```", text, re.S)
-    assert m, f"README.md has no python block after <!-- {marker} -->"
+    assert m, f"docs/guide/agents.md has no python block after <!-- {marker} -->"
     return m.group(1)
 
 
 @pytest.mark.slow
 def test_the_readmes_onnx_loop_runs_with_only_onnxruntime_and_gymnasium(tmp_path):
-    """The README's loop, as written, in a fresh interpreter; it imports nothing of kippo or torch."""
+    """The guide's loop (docs/guide/agents.md), as written, in a fresh interpreter; it imports nothing of kippo or torch."""
     assert cli_main(["export", "zoo:LunarLanderContinuous-v3", "--onnx", str(tmp_path / "policy.onnx")]) == 0
     code = _readme_block("onnx-loop")
     imports = set(re.findall(r"^(?:import|from) (\w+)", code, re.M))

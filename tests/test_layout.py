@@ -1,7 +1,7 @@
 """The house plan, checked: no import cycle among kippo, koopman_tools and viz; no first-party
 import hidden inside a function (where cycles hide); every other import inside a function says
 why on its line (only optional or heavy third-party modules are imported late); and each layer of
-kippo imports only the layers below it (README, "Where things are").
+kippo imports only the layers below it (docs/guide/layout.md, "Where things are").
 
 Reads the source with `ast` (nothing is imported), so it sees every import, also those a test
 run never reaches."""
@@ -178,7 +178,7 @@ def _layer(mod: str) -> int | None:
 
 @pytest.mark.parametrize("mod", [m for m in MODULES if m.startswith("kippo.")])
 def test_kippo_layers_import_only_downward(mod):
-    assert _layer(mod) is not None, f"{mod} is in no layer of KIPPO_LAYERS: place it (and say so in the README)"
+    assert _layer(mod) is not None, f"{mod} is in no layer of KIPPO_LAYERS: place it (and say so in docs/guide/layout.md)"
     up = sorted(t for t in _edges()[mod] if t.startswith("kippo.") and _layer(t) > _layer(mod))
     assert not up, f"{mod} (layer {_layer(mod)}) imports layers above it: {up}"
 
