@@ -142,22 +142,6 @@ class KoopmanTerms:
 
 
 @dataclass
-class ActionEncoderPass:
-    """Where the action encoder phi_u runs in the hand-written update: `forward` maps the windows'
-    actions u [S, M*H, A] to (phi_u(u) [S, M*H, La], the activations `backward` gets), `backward`
-    adds phi_u's weight gradients for dL/d phi_u(u) [S, M*H, La]. phi_u meets the rest of the
-    representation only there, so another process may run it (kippo.training.spare_core) on the
-    same numbers; `in_process` is the default."""
-    forward: Callable[[torch.Tensor], tuple[torch.Tensor, Optional[list]]]
-    backward: Callable[[Optional[list], torch.Tensor], None]
-
-    @staticmethod
-    def in_process(model: KoopmanModel, fast: bool) -> "ActionEncoderPass":
-        return ActionEncoderPass(lambda u: _mlp_forward(model.action_encoder, u, fast),
-                                 lambda acts, d_v: _mlp_backward(model.action_encoder, acts, d_v, False, fast))
-
-
-@dataclass
 class KoopmanForward:
     """The forward's intermediates the hand-written gradient needs (koopman_losses_backward)."""
     y_enc: torch.Tensor  # [S, M*(H+1), L] encoded window states (or [S, M, L]: the starts only)
@@ -186,7 +170,8 @@ def koopman_forward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tenso
     Masked terms count as zero and the batch mean divides by |B| (Algorithm 3, lines 11-16). A
     term whose weight is 0 (need[name] False: kippo.terms.needed) is not computed: it is 0. fast:
     the networks' arithmetic of --kernels fast (kippo.algo.kernels), else the reference's.
-    encode_actions: ActionEncoderPass.forward (default: phi_u here).
+    encode_actions: u [S, M*H, A] -> (phi_u(u), its activations), where phi_u runs elsewhere (the
+    spare core's split); default: phi_u here.
     """
     need = {t.name: True for t in TERMS} if need is None else need
     need_latent, need_state = need["pred_latent"], need["pred_state"]
@@ -248,10 +233,12 @@ def koopman_losses(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor
 @torch.no_grad()
 def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor,
                             weights: dict, fast: bool = False,
-                            action_encoder: Optional[ActionEncoderPass] = None) -> KoopmanTerms:
+                            action_encoder=None) -> KoopmanTerms:
     """`koopman_losses` and the gradient of sum_term weights[term] L_term (per trial, summed over
     trials), added to the model's parameters' .grad; weights {term name: weight} (kippo.terms).
-    action_encoder: where phi_u's forward and backward run (default: here, in order).
+    action_encoder: where phi_u's forward and backward run, an object with `forward(u)` -> (phi_u(u),
+    activations) and `backward(activations, dL/d phi_u(u))` (the spare core's split,
+    kippo.training.spare_core.ActionEncoderPass); default: here, in order.
 
     states [S, M, H+1, d], acts [S, M, H, A], mask [S, M, H]. Returns the terms, as koopman_losses.
     """
@@ -261,8 +248,8 @@ def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: tor
     need = needed(weights)
     need_latent, need_state = need["pred_latent"], need["pred_state"]
     w_rec, w_pred_latent, w_pred_state = weights["rec"], weights["pred_latent"], weights["pred_state"]
-    action_encoder = action_encoder or ActionEncoderPass.in_process(model, fast)
-    terms, f = koopman_forward(model, states, acts, mask, need, fast, action_encoder.forward)
+    encode = action_encoder.forward if action_encoder is not None else None  # None: koopman_forward's own phi_u
+    terms, f = koopman_forward(model, states, acts, mask, need, fast, encode)
     y_enc, enc_acts, ys, y_hat, v, aenc_acts = f.y_enc, f.enc_acts, f.ys, f.y_hat, f.v, f.aenc_acts
     x_dec, dec_acts, r_rec, r_state, r_lat = f.x_dec, f.dec_acts, f.r_rec, f.r_state, f.r_lat
     # ---- backward: dL/d(everything) for L = sum over trials of the weighted terms ----
@@ -291,7 +278,11 @@ def koopman_losses_backward(model: KoopmanModel, states: torch.Tensor, acts: tor
         d_y0 = d_y0 + g
         d_bv = d_bv.view(S, M * H, L)
         model.B.grad.baddbmm_(d_bv.transpose(1, 2), v)
-        action_encoder.backward(aenc_acts, torch.bmm(d_bv, model.B))  # dL/d phi_u(u) [S, M*H, La]
+        d_v = torch.bmm(d_bv, model.B)  # dL/d phi_u(u) [S, M*H, La]
+        if action_encoder is not None:
+            action_encoder.backward(aenc_acts, d_v)
+        else:
+            _mlp_backward(model.action_encoder, aenc_acts, d_v, False, fast)
     if need_latent:
         d_enc = torch.empty_like(y_enc).view(S, M, H1, L)
         d_enc[:, :, 0] = d_y0

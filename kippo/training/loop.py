@@ -34,8 +34,8 @@ from kippo.config import TrainConfig
 from kippo.envs import check_env_id, control_dt
 from kippo.errors import CheckpointError, DivergenceError, first_line
 from kippo.run.results import TrialResult
-from kippo.training.minibatch import (clip_and_step, control_input, ppo_grad, representation_grad, shuffle,
-                                      update_batch)
+from kippo.training import representation
+from kippo.training.minibatch import clip_and_step, ppo_grad, shuffle, update_batch
 from kippo.training.recorder import RunRecorder
 from kippo.training.spare_core import SpareCore
 
@@ -54,6 +54,7 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
     spare = SpareCore(state) if cfg.spare_core == "on" and cfg.learns_representation else None
     storage = RolloutStorage(state.S, cfg.num_steps, state.envs.obs_dim, state.envs.act_dim)
     policy = NumpyPolicy(state.ac, state.km)
+    rep = representation.for_training(state, spare)  # how the representation's half of each minibatch runs
     with closing(state.envs), spare or nullcontext(), RunRecorder(state) as recorder:
         while state.iteration < cfg.num_iterations:
             t0 = time.time()
@@ -64,7 +65,7 @@ def train_group(cfg: TrainConfig, run_dirs: list[str], ckpts: Optional[list[dict
             advantages, returns = compute_gae(storage.rewards, storage.values, storage.dones,
                                               policy.value(state.next_obs), state.next_done, cfg.gamma,
                                               cfg.gae_lambda)
-            stats = update(state, storage, advantages, returns, spare)
+            stats = update(state, storage, advantages, returns, rep)
             state.iteration += 1
             timing = {"sps": cfg.num_steps * state.S / (time.time() - t0), "rollout_s": t_rollout,
                       "update_s": time.time() - t0 - t_rollout, "learning_rate": lr}
@@ -141,46 +142,36 @@ _KM_SUMMED = tuple(term.metric for term in TERMS)
 
 
 def update(state: TrainState, storage: RolloutStorage, advantages: np.ndarray, returns: np.ndarray,
-           spare: Optional[SpareCore] = None) -> UpdateStats:
+           rep: Optional[representation.NoRepresentation] = None) -> UpdateStats:
     """CleanRL's update epochs over shuffled minibatches, per trial, with the representation's
     losses (thesis Eq. 3.3-3.7) and its own optimiser beside the policy's: on each minibatch the
     representation's gradient, then PPO's on its phi_x(x) (computed before the representation's
-    step, with the stop-gradient: PPO never updates the representation), then both steps. With
-    `spare` the representation's half runs there, on the same numbers (kippo.training.spare_core)."""
+    step, with the stop-gradient: PPO never updates the representation), then both steps
+    (kippo/algo/reference.py, for one seed). How the representation's half runs (not at all, the
+    controls', in this process, on the spare core) is `rep`'s (kippo.training.representation;
+    default: in this process)."""
     cfg, km, S, T = state.cfg, state.km, state.S, state.cfg.num_steps
-    learns = cfg.learns_representation  # False for the controls (kippo.algorithms: encoder ppo / frozen)
+    rep = rep if rep is not None else representation.for_training(state)
     batch = update_batch(state, storage, advantages, returns)
     sums = torch.zeros(len(_PPO_SUMMED), S, device=state.device)
-    km_sums = torch.zeros(len(_KM_SUMMED), S, device=state.device)
-    perms = None
-    if spare is not None:  # every epoch's shuffle now (no --target-kl there: all epochs run)
-        perms = torch.stack([shuffle(state) for _ in range(cfg.update_epochs)])  # [E, S, T]
-        spare.start(batch.windows, perms, state.opt_km.param_groups[0]["lr"])
+    perms = rep.begin(state, batch)  # every epoch's shuffle [E, S, T] where drawn up front (the spare core)
     n_mb = 0
     M = cfg.minibatch_size
     for epoch in range(cfg.update_epochs):
         perm = perms[epoch] if perms is not None else shuffle(state)  # [S, T]
         for start in range(0, T, M):
-            mb = batch.rows(perm[:, start:start + M], epoch, start, windows=spare is None and learns)
-            encoder_acts = None
-            if km is None:
-                x = mb.obs
-            elif not learns:  # the controls: KIPPO's networks without its losses
-                x, encoder_acts = control_input(state, mb)
-            elif spare is None:
-                x = representation_grad(state, mb.windows, km_sums)
-            else:
-                x = spare.phi(n_mb)
+            mb = batch.rows(perm[:, start:start + M], epoch, start, windows=rep.gathers_windows)
+            x, encoder_acts = rep.policy_input(state, mb, n_mb)  # PPO's input: phi_x(x) detached, or x
             pt = ppo_grad(state, x, mb, encoder_acts)
-            clip_and_step(state, representation=spare is None and cfg.encoder_learning != "frozen")
+            clip_and_step(state, representation=rep.steps_here)
             sums += torch.stack([pt.clipfrac, pt.pg_loss, pt.v_loss])
             n_mb += 1
         if cfg.target_kl is not None and float(pt.approx_kl[0]) > cfg.target_kl:
             break  # as CleanRL: the policy moved far enough this iteration (one trial, S == 1)
-    if spare is not None:
-        km_sums = spare.finish()
-    km_sums = km_sums.cpu().numpy() if learns else np.full((len(_KM_SUMMED), S), np.nan)
+    km_sums = rep.end(state)
+    km_sums = km_sums.cpu().numpy() if km_sums is not None else np.full((len(_KM_SUMMED), S), np.nan)
     means = {k: v / n_mb for k, v in zip(_PPO_SUMMED + _KM_SUMMED, np.concatenate([sums.cpu().numpy(), km_sums]))}
+    learns = cfg.learns_representation
     bad = [(k, s) for k in ("pg_loss", "value_loss", *(_KM_SUMMED if learns else ())) for s in range(S)
            if not np.isfinite(means[k][s])]
     if bad:

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from kippo.algo import kernels
-from kippo.algo.losses import (ActionEncoderPass, PPOTerms, encoder_backward, encoder_forward, koopman_losses, koopman_losses_backward,
+from kippo.algo.losses import (PPOTerms, encoder_backward, encoder_forward, koopman_losses, koopman_losses_backward,
                                ppo_loss, ppo_loss_backward)
 from kippo.algo.optim import clip_grad_norm_joint_
 from kippo.algo.rollout import HorizonWindows, RolloutStorage, build_windows
@@ -73,11 +73,12 @@ def shuffle(state: TrainState) -> torch.Tensor:
 
 
 def representation_grad(state: TrainState, w: HorizonWindows, sums: torch.Tensor,
-                        action_encoder: Optional[ActionEncoderPass] = None) -> torch.Tensor:
+                        action_encoder=None) -> torch.Tensor:
     """The representation's losses on one minibatch's windows and their gradient in opt_km's buffer
     (by hand, or with autograd under --grad autograd); adds the terms to `sums` [len(TERMS), S]
     and returns phi_x(x_t) of the window starts [S, M, L], detached: the actor-critic's input.
-    action_encoder: where phi_u runs (by hand only; the spare core's split, default here)."""
+    action_encoder: where phi_u runs (by hand only; the spare core's split,
+    kippo.training.spare_core.ActionEncoderPass; default here)."""
     cfg = state.cfg
     weights = weights_of(cfg)  # {term name: weight}
     fast = cfg.kernels != "reference"

@@ -10,7 +10,7 @@ minibatch k once phi_x(x_t) of k is there, while the helper goes on with k's bac
 
 PPO's half is about a third of the representation's, so this process also runs the action
 encoder phi_u (a quarter of the representation's arithmetic), which meets the rest only in
-phi_u(u) and dL/d phi_u(u) (losses.ActionEncoderPass). Per minibatch k:
+phi_u(u) and dL/d phi_u(u) (ActionEncoderPass, below). Per minibatch k:
 
     this process                               the helper
     phi_u(u_k) -> v ---------------------->   encoder, K/B recursion, decoder, their backward
@@ -41,7 +41,8 @@ import multiprocessing as mp
 import signal
 import sys
 import traceback
-from typing import Optional
+from dataclasses import dataclass
+from typing import Callable, Optional
 
 import torch
 
@@ -49,7 +50,7 @@ from kippo.terms import TERMS, needed, weights_of
 from kippo.config import TrainConfig
 from kippo.errors import ConfigError
 from kippo.run.procs import cores
-from kippo.algo.losses import ActionEncoderPass
+from kippo.algo.losses import _mlp_backward, _mlp_forward
 from kippo.algo.rollout import HorizonWindows
 from kippo.training.minibatch import representation_grad, representation_step
 
@@ -81,6 +82,22 @@ def resolve(cfg: TrainConfig, workers: int) -> str:
     if cfg.spare_core == "on":
         return "on"
     return "on" if cores() >= 2 * workers else "off"
+
+
+@dataclass
+class ActionEncoderPass:
+    """Where the action encoder phi_u runs in the hand-written update (koopman_losses_backward's
+    `action_encoder`): `forward` maps the windows' actions u [S, M*H, A] to (phi_u(u) [S, M*H, La],
+    the activations `backward` gets), `backward` adds phi_u's weight gradients for dL/d phi_u(u)
+    [S, M*H, La]. phi_u meets the rest of the representation only there, so this process runs it
+    while the helper runs the rest, on the same numbers."""
+    forward: Callable[[torch.Tensor], tuple[torch.Tensor, Optional[list]]]
+    backward: Callable[[Optional[list], torch.Tensor], None]
+
+    @staticmethod
+    def in_process(model, fast: bool) -> "ActionEncoderPass":
+        return ActionEncoderPass(lambda u: _mlp_forward(model.action_encoder, u, fast),
+                                 lambda acts, d_v: _mlp_backward(model.action_encoder, acts, d_v, False, fast))
 
 
 def splits_action_encoder(cfg: TrainConfig) -> bool:
