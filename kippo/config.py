@@ -46,6 +46,15 @@ def check_seed(seed, flag: str = "--seed") -> None:
         raise ConfigError(f"{flag} {seed!r}: give a non-negative integer")
 
 
+_TERM = {t.name: t for t in TERMS}
+
+
+def _weight_arg(name: str):
+    """The command-line entry of a loss weight: its --help from kippo.terms.TERMS."""
+    t = _TERM[name]
+    return tyro.conf.arg(help=f"{t.symbol}: weight of the {t.what} (0 turns it off)")
+
+
 @dataclass
 class TrainConfig:
     """Train PPO / RPO or KIPPO (PPO with a Koopman-inspired latent model) on a gymnasium env."""
@@ -144,12 +153,10 @@ class TrainConfig:
     hidden_size: int = 128
     """neurons per layer of the encoder, decoder and action encoder"""
     # the representation's loss weights (thesis Eq. 3.7): one field per term of kippo.terms.TERMS,
-    # --w-rec, --w-pred-latent, --w-pred-state (a new term's weight is its entry there)
-    for _t in TERMS:
-        __annotations__[_t.weight] = Annotated[float, tyro.conf.arg(
-            help=f"{_t.symbol}: weight of the {_t.what} (0 turns it off)")]
-        locals()[_t.weight] = _t.default
-    del _t
+    # its default and --help from there (tests/test_trainer.py checks the two lists agree)
+    w_rec: Annotated[float, _weight_arg("rec")] = _TERM["rec"].default
+    w_pred_latent: Annotated[float, _weight_arg("pred_latent")] = _TERM["pred_latent"].default
+    w_pred_state: Annotated[float, _weight_arg("pred_state")] = _TERM["pred_state"].default
     koopman_lr: Optional[float] = None
     """Adam learning rate of the representation (default: learning_rate, annealed the same way)"""
     koopman_max_grad_norm: float = 0.5

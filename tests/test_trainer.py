@@ -387,3 +387,16 @@ def test_the_controls_train_kippos_networks_without_its_losses(tiny, algo):
     assert ck["optim"]["actor_critic"]["step"] > 0
     assert all(np.isnan(float(row["rec_loss"])) for row in res.history)
     assert np.isfinite(res.cte)  # the (untrained) model's prediction error is still measured
+
+
+def test_train_config_has_one_weight_field_per_loss_term_with_its_default():
+    """The weights are written out in TrainConfig (grep finds --w-rec's field); the terms table
+    (kippo.terms.TERMS) and the config name the same weights, in the same order, with the same defaults."""
+    import dataclasses
+
+    from kippo.config import TrainConfig
+    from kippo.terms import TERMS
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    weights = [n for n in fields if n.startswith("w_")]
+    assert weights == [t.weight for t in TERMS]
+    assert [fields[t.weight].default for t in TERMS] == [t.default for t in TERMS]
