@@ -10,7 +10,7 @@ from typing import Optional
 from kippo.terms import TERMS, WEIGHTS
 from kippo.algorithms import CONTROL_ALGOS, BaselineAlgoName, KoopmanAlgoName, baseline_of, get
 from kippo.config import TrainConfig
-from kippo.experiments.common import (PASS_THROUGH, Batch, ExperimentOptions, experiment_lock, parse, run_plan,
+from kippo.experiments.common import (PASS_THROUGH, PlanEntry, ExperimentOptions, experiment_lock, parse, run_plan,
                                       validate_options)
 from kippo.experiments.runner import make_config, with_tracking_group
 from kippo.experiments.tables import ewma_cte_markdown, summary_row, write_outputs
@@ -41,21 +41,21 @@ DESCRIPTION = ("KIPPO's loss subsets (thesis Table 4.7): reconstruction only; + 
                "prediction (all), with final EWMA and CTE over seeds; the baseline first. " + PASS_THROUGH)
 
 
-def plan(cfg: AblateConfig) -> list[Batch]:
+def plan(cfg: AblateConfig) -> list[PlanEntry]:
     """One batch per table row, the baseline first per env (setting: the row's label)."""
     base_algo = cfg.baseline or baseline_of(cfg.algo)
     on = {k: cfg.overrides.get(k, getattr(TrainConfig, k)) for k in LOSSES}
     overrides = with_tracking_group(cfg.overrides, "ablate", cfg.out)
     out = []
     for env_id in cfg.env:
-        out.append(Batch(env_id, base_algo, make_config(env_id, base_algo, cfg.seeds, cfg.steps, overrides),
+        out.append(PlanEntry(env_id, base_algo, make_config(env_id, base_algo, cfg.seeds, cfg.steps, overrides),
                          "baseline"))
         for label, included in SUBSETS:
             weights = {k: (on[k] if k in included else 0.0) for k in LOSSES}
             tc = make_config(env_id, cfg.algo, cfg.seeds, cfg.steps, overrides, **weights)
-            out.append(Batch(env_id, f"{cfg.algo}_{label}", tc, " + ".join(LOSS_NAMES[k] for k in included)))
+            out.append(PlanEntry(env_id, f"{cfg.algo}_{label}", tc, " + ".join(LOSS_NAMES[k] for k in included)))
         for algo in (CONTROL_ALGOS if cfg.controls and cfg.algo == "kippo" else ()):
-            out.append(Batch(env_id, algo, make_config(env_id, algo, cfg.seeds, cfg.steps, overrides),
+            out.append(PlanEntry(env_id, algo, make_config(env_id, algo, cfg.seeds, cfg.steps, overrides),
                              get(algo).label.lower()))
     return out
 

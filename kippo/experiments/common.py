@@ -100,7 +100,7 @@ def env_dir(out: str, env_id: str) -> str:
 
 
 @dataclass
-class Batch:
+class PlanEntry:
     """One method/setting on one environment over the seeds: a row of the command's table."""
     env_id: str
     label: str  # its folder under <out>/runs/<env>/ and its name in the progress
@@ -108,7 +108,7 @@ class Batch:
     setting: object = None  # what the command's table shows for it
 
 
-def run_plan(title: str, batches: list[Batch], opts: ExperimentOptions) -> list[tuple[Batch, BatchResult, BatchResult]]:
+def run_plan(title: str, batches: list[PlanEntry], opts: ExperimentOptions) -> list[tuple[PlanEntry, BatchResult, BatchResult]]:
     """The loop compare / ablate / grid share: train (or continue; with --report-only just read,
     at --at-step) every batch under <out>/runs/<env>/<label>, then pair each with its
     environment's baseline, the env's first batch. Returns (batch, result, baseline result) in

@@ -7,7 +7,7 @@ import os
 from dataclasses import dataclass
 
 from kippo.algorithms import AlgoName, label
-from kippo.experiments.common import (PASS_THROUGH, Batch, ExperimentOptions, experiment_lock, parse, run_plan,
+from kippo.experiments.common import (PASS_THROUGH, PlanEntry, ExperimentOptions, experiment_lock, parse, run_plan,
                                       validate_options)
 from kippo.experiments.plots import training_curves
 from kippo.experiments.runner import ExperimentError, make_config, with_tracking_group
@@ -36,7 +36,7 @@ def compare(cfg: CompareConfig) -> dict:
     validate_options(cfg, "compare")
     with experiment_lock(cfg):
         overrides = with_tracking_group(cfg.overrides, "compare", cfg.out)
-        plan = [Batch(env_id, algo, make_config(env_id, algo, cfg.seeds, cfg.steps, overrides))
+        plan = [PlanEntry(env_id, algo, make_config(env_id, algo, cfg.seeds, cfg.steps, overrides))
                 for env_id in cfg.env for algo in cfg.algos]
         done = run_plan("kippo compare", plan, cfg)
         results = [r for _, r, _ in done]

@@ -9,7 +9,7 @@ from typing import Optional
 
 from kippo.algorithms import BaselineAlgoName, KoopmanAlgoName, baseline_of
 from kippo.config import ENV_DEFAULTS, GENERIC_DEFAULTS
-from kippo.experiments.common import (PASS_THROUGH, Batch, ExperimentOptions, experiment_lock, parse, run_plan,
+from kippo.experiments.common import (PASS_THROUGH, PlanEntry, ExperimentOptions, experiment_lock, parse, run_plan,
                                       validate_options)
 from kippo.experiments.runner import CONTROLLED, ExperimentError, make_config, with_tracking_group
 from kippo.experiments.tables import ewma_cte_markdown, fmt, summary_row, write_outputs
@@ -44,16 +44,16 @@ def pairs(cfg: GridConfig, env_id: str) -> list[tuple[int, int]]:
     return list(dict.fromkeys(out))
 
 
-def plan(cfg: GridConfig) -> list[Batch]:
+def plan(cfg: GridConfig) -> list[PlanEntry]:
     """The baseline, then one batch per (latent dim, horizon) pair, per env (setting: the pair)."""
     base_algo = cfg.baseline or baseline_of(cfg.algo)
     overrides = with_tracking_group(cfg.overrides, "grid", cfg.out)
     out = []
     for env_id in cfg.env:
-        out.append(Batch(env_id, base_algo, make_config(env_id, base_algo, cfg.seeds, cfg.steps, overrides)))
+        out.append(PlanEntry(env_id, base_algo, make_config(env_id, base_algo, cfg.seeds, cfg.steps, overrides)))
         for L, H in pairs(cfg, env_id):
             tc = make_config(env_id, cfg.algo, cfg.seeds, cfg.steps, overrides, latent_dim=L, horizon=H)
-            out.append(Batch(env_id, f"{cfg.algo}_L{L}_H{H}", tc, (L, H)))
+            out.append(PlanEntry(env_id, f"{cfg.algo}_L{L}_H{H}", tc, (L, H)))
     return out
 
 
