@@ -9,7 +9,7 @@ from typing import Callable, Optional
 import torch
 
 from kippo.algo import kernels
-from kippo.algo.networks import ActorCritic, KoopmanModel
+from kippo.algo.networks import ActorCritic, KoopmanModel, latent_rollout, mlp_forward
 from kippo.terms import TERMS, needed
 
 
@@ -31,12 +31,8 @@ class PPOTerms:
 def _mlp_forward(mlp, x: torch.Tensor, fast: bool = False) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """x [S, N, in] -> out [S, N, out] and each layer's input (the activations backward needs).
     fast: the hidden layers through kippo.algo.kernels (--kernels fast; the representation's)."""
-    inputs = []
-    last = len(mlp.layers) - 1
-    for i, layer in enumerate(mlp.layers):
-        inputs.append(x)
-        x = kernels.linear_tanh(layer, x, fast) if i < last else layer(x)
-    return x, inputs
+    inputs: list[torch.Tensor] = []
+    return mlp_forward(mlp, x, fast, keep=inputs), inputs
 
 
 def _mlp_backward(mlp, inputs: list[torch.Tensor], d_out: torch.Tensor, need_input_grad: bool,
@@ -187,12 +183,7 @@ def koopman_forward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tenso
     if need_latent or need_state:  # y_h = y_{h-1} K^T + B phi_u(u_{h-1})
         u = acts.reshape(S, M * H, -1)
         v, aenc_acts = encode_actions(u) if encode_actions is not None else _mlp_forward(model.action_encoder, u, fast)
-        # v: [S, M*H, La]
-        bv = torch.bmm(v, model.B.transpose(1, 2)).view(S, M, H, L)
-        kt = model.K.transpose(1, 2)
-        ys = [y0]
-        for h in range(H):
-            ys.append(torch.baddbmm(bv[:, :, h], ys[-1], kt))
+        ys = latent_rollout(model.K, model.B, y0, v.view(S, M, H, -1))  # v: [S, M*H, La]; y_0 .. y_H
         y_hat = torch.stack(ys[1:], 2)  # [S, M, H, L]
     if need_state:  # one decoder pass for the reconstruction and the H predictions
         dec_in = torch.cat([y0.unsqueeze(2), y_hat], 2).view(S, M * H1, L)

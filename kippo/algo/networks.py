@@ -14,6 +14,8 @@ from typing import Optional, Sequence
 import torch
 from torch import nn
 
+from kippo.algo import kernels
+
 LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
 
@@ -56,12 +58,33 @@ class BMLP(nn.Module):
         self.layers = nn.ModuleList(BLinear(num, a, b) for a, b in zip(sizes[:-1], sizes[1:]))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        last = len(self.layers) - 1
-        for i, layer in enumerate(self.layers):
-            x = layer(x)
-            if i < last:
-                x = torch.tanh(x)
-        return x
+        return mlp_forward(self, x)
+
+
+def mlp_forward(mlp: BMLP, x: torch.Tensor, fast: bool = False, keep: Optional[list] = None) -> torch.Tensor:
+    """The one torch forward of a BMLP, x [S, N, in] -> [S, N, out]: tanh after every layer but the
+    last. fast: the hidden layers through kippo.algo.kernels (--kernels fast: the representation's
+    update). keep: a list each layer's input is appended to (what a hand-written backward needs).
+    (The rollout's numpy copy is kippo.algo.inference.mlp_forward, tested equal.)"""
+    last = len(mlp.layers) - 1
+    for i, layer in enumerate(mlp.layers):
+        if keep is not None:
+            keep.append(x)
+        x = kernels.linear_tanh(layer, x, fast) if i < last else layer(x)
+    return x
+
+
+def latent_rollout(K: torch.Tensor, B: torch.Tensor, y0: torch.Tensor, v: torch.Tensor) -> list[torch.Tensor]:
+    """The one latent rollout y_h = K y_{h-1} + B phi_u(u_{h-1}), h = 1..H, for y0 [S, N, L] and
+    v = phi_u(u) [S, N, H, La]: [y_0, y_1, .., y_H], each [S, N, L] (the losses, the checkpoint
+    readers' predictions, the viewer and the audit all roll out through here)."""
+    S, N, H, _ = v.shape
+    bv = torch.bmm(v.reshape(S, N * H, -1), B.transpose(1, 2)).view(S, N, H, -1)  # B phi_u(u_h) for every h at once
+    kt = K.transpose(1, 2)
+    ys = [y0]
+    for h in range(H):  # the only loop: the latent recursion
+        ys.append(torch.baddbmm(bv[:, :, h], ys[-1], kt))
+    return ys
 
 
 def mlp_sizes(fan_in: int, hidden: int, layers: int, fan_out: int) -> list[int]:
@@ -135,15 +158,8 @@ class KoopmanModel(nn.Module):
     def predict_latent(self, y0: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """y0 [S, N, L], actions [S, N, H, A] -> predicted latents y_1..y_H [S, N, H, L]."""
         S, N, H, A = actions.shape
-        v = self.action_encoder(actions.reshape(S, N * H, A))  # [S, N*H, La]
-        bv = torch.bmm(v, self.B.transpose(1, 2)).reshape(S, N, H, -1)  # B phi_u(u_h) for every h at once
-        kt = self.K.transpose(1, 2)
-        ys = []
-        y = y0
-        for h in range(H):  # the only loop: the latent recursion
-            y = torch.baddbmm(bv[:, :, h], y, kt)
-            ys.append(y)
-        return torch.stack(ys, dim=2)
+        v = self.action_encoder(actions.reshape(S, N * H, A)).view(S, N, H, -1)  # [S, N, H, La]
+        return torch.stack(latent_rollout(self.K, self.B, y0, v)[1:], 2)
 
 
 def trial_generators(seeds: Sequence[int], device: str = "cpu") -> list[torch.Generator]:
