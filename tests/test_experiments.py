@@ -334,7 +334,7 @@ def test_a_ray_worker_that_dies_is_recorded_as_failed_and_the_sweep_goes_on(tmp_
 def test_jobs_split_the_seeds_over_processes_with_the_same_numbers(tmp_path):
     """--jobs 2 trains seeds [1, 2] and [3] of every method in two processes; the runs equal the
     one-process batch exactly (batched trials == separate runs) and a re-run with --jobs 1 trains nothing."""
-    from kippo.experiments.jobs import split_seeds
+    from kippo.run.procs import split as split_seeds  # what --jobs and --workers split the seeds with
     assert split_seeds([1, 2, 3, 4], 2) == [[1, 2], [3, 4]] and split_seeds([1, 2, 3], 2) == [[1, 2], [3]]
     assert split_seeds([7], 4) == [[7]]
     kw = dict(env=(ENV,), seeds=(1, 2, 3), algos=("ppo", "kippo"), steps=128, progress=False, overrides=dict(TINY))

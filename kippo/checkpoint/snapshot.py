@@ -38,8 +38,8 @@ def snapshot(state: TrainState, s: int) -> dict:
                  "latent_action_dim": cfg.latent_action_dim if km is not None else None,
                  "hidden_layers": cfg.hidden_layers, "hidden_size": cfg.hidden_size},
         "model": {"actor_critic": slice_state(state.ac, s), "koopman": slice_state(km, s) if km is not None else None},
-        "optim": {"actor_critic": adam_slice(state.opt_ac, state.ac, s),
-                  "koopman": adam_slice(state.opt_km, km, s) if km is not None else None},
+        "optim": {"actor_critic": state.opt_ac.state_slice(s),  # torch.nn names and shapes per trial
+                  "koopman": state.opt_km.state_slice(s) if km is not None else None},
         "rng": {"torch": state.gens[s].get_state(), "numpy": state.np_rngs[s].bit_generator.state},
         "env_state": envs.env_state(s),
         "train_state": {"next_obs": state.next_obs[s].copy(), "next_done": bool(state.next_done[s]),
@@ -51,10 +51,10 @@ def snapshot(state: TrainState, s: int) -> dict:
 def restore(state: TrainState, ckpts: list[dict]) -> None:
     """Load one checkpoint per trial (from `snapshot`) into a freshly built state."""
     state.ac.load_state_dict(stack_states([c["model"]["actor_critic"] for c in ckpts]))
-    adam_load(state.opt_ac, state.ac, [c["optim"]["actor_critic"] for c in ckpts])
+    state.opt_ac.load_slices([c["optim"]["actor_critic"] for c in ckpts])
     if state.km is not None:
         state.km.load_state_dict(stack_states([c["model"]["koopman"] for c in ckpts]))
-        adam_load(state.opt_km, state.km, [c["optim"]["koopman"] for c in ckpts])
+        state.opt_km.load_slices([c["optim"]["koopman"] for c in ckpts])
     envs = state.envs
     for s, c in enumerate(ckpts):
         state.gens[s].set_state(c["rng"]["torch"])
@@ -75,16 +75,3 @@ def restore(state: TrainState, ckpts: list[dict]) -> None:
         state.episodes[s] = ts["episodes"]
         state.elapsed0[s] = ts["elapsed_s"]
     state.iteration = int(ckpts[0]["iteration"])
-
-
-# ---- optimiser state <-> per-trial slices ---------------------------------------------------
-
-def adam_slice(opt, module: torch.nn.Module, s: int) -> dict:
-    """Trial s's Adam state {"step", "exp_avg": {name: t}, "exp_avg_sq": {name: t}} (torch.nn names
-    and shapes), from the trainer's kippo.algo.optim.FlatAdam."""
-    return opt.state_slice(s)
-
-
-def adam_load(opt, module: torch.nn.Module, slices: list[dict]) -> None:
-    """The inverse of `adam_slice`: one slice per trial into the stacked optimiser."""
-    opt.load_slices(slices)

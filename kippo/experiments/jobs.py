@@ -24,12 +24,6 @@ from kippo.experiments.runner import BatchResult, batch_state, planned_iteration
 from kippo.run.procs import split
 
 
-def split_seeds(seeds: list[int], jobs: int) -> list[list[int]]:
-    """Contiguous groups, the first ones one longer when the seeds do not divide evenly; no empty
-    groups (the split `kippo train --workers` makes too)."""
-    return [[int(s) for s in g] for g in split(list(seeds), jobs)]
-
-
 class JobsFailed(RuntimeError):
     """One or more jobs of `--jobs N` failed. `failures`: (job, batch label, seeds, error text) for
     every job that failed; the other jobs were stopped as Ctrl-C stops them. `traces`: each failed
@@ -70,7 +64,7 @@ class JobPlan:
         self.work: list[list[Share]] = [[] for _ in range(self.n_jobs)]
         self.expected: list[int] = []  # batch -> its number of shares
         for idx, (cfg, base_dir, label) in enumerate(batches):
-            groups = split_seeds(cfg.trial_seeds, self.n_jobs)
+            groups = split(list(cfg.trial_seeds), self.n_jobs)  # contiguous, as `kippo train --workers` splits
             self.expected.append(len(groups))
             for j, group in enumerate(groups):
                 # one process per job already: its share trains batched in it (no worker processes of its
