@@ -65,8 +65,9 @@ def test_agents_ship_with_an_index(capsys):
 def test_a_shipped_agent_replays_all_its_indexed_eval_episodes(agent):
     """All the index's episodes, as `kippo eval NAME --episodes N --seed S` plays them now (frozen
     statistics, a fresh env per episode): every return equal to the index's (to its 3 decimals) on
-    the platform that wrote it; on another CPU or library version, where a chaotic env's
-    trajectory may round differently, the mean within the spread the index recorded."""
+    the platform that wrote it (or one publish.verify_here found exact); on another CPU or library
+    version, where a chaotic env's trajectory may round differently, the mean within the spread the
+    index recorded."""
     import koopman_tools
 
     name = f"zoo:{agent['env']}/{agent['algo']}"
@@ -76,7 +77,8 @@ def test_a_shipped_agent_replays_all_its_indexed_eval_episodes(agent):
     ev = agent["eval"]
     rets = evaluate(name, episodes=ev["episodes"], seed=ev["seed"])
     assert len(rets) == len(ev["returns"]) == ev["episodes"]
-    if ev.get("platform") == publish.platform():
+    here = publish.platform()
+    if ev.get("platform") == here or here in ev.get("also_exact_on", []):  # recorded, or verified exact here
         assert [round(float(r), 3) for r in rets] == ev["returns"]
         assert round(float(rets.mean()), 3) == ev["mean"] and round(float(rets.std()), 3) == ev["std"]
     else:

@@ -57,6 +57,23 @@ def reevaluate(episodes: Optional[int] = None, seed: Optional[int] = None) -> li
     return agents
 
 
+def verify_here() -> list[str]:
+    """Replay every shipped agent's indexed eval episodes on this platform; where all of an agent's
+    returns are the index's to its 3 decimals, record this platform in its eval's `also_exact_on`
+    (tests/test_zoo.py then holds them exact here too). Returns the agents that differed."""
+    agents, differ = index(), []
+    here = platform()
+    for a in agents:
+        ev = a["eval"]
+        rets = evaluate(os.path.join(HERE, a["file"]), episodes=ev["episodes"], seed=ev["seed"])
+        if [round(float(r), 3) for r in rets] != ev["returns"]:
+            differ.append(f"{a['env']}/{a['algo']}")
+        elif here != ev["platform"] and here not in ev.get("also_exact_on", []):
+            ev["also_exact_on"] = ev.get("also_exact_on", []) + [here]
+    _write(agents)
+    return differ
+
+
 def evaluation(path: str, episodes: int, seed: int) -> dict:
     """The index's eval columns: `kippo eval PATH --episodes N --seed S` (episode i resets a fresh
     env with seed + i), and the platform it ran on (a chaotic env's returns are exact only there)."""
