@@ -246,3 +246,12 @@ def test_a_replay_holds_the_policy_and_each_controller_on_the_same_seeds_for_the
     assert [e.seed for e in eps] == [777, 778, 777, 778]
     assert back.qpos is not None  # MuJoCo states: the viewer replays the bodies
     np.testing.assert_allclose(eps[0].obs_raw[0], eps[2].obs_raw[0])  # the same reset for both drivers
+
+
+@pytest.mark.parametrize("args, says", [(["--controllers", "lqr"], "--controllers lqr: unknown"),
+                                        (["--controllers", "mpc", "--mpc-horizons", "0"], "--mpc-horizons 0")])
+def test_kippo_inspect_refuses_bad_controller_options_before_any_work(tmp_path, capsys, args, says):
+    from kippo.cli import main
+    out = tmp_path / "inspect"
+    assert main(["inspect", "zoo:InvertedPendulum-v4", "--out", str(out), *args]) == 2
+    assert says in capsys.readouterr().err and not out.exists()
