@@ -258,12 +258,16 @@ def linear_form(name: str, model: LoadedModel, predictor, traj: Optional[Traject
 
 def riccati(A: np.ndarray, B: np.ndarray, Qz: np.ndarray, R: np.ndarray) -> Optional[np.ndarray]:
     """The stabilising solution of the discrete algebraic Riccati equation, None where there is
-    none (scipy raises, or the solution is not finite)."""
-    try:
-        P = scipy.linalg.solve_discrete_are(A, B, Qz, R)
-    except (np.linalg.LinAlgError, ValueError):
-        return None
-    return P if np.isfinite(P).all() else None
+    none (scipy raises, or the solution is not finite). A read-out weight C'QC is often singular:
+    where the plain equation fails, the nearest positive definite weight (+1e-8 trace I) is tried."""
+    for eps in (0.0, 1e-8 * max(float(np.trace(Qz)), 1.0)):
+        try:
+            P = scipy.linalg.solve_discrete_are(A, B, Qz + eps * np.eye(len(Qz)), R)
+        except (np.linalg.LinAlgError, ValueError):
+            continue
+        if np.isfinite(P).all():
+            return P
+    return None
 
 
 @dataclass
@@ -312,8 +316,6 @@ class CondensedMPC:
         self.P, self.terminal = None, "stage"
         if terminal == "riccati":
             self.P = riccati(A, B0[0], self.Qz, self.R)
-            if self.P is None:  # C'QC singular: try the nearest positive definite weight
-                self.P = riccati(A, B0[0], self.Qz + 1e-8 * max(np.trace(self.Qz), 1.0) * np.eye(self.nz), self.R)
             self.terminal = "riccati" if self.P is not None else "stage (no stabilising Riccati solution)"
         if self.P is None:
             self.P = self.Qz
@@ -463,8 +465,6 @@ class TaskLQRController:
         R = cost.r * np.eye(B.shape[1])
         Qz = C.T @ np.diag(cost.q) @ C
         P = riccati(form.A, B, Qz, R)
-        if P is None:
-            P = riccati(form.A, B, Qz + 1e-8 * max(np.trace(Qz), 1.0) * np.eye(len(Qz)), R)
         if P is None:
             raise ValueError(f"{form.name}: no stabilising Riccati solution for the task's cost: no LQR")
         self.gain = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ form.A)
