@@ -56,8 +56,8 @@ def _weight_arg(name: str):
 
 
 @dataclass
-class TrainConfig:
-    """Train PPO / RPO or KIPPO (PPO with a Koopman-inspired latent model) on a gymnasium env."""
+class RunArgs:
+    """What trains, for how long, and where its run directories and logs go."""
 
     env_id: str = "InvertedPendulum-v4"
     """gymnasium environment id (any id with a Box action space)"""
@@ -69,32 +69,28 @@ class TrainConfig:
     """train several trials (one per seed) at once, on every core (see --workers); one run directory each"""
     total_timesteps: Optional[int] = None
     """environment steps per trial (default 1,000,000; with --resume: the saved run's)"""
-    device: str = "cpu"
-    """torch device: cpu (default) or cuda"""
     run_dir: Optional[str] = None
     """run directory (default: runs/<env>__<algo>__s<seed>__<time>)"""
     runs_root: str = "runs"
     """parent folder of the default run directories"""
     resume: Optional[list[str]] = None
     """continue these run directories from their last checkpoints (one per trial, same config)"""
+    allow_env_module: tuple[str, ...] = ()
+    """with --resume: Python modules a checkpoint's env id may import (an id `mod:Env-v0` imports
+    `mod`, i.e. runs its code; refused unless named here). Never saved in a checkpoint"""
     checkpoint_every: int = 25
     """write a checkpoint every N iterations (and always at the end)"""
     track_tensorboard: bool = True
     """write TensorBoard events next to metrics.csv"""
     progress: bool = True
     """show a progress bar"""
-    torch_threads: int = 1
-    """intra-op threads for torch per process (1 measured fastest for these small networks)"""
-    workers: Optional[int] = None
-    """processes to split --seeds over (default: one per CPU core, at most one per seed); each
-    trains its share batched. The numbers of a seed do not depend on it"""
-    spare_core: Literal["auto", "on", "off"] = "auto"
-    """KIPPO: run the representation's half of each minibatch in a second process on a free core,
-    with the same numbers (kippo.training.spare_core). auto (default): on when a core is free for
-    each worker (one seed on a 2-core machine), off when the seeds' workers fill the cores"""
-    allow_env_module: tuple[str, ...] = ()
-    """with --resume: Python modules a checkpoint's env id may import (an id `mod:Env-v0` imports
-    `mod`, i.e. runs its code; refused unless named here). Never saved in a checkpoint"""
+
+
+@dataclass
+class TrackingArgs:
+    """Weights & Biases: where a run's numbers are also logged, not what makes them. One command's
+    choice, never saved in a checkpoint or compared on resume (TRACKING below)."""
+
     track: bool = False
     """log to Weights & Biases, as CleanRL's --track: one W&B run per seed with the run's config, the
     TensorBoard scalars, the episodes and the final summary (wandb is imported only then; without a
@@ -108,7 +104,33 @@ class TrainConfig:
     wandb_group: Optional[str] = None
     """with --track: the W&B group of the runs (compare / ablate / grid / sweep set it to the experiment)"""
 
-    # PPO: CleanRL ppo_continuous_action.py's defaults (thesis Table 4.2)
+
+@dataclass
+class ExecutionArgs:
+    """How the numbers are computed: device, processes, threads, the representation's arithmetic."""
+
+    device: str = "cpu"
+    """torch device: cpu (default) or cuda"""
+    torch_threads: int = 1
+    """intra-op threads for torch per process (1 measured fastest for these small networks)"""
+    workers: Optional[int] = None
+    """processes to split --seeds over (default: one per CPU core, at most one per seed); each
+    trains its share batched. The numbers of a seed do not depend on it"""
+    spare_core: Literal["auto", "on", "off"] = "auto"
+    """KIPPO: run the representation's half of each minibatch in a second process on a free core,
+    with the same numbers (kippo.training.spare_core). auto (default): on when a core is free for
+    each worker (one seed on a 2-core machine), off when the seeds' workers fill the cores"""
+    kernels: Literal["fast", "compiled", "reference"] = "fast"
+    """the representation's arithmetic (kippo.algo.kernels): fast (default: a faster tanh and thin
+    weight gradients, rounding differently in the last bits), compiled (the same through
+    torch.compile: ~35 s to compile once, cached on disk; for long runs) or reference (the
+    arithmetic before them; a run saved before this option resumes with it)"""
+
+
+@dataclass
+class PPOArgs:
+    """PPO: CleanRL ppo_continuous_action.py's defaults (thesis Table 4.2)."""
+
     learning_rate: float = 3e-4
     """Adam learning rate of the actor-critic (PPO, CleanRL)"""
     num_steps: int = 2048
@@ -141,7 +163,11 @@ class TrainConfig:
     rpo_alpha: float = 0.5
     """RPO: the action mean is perturbed by U(-alpha, alpha) in the update (rpo / kirpo only)"""
 
-    # KIPPO's representation (thesis Ch. 3; Table 4.4)
+
+@dataclass
+class RepresentationArgs:
+    """KIPPO's representation (thesis Ch. 3; Table 4.4): its networks, loss weights and optimiser."""
+
     latent_dim: Optional[int] = None
     """latent dimension (default: per-environment, Tables 4.5/4.6; generic 48)"""
     latent_action_dim: Optional[int] = None
@@ -162,7 +188,11 @@ class TrainConfig:
     koopman_max_grad_norm: float = 0.5
     """gradient-norm clip of the representation, separate from the actor-critic's (<=0: off)"""
 
-    # thesis-reading switches: where our defaults read the thesis differently (docs/results/README.md)
+
+@dataclass
+class ThesisSwitches:
+    """Where our defaults read the thesis differently (docs/results/README.md), our default first."""
+
     km_actions: Literal["applied", "sampled"] = "applied"
     """actions the representation learns from: applied (default: clipped to the action box, what the
     env executed) or sampled (the policy's u_t ~ pi, as Algorithm 1 lines 8 and 12 store them)"""
@@ -173,19 +203,41 @@ class TrainConfig:
     terminal_target: Literal["kept", "masked"] = "kept"
     """kept (default): the transition into a terminal state is a prediction target; masked: it is
     dropped, as Algorithm 1 line 14's mask, the cumulative product of the done flags d_{t+1}.."""
-    grad: Literal["manual", "autograd"] = "manual"
-    """how the losses' gradients are computed: manual (default: hand-written, kippo.algo.losses) or
-    autograd (torch.autograd through the same forward: the reference, ~2x slower on CPU)"""
-    kernels: Literal["fast", "compiled", "reference"] = "fast"
-    """the representation's arithmetic (kippo.algo.kernels): fast (default: a faster tanh and thin
-    weight gradients, rounding differently in the last bits), compiled (the same through
-    torch.compile: ~35 s to compile once, cached on disk; for long runs) or reference (the
-    arithmetic before them; a run saved before this option resumes with it)"""
 
-    # derived by resolve() from the above: in config.json, not command-line options
-    batch_size: Annotated[int, tyro.conf.Suppress] = 0
-    minibatch_size: Annotated[int, tyro.conf.Suppress] = 0
-    num_iterations: Annotated[int, tyro.conf.Suppress] = 0
+
+# the groups in the order their fields come in TrainConfig (and in `kippo train --help`)
+GROUPS = (RunArgs, TrackingArgs, ExecutionArgs, PPOArgs, RepresentationArgs, ThesisSwitches)
+DEFAULT_TIMESTEPS = 1_000_000
+# the sizes every config derives from its fields (TrainConfig's properties): written into a run's
+# config.json for its readers, recomputed when one is read
+DERIVED = ("batch_size", "minibatch_size", "num_iterations")
+# fields that older runs saved and this kippo no longer has, and the value that is what it does now:
+# a load drops them (--grad autograd: the gradients by autograd; kippo/algo/reference.py is that
+# specification now, and the hand-written gradients are held to it, so such a run resumes with them)
+RETIRED = {"grad": "manual"}
+
+
+@dataclass
+class TrainConfig(ThesisSwitches, RepresentationArgs, PPOArgs, ExecutionArgs, TrackingArgs, RunArgs):
+    """Train PPO / RPO or KIPPO (PPO with a Koopman-inspired latent model) on a gymnasium env.
+
+    One flat set of options (`kippo train --flag`, `TrainConfig(flag=...)`, `cfg.flag`), written
+    in groups: RunArgs, TrackingArgs, ExecutionArgs, PPOArgs, RepresentationArgs, ThesisSwitches."""
+
+    @property
+    def batch_size(self) -> int:
+        """Transitions per rollout per trial (CleanRL's batch_size: num_envs x num_steps, one env)."""
+        return self.num_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.num_minibatches
+
+    @property
+    def num_iterations(self) -> int:
+        """Rollouts of the run (total_timesteps, default 1M, in whole rollouts)."""
+        total = self.total_timesteps if self.total_timesteps is not None else DEFAULT_TIMESTEPS
+        return total // self.batch_size
 
     @property
     def uses_koopman(self) -> bool:
@@ -219,18 +271,19 @@ class TrainConfig:
             horizon=self.horizon if self.horizon is not None else d["horizon"],
             latent_action_dim=self.latent_action_dim if self.latent_action_dim is not None else latent,
             koopman_lr=self.koopman_lr if self.koopman_lr is not None else self.learning_rate,
-            total_timesteps=self.total_timesteps if self.total_timesteps is not None else 1_000_000)
+            total_timesteps=self.total_timesteps if self.total_timesteps is not None else DEFAULT_TIMESTEPS)
         validate(new)
-        new.batch_size = new.num_steps
-        new.minibatch_size = new.batch_size // new.num_minibatches
-        new.num_iterations = new.total_timesteps // new.batch_size
         return new
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """The fields, and the derived sizes for a config.json's readers (from_dict reads it back)."""
+        return {**dataclasses.asdict(self), **{name: getattr(self, name) for name in DERIVED}}
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
+        """A config from to_dict's keys (the derived sizes and RETIRED fields are dropped; a run's
+        saved config.json goes through `saved_fields` first)."""
+        d = {k: v for k, v in d.items() if k not in DERIVED and k not in RETIRED}
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
         if unknown:
@@ -239,18 +292,26 @@ class TrainConfig:
 
 
 # what a field meant in runs saved before the field existed (a resume and an experiment's identity
-# check read a saved config through it)
+# check read a saved config through saved_fields)
 SAVED_BEFORE = {"kernels": "reference"}
+
+
+def saved_fields(saved: dict) -> dict:
+    """A saved config's TrainConfig fields as this kippo reads them: a field added since it was
+    saved gets the value it meant then (SAVED_BEFORE); the derived sizes and the retired fields
+    (RETIRED) are dropped. A retired field that holds another value than RETIRED's was a choice
+    this kippo no longer offers; it is dropped too (see RETIRED for what such a run gets)."""
+    return {**SAVED_BEFORE, **{k: v for k, v in saved.items() if k not in DERIVED and k not in RETIRED}}
 
 # every field typed as a Literal: its choices (validate checks them for Python callers; tyro for the CLI)
 CHOICES: dict[str, tuple[str, ...]] = {
     name: typing.get_args(hint) for name, hint in typing.get_type_hints(TrainConfig).items()
     if typing.get_origin(hint) is Literal}
 # the thesis-reading switches (docs/results/README.md), our default first
-SWITCHES = {name: CHOICES[name] for name in ("km_actions", "grad_clip", "terminal_target")}
+SWITCHES = {f.name: CHOICES[f.name] for f in dataclasses.fields(ThesisSwitches)}
 # where a run's numbers are logged to, not what makes them: one command's choice, never saved in a
 # checkpoint or compared on resume (a resumed run logs to W&B only when its command says --track)
-TRACKING = ("track", "wandb_project_name", "wandb_entity", "wandb_tags", "wandb_group")
+TRACKING = tuple(f.name for f in dataclasses.fields(TrackingArgs))
 
 
 def validate(cfg: TrainConfig) -> None:

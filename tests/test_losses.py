@@ -156,12 +156,37 @@ def _real_minibatch(tmp_path, env_id: str = "Hopper-v4", seeds=(1, 2), **kw):
     return state, batch.rows(perm[:, :cfg.minibatch_size], 0, 0)
 
 
-@pytest.mark.parametrize("grad", ["manual", "autograd"])
-def test_gradient_isolation_both_ways_on_the_trainers_path(tmp_path, grad):
-    """On a real Hopper minibatch, through the trainer's own steps: the representation's gradient
-    touches only its optimiser's buffer, and PPO's (on phi_x(x), detached) only the actor-critic's."""
+def _autograd_grads(state, mb, encoder_graph: bool = False):
+    """What the trainer's minibatch steps compute by hand, by autograd through the same forward
+    (kippo.algo.losses.koopman_losses / ppo_loss), into the same flat buffers: the representation's
+    terms [3, S], the policy's input, PPO's terms. encoder_graph (control ppo_encoder): PPO's
+    gradient goes back through phi_x, as one network."""
+    from kippo.algo.losses import encoder_forward
+    from kippo.terms import TERMS, needed, weights_of
+    cfg, fast = state.cfg, state.cfg.kernels != "reference"
+    state.opt_km.zero_grad()
+    state.opt_ac.zero_grad()
+    sums = torch.zeros(len(TERMS), state.S)
+    if encoder_graph:
+        x = encoder_forward(state.km, mb.obs, fast)[0]
+    else:
+        w, weights = mb.windows, weights_of(cfg)
+        kt = koopman_losses(state.km, w.states, w.acts, w.mask, needed(weights), fast=fast)
+        kt.total(weights).sum().backward()  # trials are independent: the sum's gradient is each one's
+        sums += torch.stack([kt[t.name].detach() for t in TERMS])
+        x = kt.y0.detach()
+    pt = ppo_loss(state.ac, x, mb.actions, mb.logprobs, mb.advantages, mb.returns, mb.values, clip_coef=cfg.clip_coef,
+                  norm_adv=cfg.norm_adv, clip_vloss=cfg.clip_vloss, rpo_noise=mb.rpo_noise)
+    pt.total(cfg.ent_coef, cfg.vf_coef).sum().backward()
+    return sums, x.detach(), pt
+
+
+def test_gradient_isolation_both_ways_on_the_trainers_path(tmp_path):
+    """On a real Hopper minibatch, through the trainer's own steps (and by autograd through the
+    same forward): the representation's gradient touches only its optimiser's buffer, and PPO's
+    (on phi_x(x), detached) only the actor-critic's."""
     from kippo.training.minibatch import ppo_grad, representation_grad
-    state, mb = _real_minibatch(tmp_path, grad=grad)
+    state, mb = _real_minibatch(tmp_path)
     state.opt_ac.zero_grad()
     sums = torch.zeros(3, state.S)
     x = representation_grad(state, mb.windows, sums)
@@ -171,20 +196,22 @@ def test_gradient_isolation_both_ways_on_the_trainers_path(tmp_path, grad):
     ppo_grad(state, x, mb)
     assert torch.equal(state.opt_km.grad, km_grad), "PPO's loss reached the representation"
     assert (state.opt_ac.grad.abs().sum(1) > 0).all()
+    # autograd: the representation's buffer holds its own loss's gradient only, the actor-critic's PPO's
+    _autograd_grads(state, mb)
+    torch.testing.assert_close(state.opt_km.grad, km_grad, rtol=1e-4, atol=1e-6)
 
 
 def test_manual_gradients_equal_autograd_on_a_real_hopper_minibatch(tmp_path):
-    """--grad manual (hand-written) and --grad autograd (the reference, through the same forward)
-    give the same terms and the same gradients on a real Hopper minibatch, per trial."""
+    """The trainer's hand-written gradients and autograd's through the same forward give the same
+    terms and the same gradients on a real Hopper minibatch, per trial."""
     from kippo.training.minibatch import ppo_grad, representation_grad
-    got = {}
-    for grad in ("manual", "autograd"):
-        state, mb = _real_minibatch(tmp_path / grad, grad=grad)
-        sums = torch.zeros(3, state.S)
-        x = representation_grad(state, mb.windows, sums)
-        pt = ppo_grad(state, x, mb)
-        got[grad] = (sums, x, pt, state.opt_km.grad.clone(), state.opt_ac.grad.clone())
-    (s1, x1, p1, k1, a1), (s2, x2, p2, k2, a2) = got["manual"], got["autograd"]
+    state, mb = _real_minibatch(tmp_path)
+    sums = torch.zeros(3, state.S)
+    x1 = representation_grad(state, mb.windows, sums)
+    p1 = ppo_grad(state, x1, mb)
+    s1, k1, a1 = sums, state.opt_km.grad.clone(), state.opt_ac.grad.clone()
+    s2, x2, p2 = _autograd_grads(state, mb)
+    k2, a2 = state.opt_km.grad.clone(), state.opt_ac.grad.clone()
     torch.testing.assert_close(s1, s2, rtol=1e-5, atol=1e-7)
     torch.testing.assert_close(x1, x2, rtol=1e-5, atol=1e-7)
     torch.testing.assert_close(p1.pg_loss, p2.pg_loss, rtol=1e-5, atol=1e-7)
@@ -380,14 +407,13 @@ def test_the_architecture_control_trains_the_encoder_by_ppos_gradient_by_hand_as
     (and nothing else of the representation); the hand-written path equals autograd's, and the
     encoder's gradient equals autograd's through encoder + PPO as one network."""
     from kippo.training.minibatch import control_input, ppo_grad
-    got = {}
-    for grad in ("manual", "autograd"):
-        state, mb = _real_minibatch(tmp_path / grad, algo="ppo_encoder", grad=grad)
-        x, acts = control_input(state, mb)
-        assert (acts is None) == (grad == "autograd")
-        ppo_grad(state, x, mb, acts)
-        got[grad] = (state, state.opt_km.grad.clone(), state.opt_ac.grad.clone())
-    (st, k1, a1), (_, k2, a2) = got["manual"], got["autograd"]
+    st, mb = _real_minibatch(tmp_path, algo="ppo_encoder")
+    x, acts = control_input(st, mb)
+    assert acts is not None and not x.requires_grad
+    ppo_grad(st, x, mb, acts)
+    k1, a1 = st.opt_km.grad.clone(), st.opt_ac.grad.clone()
+    _autograd_grads(st, mb, encoder_graph=True)
+    k2, a2 = st.opt_km.grad.clone(), st.opt_ac.grad.clone()
     torch.testing.assert_close(k1, k2, rtol=1e-4, atol=1e-6)
     torch.testing.assert_close(a1, a2, rtol=1e-4, atol=1e-6)
     enc = {id(p) for p in st.km.encoder.parameters()}

@@ -359,15 +359,25 @@ def test_spare_core_survives_waits_that_time_out(tiny, tmp_path, monkeypatch):
     assert rows(on.run_dir) == rows(off.run_dir)
 
 
-def test_spare_core_failure_is_reported_not_hung(tiny, monkeypatch):
-    """The helper's exception reaches the trainer as an error that says where it happened."""
+def test_spare_core_failure_is_reported_not_hung(tiny, tmp_path, monkeypatch):
+    """The helper's exception reaches the trainer as the exception it raised (the supervisor's
+    last word), caused by one that says where it happened, with the helper's traceback; a helper
+    that dies is an error that says how."""
+    import os
+
     from kippo.training import spare_core
 
     def broken(*a, **k):
         raise ValueError("broken on purpose")
     monkeypatch.setattr(spare_core, "representation_grad", broken)  # the forked helper inherits it
-    with pytest.raises(RuntimeError, match="(?s)representation.s process.*broken on purpose"):
+    with pytest.raises(ValueError, match="broken on purpose") as e:
         train(tiny(spare_core="on"))
+    assert isinstance(e.value.__cause__, RuntimeError)
+    assert "representation's process" in str(e.value.__cause__) and "in broken" in str(e.value.__cause__)
+
+    monkeypatch.setattr(spare_core, "representation_grad", lambda *a, **k: os._exit(3))
+    with pytest.raises(RuntimeError, match="representation's process .* exit code 3"):
+        train(tiny(spare_core="on", run_dir=str(tmp_path / "died")))
 
 
 @pytest.mark.parametrize("algo", ["ppo_encoder", "ppo_random_encoder"])
@@ -400,3 +410,28 @@ def test_train_config_has_one_weight_field_per_loss_term_with_its_default():
     weights = [n for n in fields if n.startswith("w_")]
     assert weights == [t.weight for t in TERMS]
     assert [fields[t.weight].default for t in TERMS] == [t.default for t in TERMS]
+
+
+def test_train_config_is_written_in_groups_with_derived_sizes_as_properties():
+    """TrainConfig is its groups' fields, each once, in the groups' order (`kippo train --help`'s);
+    the sizes it derives are properties, written into a config.json for its readers and dropped
+    when one is read; an older run's config (without --kernels, with the retired --grad, with the
+    sizes) reads as the config it meant."""
+    import dataclasses
+
+    from kippo.config import DERIVED, GROUPS, RETIRED, TrainConfig, saved_fields
+    from kippo.errors import ConfigError
+    names = [f.name for f in dataclasses.fields(TrainConfig)]
+    assert names == [f.name for g in GROUPS for f in dataclasses.fields(g)]
+    assert len(set(names)) == len(names) and not set(DERIVED) & set(names)
+    cfg = TrainConfig(env_id="Hopper-v4", num_steps=64, num_minibatches=4, total_timesteps=640)
+    assert (cfg.batch_size, cfg.minibatch_size, cfg.num_iterations) == (64, 16, 10)
+    assert TrainConfig().num_iterations == 1_000_000 // 2048  # the default budget before resolve()
+    d = cfg.resolve().to_dict()
+    assert [d[k] for k in DERIVED] == [64, 16, 10]
+    assert TrainConfig.from_dict(d) == cfg.resolve()
+    old = {k: v for k, v in d.items() if k != "kernels"} | {"grad": "autograd"}
+    assert set(RETIRED) == {"grad"}
+    assert TrainConfig.from_dict(saved_fields(old)) == dataclasses.replace(cfg.resolve(), kernels="reference")
+    with pytest.raises(ConfigError, match="unknown config keys"):
+        TrainConfig.from_dict({**d, "w_recc": 1.0})

@@ -39,7 +39,7 @@ def linear_tanh(layer, x: torch.Tensor, fast: bool) -> torch.Tensor:
     if not fast:
         return torch.tanh(layer(x))
     z2 = torch.baddbmm(layer.bias.unsqueeze(1), x, layer.weight.transpose(1, 2), beta=2.0, alpha=2.0)  # 2z
-    if z2.requires_grad:  # autograd (--grad autograd): out of place, so sigmoid's saved output stays
+    if z2.requires_grad:  # under autograd (the tests' comparisons): out of place, so sigmoid's saved output stays
         return torch.sigmoid(z2) * 2.0 - 1.0
     return z2.sigmoid_().mul_(2.0).sub_(1.0)
 

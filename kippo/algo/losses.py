@@ -117,7 +117,7 @@ def ppo_forward(ac: ActorCritic, x: torch.Tensor, actions: torch.Tensor, old_log
 def ppo_loss(ac: ActorCritic, x: torch.Tensor, actions: torch.Tensor, old_logprob: torch.Tensor,
              advantages: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor, *, clip_coef: float,
              norm_adv: bool = True, clip_vloss: bool = True, rpo_noise: Optional[torch.Tensor] = None) -> PPOTerms:
-    """`ppo_forward`'s terms, for autograd (--grad autograd, and the tests' reference)."""
+    """`ppo_forward`'s terms, for autograd: the tests hold `ppo_loss_backward` to autograd through it."""
     return ppo_forward(ac, x, actions, old_logprob, advantages, returns, old_values, clip_coef=clip_coef,
                        norm_adv=norm_adv, clip_vloss=clip_vloss, rpo_noise=rpo_noise)[0]
 
@@ -208,14 +208,15 @@ def koopman_forward(model: KoopmanModel, states: torch.Tensor, acts: torch.Tenso
 
 def koopman_losses(model: KoopmanModel, states: torch.Tensor, acts: torch.Tensor, mask: torch.Tensor,
                    need: Optional[dict] = None, fast: bool = False) -> KoopmanTerms:
-    """`koopman_forward`'s terms, for autograd (--grad autograd, and the tests' reference)."""
+    """`koopman_forward`'s terms, for autograd: the tests hold `koopman_losses_backward` to autograd through it."""
     return koopman_forward(model, states, acts, mask, need, fast)[0]
 
 
 # ---- the representation's losses with hand-written gradients -------------------------------------
 #
-# The forward is `koopman_forward` / `ppo_forward`, shared with autograd's path; autograd through
-# it (--grad autograd) is the reference the tests compare these gradients with. Why by hand: the representation's update is ~100 MFLOP per minibatch, which
+# The forward is `koopman_forward` / `ppo_forward`; autograd through it (`koopman_losses`, `ppo_loss`)
+# is what the tests compare these gradients with, and kippo/algo/reference.py (plain modules,
+# autograd, torch.optim.Adam) what the whole update is held to. Why by hand: the representation's update is ~100 MFLOP per minibatch, which
 # MKL runs in ~1.4 ms here, but autograd's bookkeeping (a node, saved tensors and an engine step
 # for each of ~150 ops, then one AccumulateGrad per parameter) tripled that. Written out, the
 # backward is the matmuls and elementwise ops it needs and nothing else, and the gradients go

@@ -7,7 +7,9 @@ checkpoint from elsewhere cannot run code. Layout (FORMAT_VERSION = 1):
     format            "kippo-checkpoint"
     format_version    1
     created, versions {"kippo", "torch", "numpy", "gymnasium", "mujoco", "python"}
-    config            TrainConfig as a dict (this trial's seed; `seeds` is None)
+    config            TrainConfig.to_dict(): its fields (this trial's seed; `seeds` is None) and the
+                      sizes derived from them (batch_size, minibatch_size, num_iterations; dropped
+                      on reading, with the fields older runs saved that kippo has retired: grad)
     algo              a name of kippo.algorithms: "ppo" | "rpo" | "kippo" | "kirpo", or a control
                       ("ppo_encoder", "ppo_random_encoder": KIPPO's model, untrained but phi_x)
     env               {"id", "kwargs", "obs_dim", "act_dim", "action_low", "action_high", "dt"}

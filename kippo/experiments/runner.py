@@ -18,7 +18,7 @@ import tyro
 
 from kippo import checkpoint as ckpt_mod
 from kippo.algo.metrics import ewma_readings
-from kippo.config import SAVED_BEFORE, TRACKING, TrainConfig
+from kippo.config import TRACKING, TrainConfig, saved_fields
 from kippo.envs import env_module
 from kippo.errors import ConfigError
 from kippo.run import locking
@@ -33,12 +33,11 @@ STD_DDOF = 0
 # Fields every experiment sets itself (never passed through from the command line).
 CONTROLLED = frozenset({"env_id", "algo", "seed", "seeds", "run_dir", "resume", "total_timesteps", "workers",
                         "allow_env_module",
-                        "runs_root", "progress", "batch_size", "minibatch_size", "num_iterations"})
+                        "runs_root", "progress"})
 # Fields that may differ between a saved run and the plan without making it another run.
 _NOT_IDENTITY = frozenset({"seed", "seeds", "run_dir", "resume", "progress", "device", "torch_threads", "workers",
                            "spare_core", "allow_env_module",
-                           "track_tensorboard", "checkpoint_every", "runs_root", "total_timesteps",
-                           "num_iterations", *TRACKING})
+                           "track_tensorboard", "checkpoint_every", "runs_root", "total_timesteps", *TRACKING})
 
 
 class ExperimentError(ConfigError):
@@ -169,8 +168,8 @@ def _planned(cfg: TrainConfig, seed: int, run_dir: str) -> dict:
 
 
 def _check_same_run(saved: dict, planned: dict, run_dir: str) -> None:
-    saved = {**SAVED_BEFORE, **saved}
-    diff = [k for k in planned if k not in _NOT_IDENTITY and saved.get(k) != planned[k]]
+    saved = saved_fields(saved)
+    diff = [k for k in train_field_names() if k not in _NOT_IDENTITY and saved.get(k) != planned[k]]
     if diff:
         what = ", ".join(f"{k}={saved.get(k)!r} (planned {planned[k]!r})" for k in diff)
         raise ExperimentError(f"{run_dir!r} holds a run with other settings: {what}. Re-run with the options "

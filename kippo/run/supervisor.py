@@ -13,6 +13,10 @@ and every message before it is the caller's (`on_message`). A worker that exits 
 word died (segfault, OOM killer, os._exit): a failure, unless it had been asked to stop and exits
 as an uncaught KeyboardInterrupt does (1) or by the signal (-2): stopped while still importing.
 
+`start_worker` starts one such worker; `Supervisor` starts and waits for a set of them, and
+kippo.training.spare_core starts its helper with it (a worker that ignores SIGINT and dies with
+its parent).
+
 A stop request is SIGINT, as Ctrl-C: the trainer saves its checkpoints at its last completed
 iteration and returns. When a worker fails, every other running worker is asked to stop. A
 Ctrl-C in the parent is forwarded to every worker. The terminal's Ctrl-C reaches the workers too,
@@ -23,6 +27,7 @@ are terminated after a few seconds).
 
 from __future__ import annotations
 
+import ctypes
 import os
 import pickle
 import signal
@@ -44,11 +49,12 @@ class Channel:
     KeyboardInterrupt half-way through a write would leave the parent a torn message). Later
     requests are ignored."""
 
-    def __init__(self, conn):
+    def __init__(self, conn, stop_on_sigint: bool = True):
         self.conn, self.sending, self.held, self.stopping = conn, False, False, False
         # installed even when the parent ignores SIGINT (a background job passes SIG_IGN on to its
-        # children): the parent's stop request must reach the trainer
-        signal.signal(signal.SIGINT, self._on_sigint)
+        # children): the parent's stop request must reach the trainer. A worker that is not to
+        # stop on it (a helper whose parent ends it) ignores it.
+        signal.signal(signal.SIGINT, self._on_sigint if stop_on_sigint else signal.SIG_IGN)
 
     def _on_sigint(self, signum, frame) -> None:
         if self.stopping:
@@ -81,9 +87,39 @@ class Channel:
         self.conn.send((kind, payload))
 
 
-def _worker_main(target: Target, args: tuple, conn) -> None:
+def start_worker(ctx, target: Target, args: tuple, name: str, *, stop_on_sigint: bool = True,
+                 die_with_parent: bool = False, daemon: bool = False):
+    """One worker process running target(channel, *args), then its last word; returns (the
+    process, the parent's end of its pipe). stop_on_sigint=False: it ignores SIGINT (its parent
+    ends it); die_with_parent: Linux kills it when its parent dies (a SIGKILLed trainer leaves no
+    helper behind holding its run directory's lock)."""
+    conn, child = ctx.Pipe()
+    # a forked worker holds a copy of the parent's end too: it closes it, so that the parent's
+    # exit is an end of file for it (spawned workers inherit nothing)
+    inherited = conn if ctx.get_start_method() == "fork" else None
+    p = ctx.Process(target=_worker_main, args=(target, args, child, stop_on_sigint, die_with_parent, inherited),
+                    name=name, daemon=daemon)
+    p.start()
+    child.close()  # the worker holds the only other end: its exit is this end's end of file
+    return p, conn
+
+
+def _die_with_parent() -> None:
+    """Linux's PR_SET_PDEATHSIG: this process gets SIGKILL when the process that forked it dies."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # pragma: no cover - not glibc: the pipe's EOF still ends it
+        pass
+
+
+def _worker_main(target: Target, args: tuple, conn, stop_on_sigint: bool = True, die_with_parent: bool = False,
+                 inherited=None) -> None:
     """A worker process: target(channel, *args), then its last word."""
-    channel = Channel(conn)
+    if die_with_parent:
+        _die_with_parent()
+    if inherited is not None:
+        inherited.close()
+    channel = Channel(conn, stop_on_sigint)
     warnings.simplefilter("ignore", DeprecationWarning)  # gymnasium's -v4 notices, as in the parent
     try:
         word = ("finished", target(channel, *args))
@@ -94,6 +130,8 @@ def _worker_main(target: Target, args: tuple, conn) -> None:
         word = ("error", (f"{type(e).__name__}: {e}", traceback.format_exc(), _portable(e)))
     try:
         channel.last_word(*word)
+    except OSError:  # the parent is gone: nobody to tell
+        pass
     finally:
         conn.close()
 
@@ -113,6 +151,13 @@ class Failure:
     error: str  # "RuntimeError: ..." or "died with exit code 3"
     trace: str = ""  # the worker's traceback ("" when it died)
     exception: Optional[BaseException] = None  # what it raised, where that pickles
+
+    def as_exception(self, who: str) -> BaseException:
+        """What the parent raises for it: the worker's own exception where it pickled, else a
+        RuntimeError naming `who` and the worker's error."""
+        if self.exception is not None:
+            return self.exception
+        return RuntimeError(f"{who}: {self.error}")
 
 
 @dataclass
@@ -144,12 +189,9 @@ class Supervisor:
     def __enter__(self) -> "Supervisor":
         try:
             for j, (target, args) in enumerate(self.targets):
-                # made one at a time: a forked worker inherits no other worker's end
-                conn, child = self.ctx.Pipe()
-                p = self.ctx.Process(target=_worker_main, args=(target, args, child), name=f"{self.name}{j}")
-                p.start()
-                child.close()  # the worker holds the only other end: its exit is this end's end of file
-                self.procs[j], self.conns[j] = p, conn
+                # one at a time: start_worker closes the worker's end here before the next fork,
+                # so no worker holds another's (whose exit would then not be an end of file)
+                self.procs[j], self.conns[j] = start_worker(self.ctx, target, args, f"{self.name}{j}")
         except BaseException:  # the workers started so far stop
             self.stop_all()
             self._close(patience=5)

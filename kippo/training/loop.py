@@ -40,8 +40,9 @@ from kippo.training.recorder import RunRecorder
 from kippo.training.spare_core import SpareCore
 
 Callback = Callable[[int, list[dict]], None]
-# --grad autograd accumulates into the optimisers' flat buffers (kippo.algo.optim: each .grad is a
-# strided view); torch notes that the view's layout is not the one it would allocate: expected
+# autograd (the tests' comparisons, torch.compile's backward under --kernels compiled) accumulates
+# into the optimisers' flat buffers (kippo.algo.optim: each .grad is a strided view); torch notes
+# that the view's layout is not the one it would allocate: expected
 warnings.filterwarnings("ignore", message="grad and param do not obey the gradient layout contract")
 
 

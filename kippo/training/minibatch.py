@@ -12,8 +12,7 @@ import numpy as np
 import torch
 
 from kippo.algo import kernels
-from kippo.algo.losses import (PPOTerms, encoder_backward, encoder_forward, koopman_losses, koopman_losses_backward,
-                               ppo_loss, ppo_loss_backward)
+from kippo.algo.losses import PPOTerms, encoder_backward, encoder_forward, koopman_losses_backward, ppo_loss_backward
 from kippo.algo.optim import clip_grad_norm_joint_
 from kippo.algo.rollout import HorizonWindows, RolloutStorage, build_windows
 from kippo.algo.state import TrainState
@@ -75,7 +74,7 @@ def shuffle(state: TrainState) -> torch.Tensor:
 def representation_grad(state: TrainState, w: HorizonWindows, sums: torch.Tensor,
                         action_encoder=None) -> torch.Tensor:
     """The representation's losses on one minibatch's windows and their gradient in opt_km's buffer
-    (by hand, or with autograd under --grad autograd); adds the terms to `sums` [len(TERMS), S]
+    (by hand: kippo.algo.losses; kippo/algo/reference.py is the same by autograd); adds the terms to `sums` [len(TERMS), S]
     and returns phi_x(x_t) of the window starts [S, M, L], detached: the actor-critic's input.
     action_encoder: where phi_u runs (by hand only; the spare core's split,
     kippo.training.spare_core.ActionEncoderPass; default here)."""
@@ -83,50 +82,39 @@ def representation_grad(state: TrainState, w: HorizonWindows, sums: torch.Tensor
     weights = weights_of(cfg)  # {term name: weight}
     fast = cfg.kernels != "reference"
     state.opt_km.zero_grad()
-    if cfg.grad == "manual":
-        backward = kernels.compiled(koopman_losses_backward) if cfg.kernels == "compiled" else koopman_losses_backward
-        kt = backward(state.km, w.states, w.acts, w.mask, weights, fast=fast, action_encoder=action_encoder)
-    else:
-        kt = koopman_losses(state.km, w.states, w.acts, w.mask, needed(weights), fast=fast)
-        kt.total(weights).sum().backward()  # trials are independent: the sum's gradient is each one's
+    backward = kernels.compiled(koopman_losses_backward) if cfg.kernels == "compiled" else koopman_losses_backward
+    kt = backward(state.km, w.states, w.acts, w.mask, weights, fast=fast, action_encoder=action_encoder)
     sums += torch.stack([kt[term.name].detach() for term in TERMS])
     return kt.y0.detach()
 
 
 def control_input(state: TrainState, mb: Batch) -> tuple[torch.Tensor, Optional[list]]:
     """The controls' policy input phi_x(x) [S, M, L] of the minibatch's observations (no
-    representation loss): frozen, detached; ppo, with what PPO's gradient needs to reach the
-    encoder (its activations by hand; under --grad autograd, x carries the graph and None)."""
+    representation loss): frozen, detached (and None); ppo, with the encoder's activations, which
+    PPO's gradient goes back through (ppo_grad's encoder_acts)."""
     cfg = state.cfg
     fast = cfg.kernels != "reference"
     if cfg.encoder_learning == "frozen":
         with torch.no_grad():
             return encoder_forward(state.km, mb.obs, fast)[0], None
     state.opt_km.zero_grad()
-    if cfg.grad == "manual":
-        with torch.no_grad():
-            return encoder_forward(state.km, mb.obs, fast)
-    return encoder_forward(state.km, mb.obs, fast)[0], None
+    with torch.no_grad():
+        return encoder_forward(state.km, mb.obs, fast)
 
 
 def ppo_grad(state: TrainState, x: torch.Tensor, mb: Batch, encoder_acts: Optional[list] = None) -> PPOTerms:
     """CleanRL's PPO loss on one minibatch (x [S, M, in]: observations, or phi_x(x)) and its
-    gradient in opt_ac's buffer (by hand, or with autograd under --grad autograd). encoder_acts
-    (control ppo_encoder, by hand): PPO's gradient continues through the encoder into opt_km's."""
+    gradient in opt_ac's buffer (by hand: kippo.algo.losses.ppo_loss_backward). encoder_acts
+    (control ppo_encoder): PPO's gradient continues through the encoder into opt_km's."""
     cfg = state.cfg
     args = (state.ac, x, mb.actions, mb.logprobs, mb.advantages, mb.returns, mb.values)
     kw = dict(clip_coef=cfg.clip_coef, norm_adv=cfg.norm_adv, clip_vloss=cfg.clip_vloss, rpo_noise=mb.rpo_noise)
     state.opt_ac.zero_grad()
-    if cfg.grad == "manual":
-        if encoder_acts is None:
-            return ppo_loss_backward(*args, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef, **kw)
-        pt, d_x = ppo_loss_backward(*args, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef, need_input_grad=True, **kw)
-        encoder_backward(state.km, encoder_acts, d_x, cfg.kernels != "reference")
-        return pt
-    pt = ppo_loss(*args, **kw)
-    pt.total(cfg.ent_coef, cfg.vf_coef).sum().backward()
-    return PPOTerms(*(v.detach() for v in (pt.pg_loss, pt.v_loss, pt.entropy, pt.old_approx_kl, pt.approx_kl,
-                                           pt.clipfrac)))
+    if encoder_acts is None:
+        return ppo_loss_backward(*args, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef, **kw)
+    pt, d_x = ppo_loss_backward(*args, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef, need_input_grad=True, **kw)
+    encoder_backward(state.km, encoder_acts, d_x, cfg.kernels != "reference")
+    return pt
 
 
 def clip_and_step(state: TrainState, representation: bool = True) -> None:

@@ -13,7 +13,7 @@ import time
 from typing import Optional
 
 from kippo import checkpoint as ckpt_mod
-from kippo.config import SAVED_BEFORE, TRACKING, TrainConfig
+from kippo.config import TRACKING, TrainConfig, saved_fields
 from kippo.errors import ConfigError
 
 
@@ -108,7 +108,7 @@ def prepare(cfg: TrainConfig) -> tuple[TrainConfig, list[str], Optional[list[str
     if cfg.total_timesteps is not None and cfg.total_timesteps < trained:
         raise ConfigError(f"--total-timesteps {cfg.total_timesteps}: {cfg.resume[0]!r} has already trained {trained} "
                           "steps; give a larger budget to continue, or leave it out (the saved run's)")
-    fields = {**SAVED_BEFORE, **{k: v for k, v in saved[0].items() if k != "allow_env_module"}}
+    fields = saved_fields({k: v for k, v in saved[0].items() if k != "allow_env_module"})
     new = dataclasses.replace(
         TrainConfig.from_dict(fields), seed=seeds[0], seeds=seeds if len(seeds) > 1 else None,
         total_timesteps=cfg.total_timesteps if cfg.total_timesteps is not None else saved[0]["total_timesteps"],

@@ -25,8 +25,8 @@ run is bit for bit the same with the spare core or without (tests/test_trainer.p
 representation's parameters, gradients and Adam state live in shared memory
 (FlatAdam.share_memory_): the helper writes the weights, this process reads them (phi_u, the
 rollout's policy, the CTE, the checkpoints, a resume's restore) in place, when the helper is not
-stepping. The split is off (the helper runs phi_u too) under --grad autograd and --kernels
-compiled, whose backward is one piece, and where no prediction loss needs phi_u.
+stepping. The split is off (the helper runs phi_u too) under --kernels compiled, whose backward
+is one piece, and where no prediction loss needs phi_u.
 
 Off (the in-process update) where it cannot help or cannot be exact: PPO (no representation),
 --grad-clip joint (one clip over both halves' gradients), --target-kl (the epochs stop on PPO's
@@ -36,11 +36,8 @@ already fill the cores.
 
 from __future__ import annotations
 
-import ctypes
 import multiprocessing as mp
-import signal
 import sys
-import traceback
 from dataclasses import dataclass
 from typing import Callable, Optional
 
@@ -50,6 +47,7 @@ from kippo.terms import TERMS, needed, weights_of
 from kippo.config import TrainConfig
 from kippo.errors import ConfigError
 from kippo.run.procs import cores
+from kippo.run.supervisor import Channel, Failure, start_worker
 from kippo.algo.losses import _mlp_backward, _mlp_forward
 from kippo.algo.rollout import HorizonWindows
 from kippo.training.minibatch import representation_grad, representation_step
@@ -101,10 +99,10 @@ class ActionEncoderPass:
 
 
 def splits_action_encoder(cfg: TrainConfig) -> bool:
-    """Whether this process runs phi_u (see the module's docstring): by hand, not compiled, and a
+    """Whether this process runs phi_u (see the module's docstring): not compiled, and a
     prediction loss that needs it."""
     need = needed(weights_of(cfg))
-    return cfg.grad == "manual" and cfg.kernels != "compiled" and (need["pred_latent"] or need["pred_state"])
+    return cfg.kernels != "compiled" and (need["pred_latent"] or need["pred_state"])
 
 
 class SpareCore:
@@ -137,10 +135,10 @@ class SpareCore:
         self._aenc_acts = None
         self._done = None  # the helper's end-of-iteration message, once received
         self.busy = False
-        self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_serve, args=(state, self, child), name="kippo-representation", daemon=True)
-        self.proc.start()
-        child.close()
+        # a worker of kippo.run.supervisor's kind: its errors come back as its last word; Ctrl-C is
+        # this process's (which ends it), and it dies with this process
+        self.proc, self.conn = start_worker(ctx, _serve, (state, self), "kippo-representation",
+                                            stop_on_sigint=False, die_with_parent=True, daemon=True)
 
     def start(self, windows: HorizonWindows, perms: torch.Tensor, lr: float) -> None:
         self.windows.copy_(windows)
@@ -187,7 +185,7 @@ class SpareCore:
     def finish(self) -> torch.Tensor:
         while self._done is None and not self.conn.poll(1.0):
             self._check()
-        msg, self._done = self._done or self.conn.recv(), None
+        msg, self._done = self._done or self._receive(), None
         self._raise_if_error(msg)
         self.busy = False
         return self.sums.clone()
@@ -196,17 +194,33 @@ class SpareCore:
         """Raise the helper's error, if it sent one; keep its "done" for `finish` (a wait that
         timed out on a loaded machine may see it first)."""
         if self._done is None and self.conn.poll():
-            self._done = self.conn.recv()
+            self._done = self._receive()
             self._raise_if_error(self._done)
         if not self.proc.is_alive():
-            raise RuntimeError(f"the representation's process (--spare-core) ended with exit code "
-                               f"{self.proc.exitcode} mid-update; rerun with --spare-core off to see the error here")
+            self._died()
+
+    def _receive(self) -> tuple:
+        try:
+            return self.conn.recv()
+        except EOFError:  # it exited without a last word
+            self.proc.join(timeout=5)
+            self._died()
+
+    def _died(self):
+        raise RuntimeError(f"the representation's process (--spare-core) ended with exit code "
+                           f"{self.proc.exitcode} mid-update; rerun with --spare-core off to see the error here")
 
     @staticmethod
     def _raise_if_error(msg: tuple) -> None:
+        """A last word other than "done" mid-update: the helper's error (raised as its own
+        exception where it pickled, with its traceback in the message's cause), or its end."""
         kind, info = msg
         if kind == "error":
-            raise RuntimeError(f"the representation's process (--spare-core) failed:\n{info}")
+            failure = Failure(0, *info)
+            raise failure.as_exception("the representation's process (--spare-core) failed") from \
+                RuntimeError(f"in the representation's process (--spare-core):\n{failure.trace}")
+        if kind != "done":
+            raise RuntimeError(f"the representation's process (--spare-core) ended ({kind}) mid-update")
 
     def __enter__(self) -> "SpareCore":
         return self
@@ -226,20 +240,10 @@ class SpareCore:
         self.conn.close()
 
 
-def _die_with_parent() -> None:
-    """Linux's PR_SET_PDEATHSIG: this process gets SIGKILL when the process that forked it dies."""
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
-    except (OSError, AttributeError):  # pragma: no cover - not glibc: the pipe's EOF still ends it
-        pass
-
-
-def _serve(state, shared: SpareCore, conn) -> None:
+def _serve(channel: Channel, state, shared: SpareCore) -> None:
     """The helper: the representation's half of every minibatch, as kippo.training.loop.update
-    runs it in-process (the same calls in the same order)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's; it ends this process
-    _die_with_parent()  # a SIGKILLed trainer must not leave a helper holding its run directory's lock
-    shared.conn.close()  # the parent's end: with it closed here, the parent's death is an EOF
+    runs it in-process (the same calls in the same order). An error ends it, as the supervisor's
+    workers end: their last word carries it to the parent."""
     torch.set_num_threads(state.cfg.torch_threads)
     cfg, S, T, M = state.cfg, state.S, state.cfg.num_steps, state.cfg.minibatch_size
     action_encoder = None
@@ -255,29 +259,24 @@ def _serve(state, shared: SpareCore, conn) -> None:
     n_mb = cfg.update_epochs * (T // M)
     while True:
         try:
-            lr = conn.recv()
+            lr = channel.recv()
         except EOFError:  # the parent is gone
-            break
+            return
         if lr is None:
-            break
-        try:
-            state.opt_km.param_groups[0]["lr"] = lr
-            sums = torch.zeros(len(TERMS), S)
-            k = 0
-            for epoch in range(cfg.update_epochs):
-                for start in range(0, T, M):
-                    windows = shared.windows.rows(shared.perms[epoch, :, start:start + M])
-                    shared.y0[k].copy_(representation_grad(state, windows, sums, action_encoder))
-                    shared.ready.release()
-                    if shared.split:
-                        shared.grads_in.acquire()
-                    representation_step(state)
-                    if shared.split and k + 1 < n_mb:
-                        shared.stepped.release()
-                    k += 1
-            shared.sums.copy_(sums)
-            conn.send(("done", None))
-        except BaseException:  # noqa: BLE001 - reported to the parent, which raises it
-            conn.send(("error", traceback.format_exc()))
-            break
-    conn.close()
+            return
+        state.opt_km.param_groups[0]["lr"] = lr
+        sums = torch.zeros(len(TERMS), S)
+        k = 0
+        for epoch in range(cfg.update_epochs):
+            for start in range(0, T, M):
+                windows = shared.windows.rows(shared.perms[epoch, :, start:start + M])
+                shared.y0[k].copy_(representation_grad(state, windows, sums, action_encoder))
+                shared.ready.release()
+                if shared.split:
+                    shared.grads_in.acquire()
+                representation_step(state)
+                if shared.split and k + 1 < n_mb:
+                    shared.stepped.release()
+                k += 1
+        shared.sums.copy_(sums)
+        channel.send("done")

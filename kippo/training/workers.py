@@ -29,7 +29,7 @@ from typing import Optional
 
 from kippo import checkpoint as ckpt_mod
 from kippo.config import TrainConfig
-from kippo.run.supervisor import Channel, Failure, Supervisor
+from kippo.run.supervisor import Channel, Supervisor
 from kippo.run.procs import memory_mb, split
 from kippo.run.progress import Progress
 from kippo.run.results import TrialResult
@@ -65,7 +65,8 @@ def train_on_workers(cfg: TrainConfig, run_dirs: list[str], resume: Optional[lis
         finally:
             lockstep.close()
     if outcome.failures:  # the first one; the others stopped as Ctrl-C stops them
-        raise _as_exception(outcome.failures[0], [[seeds[i] for i in g] for g in groups])
+        f = outcome.failures[0]
+        raise f.as_exception(f"training worker {f.worker} (seeds {[seeds[i] for i in groups[f.worker]]})")
     wall = time.time() - t0
     done = [r for j in range(len(groups)) for r in outcome.values.get(j, ([], 0.0))[0]]
     sps = sum(len(r.history) for r in done) * cfg.num_steps / wall if wall > 0 else float("nan")
@@ -76,12 +77,6 @@ def train_on_workers(cfg: TrainConfig, run_dirs: list[str], resume: Optional[lis
     if len(out) != len(seeds):  # a worker stopped before its loop: report what exists
         raise KeyboardInterrupt
     return out
-
-
-def _as_exception(f: Failure, seeds: list[list[int]]) -> BaseException:
-    if f.exception is not None:
-        return f.exception
-    return RuntimeError(f"training worker {f.worker} (seeds {seeds[f.worker]}): {f.error}")
 
 
 class _Lockstep:
