@@ -60,7 +60,7 @@ def test_analysis_finds_the_hyperparameter_each_metric_depends_on_and_writes_the
     d = synthetic_sweep(tmp_path / "sweep", space, 48,
                         z_mean=lambda p: (p["latent_dim"] - 40) / 16,  # the mean depends on the latent dim only
                         z_std=lambda p: 0.4 + 0.15 * p["horizon"])      # the std on the horizon only
-    out = analyze(AnalyzeConfig(sweep_dir=d, n_estimators=100, progress=False))
+    out = analyze(AnalyzeConfig(sweep_dir=d, n_estimators=100, claim_reps=20, progress=False))
     imp = out["importance"]
     assert imp["z_mean"].idxmax() == "latent_dim" and imp["z_mean"]["latent_dim"] > 0.8
     assert imp["z_std"].idxmax() == "horizon" and imp["z_std"]["horizon"] > 0.8
@@ -71,13 +71,25 @@ def test_analysis_finds_the_hyperparameter_each_metric_depends_on_and_writes_the
     assert row["z_std"] == pytest.approx(0.4 + 0.15 * row["horizon"], abs=0.1)
     expected = {"importance.png", "box_latent_dim.png", "box_horizon.png", "box_w_rec.png",
                 "contour_w_rec__latent_dim.png", "contour_w_rec__horizon.png", "contour_latent_dim__horizon.png",
-                "analysis.md", "standardized.csv", "importance.csv"}
+                "analysis.md", "standardized.csv", "importance.csv", "claims.csv"}
     written = set(os.listdir(out["out"]))
     assert expected <= written, expected - written
     for name in expected:
         assert os.path.getsize(os.path.join(out["out"], name)) > 0
     md = open(out["md"]).read()
     assert "latent_dim" in md and "![importance](importance.png)" in md
+    # the claims: the Mean rises with the latent dim, so 16 is worse and 32 (Mean -0.5) does not beat the baseline
+    c = pd.read_csv(out["claims"]).set_index(["claim", "env"])
+    assert c.loc[("latent_16_worse", "all"), "verdict"] == "supports"
+    assert c.loc[("latent_32_beats", "all"), "verdict"] == "contradicts"
+    assert c.loc[("depth_flat", "EnvA-v0"), "verdict"] == "cannot tell"  # the sweep does not vary the layers
+    assert "## The thesis' Section 4.3 claims, one by one" in md and "**contradicts**" in md
+    # the selection: the best trial (latent 64) and the command that reruns it on fresh seeds
+    best = s.sort_values("z_mean").iloc[-1]
+    assert best["latent_dim"] == 64
+    line = next(x for x in md.splitlines() if x.startswith(f"- `{best['trial_id']}`"))
+    assert (f"kippo compare --env EnvA-v0 EnvB-v1 --algos ppo kippo --seeds 101 102 103 104 --out "
+            f"runs/fresh_{best['trial_id']} " in line and "--latent-dim 64" in line and f"--horizon {best['horizon']}" in line)
 
 
 def test_importance_finds_an_interacting_pair(tmp_path):

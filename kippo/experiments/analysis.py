@@ -8,8 +8,10 @@ the seeds' final returns G become (G - mu_b) / sigma_b, so a trial's
 
 and, as the thesis, "Mean" / "Std." average these over the environments. Then: random-forest
 importance of each hyperparameter for both (Figure 4.3), box plots per hyperparameter (Figures
-4.4-4.10), contour plots per pair (Figures 4.11-4.23), with Table 4.9's colour scale; PNGs,
-standardized.csv, importance.csv and analysis.md in SWEEP_DIR/analysis (or --out).
+4.4-4.10), contour plots per pair (Figures 4.11-4.23), with Table 4.9's colour scale; the thesis'
+Section 4.3 claims checked one by one with bootstrap intervals (kippo.experiments.claims); how much
+picking the best trial overstates it, and the commands that rerun the best trials on fresh seeds.
+PNGs, standardized.csv, importance.csv, claims.csv and analysis.md in SWEEP_DIR/analysis (or --out).
 
 The baseline: --baseline CSV (compare.csv of `kippo compare`, or rows like published_results.csv:
 env, method, final_ewma_mean, final_ewma_std), else the sweep's own baseline rows.
@@ -28,9 +30,10 @@ import numpy as np
 import pandas as pd
 import tyro
 
-from kippo.experiments import plots
+from kippo.experiments import claims, plots
 from kippo.experiments.reporter import Reporter
 from kippo.experiments.runner import ExperimentError, train_field_names
+from kippo.experiments.stats import null_overstatement
 from kippo.experiments.sweep import read_results, results_path
 from kippo.experiments.tables import fmt, markdown
 
@@ -55,6 +58,10 @@ class AnalyzeConfig:
     """trees of the random forest"""
     random_state: int = 0
     """seed of the random forest"""
+    claim_reps: int = 2000
+    """bootstrap resamples of each claim's interval (the importance claims: at most 200, a forest each)"""
+    fresh_top: int = 3
+    """write the fresh-seed commands of this many best trials"""
     pairs: Literal["all", "thesis"] = "all"
     """contour plots of every pair of varying hyperparameters, or only the thesis' 13 (Figures 4.11-4.23)"""
     progress: bool = True
@@ -218,7 +225,7 @@ def analyze(cfg: AnalyzeConfig) -> dict:
     if cfg.pairs == "thesis":
         pairs = [(a, b) for a, b in plots.THESIS_PAIRS if a in varying and b in varying]
     pngs = {}
-    with Reporter("kippo analyze", 1 + len(varying) + len(pairs), cfg.progress) as rep:
+    with Reporter("kippo analyze", 2 + len(varying) + len(pairs), cfg.progress) as rep:
         imp = importance(std_df, params, cfg.n_estimators, cfg.random_state)
         pngs["importance"] = plots.importance_bars(imp, os.path.join(out, "importance.png"))
         rep.step()
@@ -228,10 +235,13 @@ def analyze(cfg: AnalyzeConfig) -> dict:
         for a, b in pairs:
             pngs[f"contour_{a}__{b}"] = plots.contour_plot(std_df, a, b, os.path.join(out, f"contour_{a}__{b}.png"))
             rep.step()
-    paths = {"standardized": os.path.join(out, "standardized.csv"),
-             "importance_csv": os.path.join(out, "importance.csv"), "md": os.path.join(out, "analysis.md")}
+        checked = claims.check_all(std_df, params, envs=list(base), reps=cfg.claim_reps, seed=cfg.random_state)
+        rep.step()
+    paths = {"standardized": os.path.join(out, "standardized.csv"), "importance_csv": os.path.join(out, "importance.csv"),
+             "claims": os.path.join(out, "claims.csv"), "md": os.path.join(out, "analysis.md")}
     std_df.to_csv(paths["standardized"], index=False)
     imp.rename_axis("hyperparameter").to_csv(paths["importance_csv"])
+    checked.to_csv(paths["claims"], index=False)
 
     n_trials = int(df.loc[df["kind"] != "baseline", "trial_id"].nunique())
     n_err = int(((df["kind"] != "baseline") & (df["status"] != "ok")).sum())
@@ -251,6 +261,8 @@ def analyze(cfg: AnalyzeConfig) -> dict:
     md.append(markdown(["trial"] + params + ["Mean", "Std."],
                        [[r["trial_id"]] + [str(r[p]) for p in params] + [fmt(r["z_mean"], 3), fmt(r["z_std"], 3)]
                         for _, r in best.iterrows()]))
+    md += selection_md(df, std_df, params, cfg)
+    md += claims_md(checked)
     md += ["## Effects of individual hyperparameters (box plots, Figures 4.4-4.10)", ""]
     for p in varying:
         g, labs = plots.groups(std_df[p].to_numpy())
@@ -267,7 +279,78 @@ def analyze(cfg: AnalyzeConfig) -> dict:
         md += [f"![{a} x {b}](contour_{a}__{b}.png)" for a, b in pairs] + [""]
     with open(paths["md"], "w") as f:
         f.write("\n".join(md))
-    return {"importance": imp, "standardized_df": std_df, "pngs": pngs, "out": out, "notes": notes, **paths}
+    return {"importance": imp, "standardized_df": std_df, "claims_df": checked, "pngs": pngs, "out": out,
+            "notes": notes, **paths}
+
+
+def claims_md(checked: pd.DataFrame) -> list[str]:
+    """The claims table: one row per claim, one column per view (all envs, then each env)."""
+    views = list(dict.fromkeys(checked["env"]))
+    rows = []
+    for key, g in checked.groupby("claim", sort=False):
+        r = g.iloc[0]
+        cells = []
+        for v in views:
+            x = g[g["env"] == v].iloc[0]
+            ci = f" [{fmt(x['ci_low'], 2)}, {fmt(x['ci_high'], 2)}]" if np.isfinite(x["ci_low"]) else ""
+            why = f" ({x['why']})" if x["why"] else ""
+            cells.append(f"{fmt(x['value'], 2)}{ci}: **{x['verdict']}**{why}")
+        rows.append([f"{r['figure']}", r["thesis"], f"{r['statistic']} {r['claimed']}", *cells])
+    n = int(checked["trials"].iloc[0]) if len(checked) else 0
+    return ["## The thesis' Section 4.3 claims, one by one", "",
+            f"Each claim is a statistic of the {n} standardised trials with a 95 % percentile bootstrap interval "
+            "over the trials (kippo.experiments.claims): **supports** when the interval lies on the claim's side "
+            "of the threshold, **contradicts** when it lies on the other side, **cannot tell** when it straddles "
+            f"it. A claim of no effect needs its interval below a margin of {claims.EQUIVALENCE_MARGIN} baseline "
+            "standard deviations.", "",
+            markdown(["Fig.", "the thesis says", "statistic, claimed"] + [f"{v}: value [95 % CI]" for v in views],
+                     rows)]
+
+
+def selection_md(df: pd.DataFrame, std_df: pd.DataFrame, params: list[str], cfg: AnalyzeConfig) -> list[str]:
+    """How far the best trial's Mean is above what noise alone would make the best of N equal
+    trials, and the commands that measure it on fresh seeds (the seeds that picked it cannot)."""
+    n = len(std_df)
+    seeds = str(df["seeds"].dropna().iloc[0]).split() if "seeds" in df and df["seeds"].notna().any() else []
+    k = max(1, len(seeds))
+    sd = float(np.nanmedian(std_df["z_std"]))  # a run's spread over seeds, in baseline stds
+    best = std_df.sort_values("z_mean", ascending=False).head(max(1, cfg.fresh_top))
+    lead = null_overstatement(n, k, sd) if n >= 1 and np.isfinite(sd) else float("nan")
+    md = ["## Selection: how optimistic the best trial is", "",
+          f"The best of {n} trials has Mean {fmt(best['z_mean'].iloc[0], 2)} on the {k} seed(s) it was picked on. "
+          f"Were all {n} trials equally good, noise alone (a trial's spread over seeds, the median Std. "
+          f"{fmt(sd, 2)} baseline stds, over {k} seed(s)) would put the best one {fmt(lead, 2)} above its true "
+          "Mean on average (stats.null_overstatement): read the best trials' Means as that much optimistic "
+          "at most. Their fresh-seed check (seeds the pick did not see, beside the baseline):", ""]
+    spec = {}
+    spec_path = os.path.join(cfg.sweep_dir, "sweep.json")
+    if os.path.exists(spec_path):
+        with open(spec_path) as f:
+            spec = json.load(f)
+    fresh = " ".join(str(s) for s in range(101, 101 + max(k, 4)))
+    envs = " ".join(dict.fromkeys(df.loc[df["kind"] != "baseline", "env"]))
+    for _, r in best.iterrows():
+        algo = df.loc[df["trial_id"] == r["trial_id"], "algo"].iloc[0]
+        base_algo = spec.get("baseline_algo") or "ppo"
+        flags = _flags({**spec.get("overrides", {}), **{p: r[p] for p in params}})
+        steps = f" --steps {spec['steps']}" if spec.get("steps") else ""
+        md.append(f"- `{r['trial_id']}` (Mean {fmt(r['z_mean'], 2)}): `kippo compare --env {envs} --algos "
+                  f"{base_algo} {algo} --seeds {fresh}{steps} --out runs/fresh_{r['trial_id']} {flags}`")
+    return md + [""]
+
+
+def _flags(values: dict) -> str:
+    """`kippo train` flags for TrainConfig values (tyro's spelling: --name-with-dashes)."""
+    out = []
+    for name, v in values.items():
+        flag = "--" + name.replace("_", "-")
+        if isinstance(v, (bool, np.bool_)):
+            out.append(flag if v else "--no-" + name.replace("_", "-"))
+        elif isinstance(v, (list, tuple)):
+            out.append(f"{flag} {' '.join(str(x) for x in v)}")
+        else:
+            out.append(f"{flag} {v.item() if hasattr(v, 'item') else v}")
+    return " ".join(out)
 
 
 def main(argv: list[str]) -> int:
