@@ -237,3 +237,41 @@ def test_when_a_ray_task_raises_the_other_is_cancelled_keeps_its_checkpoint_and_
     iterations = {d.name: ckpt_mod.load(str(d), allow_env_module=["kippo_dies_env"])["iteration"]
                   for d in run_dirs(out) if (d / "checkpoints" / "latest.pt").exists()}
     assert list(iterations.values()) == [1], iterations  # the stopped one, at its last completed iteration
+
+
+@pytest.mark.ray
+@pytest.mark.slow
+def test_sweep_on_a_ray_cluster_trains_what_local_processes_train_and_grows_without_repeating(cluster, tmp_path):
+    """`kippo sweep --address` (issue 49's path: a sweep on `ray start --head`): every trial's runs
+    equal, bit for bit, the same configuration trained here by run_batch; a second command with
+    one more trial trains only that one (finished trials are neither repeated nor touched)."""
+    import json
+
+    from kippo.experiments.runner import make_config, run_batch
+    from kippo.experiments.sweep import read_results
+
+    space = tmp_path / "space.json"
+    space.write_text(json.dumps({"latent_dim": [8, 16], "w_pred_latent": {"low": 0.0, "high": 0.5, "step": 0.25}}))
+    env = "kippo/LinearSystem-v0"
+    args = ["sweep", "--envs", env, "--seeds", "1", "--space", str(space), "--no-baseline", "--out", "sweep",
+            "--address", cluster.address, *STEPS]
+    code, text = finish(kippo(cluster, *args, "--num-samples", "2", cwd=tmp_path))
+    assert code == 0, text[-4000:]
+    out = tmp_path / "sweep"
+    res = read_results(str(out))
+    assert len(res) == 2 and set(res["status"]) == {"ok"}, res
+    trials = json.loads((out / "trials.json").read_text())
+    overrides = json.loads((out / "sweep.json").read_text())["overrides"]
+    for t in trials:
+        ref = tmp_path / "local" / t["trial_id"]
+        cfg = make_config(env, t["algo"], [1], 256, {**overrides, "spare_core": "off"}, **t["params"])
+        run_batch(cfg, str(ref))
+        assert_same_run(out / "runs" / t["trial_id"] / env.replace("/", "_") / "s1", ref / "s1")
+    mtimes = {p: p.stat().st_mtime_ns for p in out.glob("runs/*/*/s1/metrics.csv")}
+    assert len(mtimes) == 2
+
+    code, text = finish(kippo(cluster, *args, "--num-samples", "3", cwd=tmp_path))
+    assert code == 0, text[-4000:]
+    res = read_results(str(out))
+    assert len(res) == 3 and set(res["status"]) == {"ok"} and res["trial_id"].nunique() == 3
+    assert {p: p.stat().st_mtime_ns for p in mtimes} == mtimes
