@@ -7,6 +7,7 @@ markers, fails here."""
 import importlib.util
 import json
 import os
+import shutil
 
 import pytest
 
@@ -207,8 +208,8 @@ def test_done_units_files_exist():
             continue
         path = os.path.join(ROOT, "docs", "results", u["files"])
         assert os.path.isdir(path), f"{u['unit']!r}: docs/results/{u['files']} does not exist"
-        assert {"compare_runs.csv", "grid_runs.csv"} & set(os.listdir(path)), (
-            f"{u['unit']!r}: docs/results/{u['files']} has no compare_runs.csv or grid_runs.csv")
+        assert {"compare_runs.csv", "grid_runs.csv", "results.csv"} & set(os.listdir(path)), (
+            f"{u['unit']!r}: docs/results/{u['files']} has no compare_runs.csv, grid_runs.csv or (a sweep's) results.csv")
 
 
 def test_land_unit_lands_a_unit_in_parts_and_refuses_what_would_lose_landed_work(tmp_path):
@@ -265,6 +266,56 @@ def test_land_unit_lands_a_unit_in_parts_and_refuses_what_would_lose_landed_work
     report([1, 2, 3, 4])
     with pytest.raises(SystemExit, match="must be a folder under LunarLanderContinuous-v3/"):
         land.main(unit, str(out), "Hopper-v4/ablation_1m/controls", "1 min", results_dir=str(res), summary=False)
+
+
+def test_land_unit_lands_a_sweep_in_parts_and_refuses_another_sweep_or_a_fresh_start(tmp_path):
+    # a sweep of two parts: part 1 (baseline + 2 trials) lands as running; a results.csv that lacks a
+    # landed row (the sweep started afresh), another sweep (its sampler seed) and another env are
+    # refused before anything is copied; part 2 (2 more trials) lands done with both wall times
+    from kippo.experiments.sweep import ResultsFile, result_columns
+    land = _load("land_unit")
+    res, out = tmp_path / "res", tmp_path / "out"
+    res.mkdir()
+    unit, env, into = "IP sweep", "InvertedPendulum-v4", "InvertedPendulum-v4/sweep"
+    (res / "units.json").write_text(json.dumps({"about": "", "units": [dict(
+        unit=unit, env=env, item="sweep", command=[], commit="", wall="", status="planned", files="", result="",
+        notes="")]}))
+
+    def sweep_dir(trials, seed=0, sweep_env=env):
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir()
+        spec = {"algo": "kippo", "baseline_algo": "ppo", "seeds": [1, 2], "steps": None, "overrides": {},
+                "space": {"horizon": {"choice": [1, 3]}}, "seed": seed, "envs": [sweep_env], "param_names": ["horizon"]}
+        (out / "sweep.json").write_text(json.dumps(spec))
+        (out / "trials.json").write_text(json.dumps([{"trial_id": t} for t, _ in trials]))
+        f = ResultsFile(str(out / "results.csv"), result_columns(["horizon"]))
+        f.append({"trial_id": "base", "kind": "baseline", "algo": "ppo", "env": sweep_env, "status": "ok",
+                  "final_ewma_mean": 900.0, "final_ewma_std": 40.0})
+        for t, m in trials:
+            f.append({"trial_id": t, "kind": "trial", "algo": "kippo", "env": sweep_env, "status": "ok", "horizon": 3,
+                      "final_ewma_mean": m, "final_ewma_std": 5.0})
+
+    sweep_dir([("t1", 950.0), ("t2", 990.0)])
+    rec = land.main(unit, str(out), into, "80 min", running=True, results_dir=str(res), summary=False)
+    assert (rec["status"], rec["files"]) == ("running", into + "/")
+    assert rec["result"] == ("2 trials finished of 2 sampled (0 error rows), seeds 1 2; baseline ppo 900.0 ± 40.0; "
+                             "best trial t2 990.0 ± 5.0, median trial 970.0")
+    assert sorted(os.listdir(res / into)) == ["results.csv", "sweep.json", "trials.json"]
+    landed = (res / into / "results.csv").read_text()
+    sweep_dir([("t3", 960.0), ("t4", 970.0)])  # started afresh: t1 and t2 are gone
+    with pytest.raises(SystemExit, match=r"lacks 2 finished row\(s\) already landed .*\(t1, t2\)"):
+        land.main(unit, str(out), into, "1 min", results_dir=str(res), summary=False)
+    sweep_dir([("t1", 950.0), ("t2", 990.0), ("t3", 960.0)], seed=1)
+    with pytest.raises(SystemExit, match="another sweep than the one landed .* seed"):
+        land.main(unit, str(out), into, "1 min", results_dir=str(res), summary=False)
+    sweep_dir([("t1", 950.0)], sweep_env="Hopper-v4")
+    with pytest.raises(SystemExit, match="a sweep of Hopper-v4, the unit's is InvertedPendulum-v4"):
+        land.main(unit, str(out), into, "1 min", results_dir=str(res), summary=False)
+    assert (res / into / "results.csv").read_text() == landed  # nothing refused was copied
+    sweep_dir([("t1", 950.0), ("t2", 990.0), ("t3", 960.0), ("t4", 970.0)])
+    rec = land.main(unit, str(out), into, "75 min", results_dir=str(res), summary=False)
+    assert (rec["status"], rec["wall"]) == ("done", "80 min + 75 min")
+    assert rec["result"].startswith("4 trials finished of 4 sampled")
 
 
 def test_grid_table_p_columns_are_the_stats_of_the_landed_seeds():
