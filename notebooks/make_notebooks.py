@@ -391,7 +391,8 @@ kippo sweep --envs InvertedPendulum-v4 --num-samples 20 --seeds 1 2 --steps 5000
     ("code", """import os
 SWEEP_DIR = os.environ.get("KIPPO_NB_SWEEP_DIR", "runs/notebook_sweep_synthetic")
 N_TRIALS = int(os.environ.get("KIPPO_NB_TRIALS", "120"))  # only used to synthesise a missing SWEEP_DIR
-N_TREES = int(os.environ.get("KIPPO_NB_TREES", "500"))    # random-forest size (kippo analyze --n-estimators)"""),
+N_TREES = int(os.environ.get("KIPPO_NB_TREES", "500"))    # random-forest size (kippo analyze --n-estimators)
+CLAIM_REPS = int(os.environ.get("KIPPO_NB_CLAIM_REPS", "2000"))  # bootstrap resamples per claim (--claim-reps)"""),
     ("md", """## The sweep format (and the synthetic default)
 
 `results.csv` has one row per (trial, env): `trial_id`, `kind` (`trial` or `baseline`), `algo`,
@@ -483,7 +484,7 @@ The baseline comes from the sweep's own baseline trial, or from `--baseline CSV`
 
 # contour plots: the thesis' 13 pairs when the sweep searched Table 4.8's space, else every pair
 PAIRS = "thesis" if set(THESIS_SPACE) <= set(params) else "all"
-cfg = AnalyzeConfig(SWEEP_DIR, pairs=PAIRS, n_estimators=N_TREES, progress=False)
+cfg = AnalyzeConfig(SWEEP_DIR, pairs=PAIRS, n_estimators=N_TREES, claim_reps=CLAIM_REPS, progress=False)
 base, notes = baseline_table(df, cfg)
 for n in notes:
     print(n)
@@ -534,6 +535,18 @@ for key in shown:
     display(Image(result["pngs"][key]))
 print(f"{len(shown)} of {sum(k.startswith('contour_') for k in result['pngs'])} contour plots shown; "
       f"the rest are in {result['out']}")"""),
+    ("md", """## The thesis' claims, one by one
+
+`analyze` also checks the thesis' Section 4.3 claims (`kippo.experiments.claims.CLAIMS`: "ω2 below
+0.5 beats the baseline", "latent 16 degrades", "depth does not matter", ...). Each is one statistic
+of the trials with a 95 % bootstrap interval over them: **supports** when the interval lies on the
+claim's side of its threshold, **contradicts** when it lies on the other, **cannot tell** when it
+straddles it. A box plot of a few dozen trials always shows some trend; the interval says whether
+it is more than the noise. `claims.csv` in the analysis folder holds the same table."""),
+    ("code", """claims = result["claims_df"]
+view = claims[claims["env"] == "all"]
+print(view["verdict"].value_counts().to_string())
+view[["figure", "thesis", "statistic", "claimed", "value", "ci_low", "ci_high", "verdict"]]"""),
     ("md", """## Reading the synthetic default
 
 With the synthetic sweep, the analysis should find what was planted: for the mean, ω3

@@ -113,7 +113,8 @@ def test_sweep_analysis_notebook_runs_on_a_synthetic_sweep(tmp_path):
     sweep_dir = tmp_path / "sweep"
     t0 = time.perf_counter()
     nb = execute("03_sweep_analysis.ipynb", tmp_path,
-                 {"KIPPO_NB_SWEEP_DIR": str(sweep_dir), "KIPPO_NB_TRIALS": "24", "KIPPO_NB_TREES": "50"})
+                 {"KIPPO_NB_SWEEP_DIR": str(sweep_dir), "KIPPO_NB_TRIALS": "24", "KIPPO_NB_TREES": "50",
+                  "KIPPO_NB_CLAIM_REPS": "40"})
     print(f"03_sweep_analysis.ipynb: {time.perf_counter() - t0:.1f} s")
     text = outputs_text(nb)
     assert "wrote a SYNTHETIC sweep (24 trials" in text
@@ -123,8 +124,10 @@ def test_sweep_analysis_notebook_runs_on_a_synthetic_sweep(tmp_path):
     boxes = [p for p in pngs if p.startswith("box_")]
     contours = [p for p in pngs if p.startswith("contour_")]
     assert "importance.png" in pngs and len(boxes) == 7 and len(contours) == 13, pngs
-    assert (out / "analysis.md").exists() and (out / "importance.csv").exists()
+    assert (out / "analysis.md").exists() and (out / "importance.csv").exists() and (out / "claims.csv").exists()
     assert images(nb) >= 1 + len(boxes) + 1  # importance, every box plot, at least one contour plot
+    # the claims table, shown: the thesis' 15 claims with a verdict each
+    assert "the number of layers does not matter" in text and "cannot tell" in text
 
 
 @pytest.mark.notebook
