@@ -287,7 +287,7 @@ def claims_md(checked: pd.DataFrame) -> list[str]:
     """The claims table: one row per claim, one column per view (all envs, then each env)."""
     views = list(dict.fromkeys(checked["env"]))
     rows = []
-    for key, g in checked.groupby("claim", sort=False):
+    for _, g in checked.groupby("claim", sort=False):
         r = g.iloc[0]
         cells = []
         for v in views:
